@@ -92,25 +92,22 @@ def store_location(store) -> str:
 
 
 def dataset_root(root) -> str:
-    """The local path of a dataset root (a ``file://`` URL becomes its path).
+    """A dataset root as a build records it: the absolute local path (a ``file://``
+    URL becomes its path), or the URL (no trailing ``/``) of a root on a remote
+    fsspec file system (``s3://``, ``gs://``, ``memory://``, ...).
 
     Raises
     ------
     DatasetLayoutError
-        ``root`` is a URL of a remote file system: datasets are read from local (or
-        mounted) paths.
+        fsspec, or the file system of the URL's protocol, is not installed (the
+        message names the extra, e.g. ``pip install 'gtcompile[s3]'``).
     """
     if not _is_url(root):
         return os.fspath(root)
-    from gtcompile.store._remote import parse_location
+    from gtcompile._fs import split_root
 
-    remote, where = parse_location(root)
-    if remote:
-        raise DatasetLayoutError(
-            f"dataset root {root}: sources are read from local paths; mount the bucket "
-            f"(s3fs-fuse, gcsfuse, blobfuse2, ...) or copy the dataset, and pass the local "
-            f"path (stores can be at URLs: -o s3://.../store.zarr)")
-    return os.fspath(where)
+    _remote, where = split_root(root)
+    return where
 
 
 def _store_exists(store: str) -> bool:
@@ -131,7 +128,11 @@ def default_workers() -> int:
 
 
 def file_sha256(path) -> str:
-    """Hex sha256 of a file's bytes."""
+    """Hex sha256 of a file's bytes (a local path, or a URL: the object is read)."""
+    if _is_url(path):
+        from gtcompile._fs import source_sha256
+
+        return source_sha256(path)
     h = hashlib.sha256()
     with open(path, "rb") as f:
         while True:
@@ -157,23 +158,36 @@ def detect_dataset(root) -> str:
 
     Scene folders holding only ``disp0GT.pfm`` could be MiddEval3 or ETH3D: pass
     ``dataset=`` there (and for ``list``/``glob``, which are never detected).
+    ``root`` may be a URL (the folders are listed through fsspec).
 
     Raises
     ------
     DatasetLayoutError
         ``root`` is missing, or matches none or several layouts.
     """
+    from gtcompile.datasets import _tree_for
+
+    tree, where = _tree_for(root)
+    return _detect(tree, where if tree.remote or _is_url(root) else os.fspath(root))
+
+
+def _detect(tree, root: str) -> str:
+    """:func:`detect_dataset` over a discovery tree (local or remote)."""
     import re
 
-    root = os.fspath(root)
-    if not os.path.isdir(root):
+    if not tree.isdir(root):
         raise DatasetLayoutError(f"dataset root {root} does not exist or is not a directory")
-    isdir = lambda *p: os.path.isdir(os.path.join(root, *p))  # noqa: E731
-    try:
-        names = sorted(e.name for e in os.scandir(root) if not e.name.startswith("."))
-    except OSError as e:
-        raise DatasetLayoutError(f"cannot list dataset root {root}: {e.strerror or e}") from None
-    base = os.path.basename(os.path.normpath(os.path.abspath(root)))
+    isdir = lambda *p: tree.isdir(tree.join(root, *p))  # noqa: E731
+    if tree.remote:
+        names = sorted(n for n, _k in tree.entries(root, lambda n: not n.startswith(".")))
+    else:
+        try:
+            names = sorted(e.name for e in os.scandir(root) if not e.name.startswith("."))
+        except OSError as e:
+            raise DatasetLayoutError(f"cannot list dataset root {root}: "
+                                     f"{e.strerror or e}") from None
+    base = tree.basename(root.rstrip("/") if tree.remote
+                         else os.path.normpath(os.path.abspath(root)))
     found = []
     parts = {"flyingthings3d", "driving", "monkaa"}
     if any(n.lower() in parts and isdir(n) for n in names) or (
@@ -184,7 +198,7 @@ def detect_dataset(root) -> str:
     if isdir("training", "disp_occ") or isdir("training", "disp_noc"):
         found.append("kitti2012")
     if re.fullmatch(r"training[QHF]", base) or any(
-            os.path.isfile(os.path.join(root, n, "disp0.pfm")) for n in names):
+            tree.isfile(tree.join(root, n, "disp0.pfm")) for n in names):
         found.append("middlebury")
     if base == "two_view_training_gt" or isdir("two_view_training_gt"):
         found.append("eth3d")
@@ -206,7 +220,11 @@ def _version() -> str:
 
 
 def _relpath(path, root) -> str:
-    return os.path.relpath(os.fspath(path), os.fspath(root)).replace(os.sep, "/")
+    path, root = os.fspath(path), os.fspath(root)
+    if _is_url(root):  # a source at a URL is ROOT/<relative path>
+        base = root.rstrip("/") + "/"
+        return path[len(base):] if path.startswith(base) else path
+    return os.path.relpath(path, root).replace(os.sep, "/")
 
 
 def _sample_fields(sample) -> dict[str, Any]:
@@ -299,6 +317,12 @@ class SampleResult:
         return self.error is None
 
 
+def _root_text(root) -> str:
+    """A root as the provenance records it: absolute path, or the URL."""
+    root = os.fspath(root)
+    return root.rstrip("/") if _is_url(root) else os.path.abspath(root)
+
+
 def _failure(sample, exc: BaseException) -> SampleResult:
     path = os.fspath(sample.path)
     if isinstance(exc, OSError):
@@ -341,17 +365,29 @@ def process_sample(sample, params: TableParams, *, root=None, expect_sha256: str
     """
     t0 = time.perf_counter()
     path = os.fspath(sample.path)
-    try:
-        st = os.stat(path)
-        sha = file_sha256(path)
-    except OSError as e:
-        return _failure(sample, e)
+    data = None
+    if _is_url(path):  # a source at a URL: stamp, then one GET for hash and decoding
+        from gtcompile._fs import read_source, source_stamp
+        try:
+            stamp = source_stamp(path)
+            data = read_source(path)
+        except (OSError, GtcompileError) as e:
+            return _failure(sample, e)
+        size, mtime_ns = stamp["size"], stamp["mtime_ns"]
+        sha = hashlib.sha256(data).hexdigest()
+    else:
+        try:
+            st = os.stat(path)
+            sha = file_sha256(path)
+        except OSError as e:
+            return _failure(sample, e)
+        size, mtime_ns, stamp = int(st.st_size), int(st.st_mtime_ns), None
     prov = {
         "key": sample.key,
         "source": _relpath(path, root) if root is not None else path,
-        "root": None if root is None else os.path.abspath(os.fspath(root)),
-        "size": int(st.st_size),
-        "mtime_ns": int(st.st_mtime_ns),
+        "root": None if root is None else _root_text(root),
+        "size": size,
+        "mtime_ns": mtime_ns,
         "sha256": sha,
         "gtcompile_version": _version(),
         "built_at": _utc_now(),
@@ -359,13 +395,16 @@ def process_sample(sample, params: TableParams, *, root=None, expect_sha256: str
         "sample": _sample_fields(sample),
         "options": dict(options or {}),
     }
+    if stamp is not None and stamp.get("etag") is not None:
+        prov["etag"] = stamp["etag"]
     if expect_sha256 is not None and sha == expect_sha256:
         return SampleResult(key=sample.key, path=path, provenance=prov, refreshed=True,
                             seconds=time.perf_counter() - t0)
     from gtcompile.cluster import window_modes
     from gtcompile.datasets import load_disparity
     try:
-        d = np.asarray(load_disparity(sample))
+        d = np.asarray(load_disparity(sample, data=data))
+        del data
         if d.ndim != 2:
             raise ValueError(f"disparity must be 2-D (H, W), got shape {d.shape}")
         table = window_modes(d, window=params.window, eps=params.eps,
@@ -479,20 +518,25 @@ def plan_build(root, store, *, dataset: str | None = None, params: TableParams |
     BuildError
         The store exists with other parameters and ``overwrite`` is False.
     """
-    from gtcompile.datasets import discover
+    from gtcompile._fs import same_stamp
+    from gtcompile.datasets import _discover, _tree_for
 
     params = params or TableParams()
     root = dataset_root(root)
     store = store_location(store)
-    if not os.path.isdir(root):
+    tree, where = _tree_for(root)
+    if tree.remote:
+        root = where
+    if not tree.isdir(root):
         raise DatasetLayoutError(f"dataset root {root!r} does not exist or is not a folder")
     if dataset is None:
-        dataset = detect_dataset(root)
+        dataset = _detect(tree, root)
     if dataset not in DATASETS:
         raise ValueError(f"dataset must be one of {', '.join(DATASETS)}; got {dataset!r}")
     fmt = store_format(store, format)
-    samples = discover(root, dataset, split=split, views=tuple(views), kitti_gt=kitti_gt,
-                       list_file=list_file, column=column, pattern=pattern)
+    samples, tree = _discover(root, dataset, split=split, views=tuple(views),
+                              kitti_gt=kitti_gt, list_file=list_file, column=column,
+                              pattern=pattern, tree=tree)
     if not samples:
         raise DatasetLayoutError(f"no {dataset} sample found under {root!r}")
     keys = [s.key for s in samples]
@@ -527,13 +571,21 @@ def plan_build(root, store, *, dataset: str | None = None, params: TableParams |
         if p is None:
             plan.new.append(s)
             continue
-        try:
-            st = os.stat(s.path)
-        except OSError:
-            plan.changed.append(s)  # process_sample reports the read error
-            continue
         same_source = p.get("source") == _relpath(s.path, root)
-        if same_source and p.get("size") == st.st_size and p.get("mtime_ns") == st.st_mtime_ns:
+        if tree.remote:  # the stamp the listing gave (size, mtime, etag)
+            try:
+                same = same_stamp(p, tree.stamp(s.path))
+            except OSError:
+                plan.changed.append(s)  # process_sample reports the read error
+                continue
+        else:
+            try:
+                st = os.stat(s.path)
+            except OSError:
+                plan.changed.append(s)  # process_sample reports the read error
+                continue
+            same = p.get("size") == st.st_size and p.get("mtime_ns") == st.st_mtime_ns
+        if same_source and same:
             plan.up_to_date.append(s.key)
         else:
             plan.changed.append(s)
@@ -543,7 +595,7 @@ def plan_build(root, store, *, dataset: str | None = None, params: TableParams |
         if k in seen:
             continue
         src = (p or {}).get("source")
-        if src is None or not os.path.exists(os.path.join(root, src)):
+        if src is None or not tree.exists(tree.join(root, src)):
             plan.missing.append(k)
         else:
             plan.other += 1

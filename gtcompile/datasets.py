@@ -70,8 +70,9 @@ class Sample:
     key : str
         The disparity file's path relative to ROOT with ``/`` separators; unique
         within a discovery and used as the store key.
-    path : pathlib.Path
-        Absolute path of the disparity file (``root / key``).
+    path : pathlib.Path or str
+        Absolute path of the disparity file (``root / key``); for a ROOT at a URL,
+        the URL string ``ROOT/<key>``.
     dataset : str
         Layout name (a key of :data:`LAYOUTS`).
     view : {"left", "right"}
@@ -86,8 +87,8 @@ class Sample:
     other_view_key : str or None
         Key of the other view's disparity file of the same pair when it exists on
         disk (whether or not that view was asked for), else None.
-    left_image, right_image : pathlib.Path or None
-        The RGB images of this stereo pair (the same two for the left and the right
+    left_image, right_image : pathlib.Path, str or None
+        The RGB images of this stereo pair (URL strings for a ROOT at a URL) (the same two for the left and the right
         view's sample). None when the layout has no images for the pair or they are
         not on disk; never needed to build tables. SceneFlow gives the
         ``frames_cleanpass`` images (``frames_finalpass`` when only that exists);
@@ -95,21 +96,21 @@ class Sample:
     sparse : bool
         The ground truth is sparse (KITTI's LiDAR): build tables with a taller
         window (e.g. 3x9).
-    root : pathlib.Path or None
-        Absolute ROOT the key is relative to.
+    root : pathlib.Path, str or None
+        Absolute ROOT the key is relative to (the URL string for a ROOT at a URL).
     """
 
     key: str
-    path: Path
+    path: Path | str
     dataset: str
     view: str
     subset: str
     split: str | None
     other_view_key: str | None = None
-    left_image: Path | None = None
-    right_image: Path | None = None
+    left_image: Path | str | None = None
+    right_image: Path | str | None = None
     sparse: bool = False
-    root: Path | None = None
+    root: Path | str | None = None
 
     def image_paths(self, pass_: str = "clean") -> tuple[Path, Path]:
         """The ``(left, right)`` RGB images of this pair.
@@ -124,7 +125,8 @@ class Sample:
         Returns
         -------
         (pathlib.Path, pathlib.Path)
-            Absolute paths of the left and right image; both exist.
+            Absolute paths (URL strings for a ROOT at a URL) of the left and right
+        image; both exist.
 
         Raises
         ------
@@ -150,9 +152,21 @@ class Sample:
                     f"no left/right images known for {self.key} ({self.dataset}): "
                     f"{_layout_images_hint(self.dataset)}")
         for p in (left, right):
-            if not p.is_file():
+            if not _is_file(p):
                 raise FileNotFoundError(f"image {p} of {self.key} does not exist")
         return left, right
+
+
+def _is_file(p) -> bool:
+    """A local path or a URL names an existing file."""
+    if isinstance(p, str) and "://" in p:
+        from gtcompile import _fs
+
+        try:
+            return _fs.source_stamp(p)["size"] is not None
+        except OSError:
+            return False
+    return Path(p).is_file()
 
 
 def _layout_images_hint(dataset: str) -> str:
@@ -166,20 +180,30 @@ def _sceneflow_images(sample: Sample, pass_: str) -> tuple[Path, Path]:
         raise FileNotFoundError(f"cannot derive the images of {sample.key}: not a "
                                 f"SceneFlow key (no disparity/ component) or no root")
     i = parts.index("disparity")
-    base = sample.root.joinpath(*parts[:i], f"frames_{pass_}pass", *parts[i + 1:-2])
     name = posixpath.splitext(parts[-1])[0] + ".png"
+    if isinstance(sample.root, str):  # a root at a URL
+        from gtcompile._fs import join
+
+        base = join(sample.root, *parts[:i], f"frames_{pass_}pass", *parts[i + 1:-2])
+        return join(base, "left", name), join(base, "right", name)
+    base = sample.root.joinpath(*parts[:i], f"frames_{pass_}pass", *parts[i + 1:-2])
     return base / "left" / name, base / "right" / name
 
 
 # --------------------------------------------------------------------------- loading
 
 
-def load_disparity(sample: Sample) -> np.ndarray:
+def load_disparity(sample: Sample, *, data: bytes | None = None) -> np.ndarray:
     """Read a sample's ground truth with the layout's convention applied.
 
     Parameters
     ----------
     sample : Sample
+        Its ``path`` is a local path or a URL.
+    data : bytes, optional
+        The file's bytes, already read (a build fetches a remote source once, to
+        hash and to decode it): decoded with :func:`gtcompile.io.decode_disparity`
+        under the sample's path instead of reading the file.
 
     Returns
     -------
@@ -198,7 +222,10 @@ def load_disparity(sample: Sample) -> np.ndarray:
 
     if not isinstance(sample, Sample):
         raise TypeError(f"load_disparity expects a Sample, got {type(sample).__name__}")
-    d = io.read_disparity(sample.path)
+    if data is None:
+        d = io.read_disparity(sample.path)
+    else:
+        d = io.decode_disparity(data, name=os.fspath(sample.path))
     layout = LAYOUTS.get(sample.dataset)
     if layout is not None and layout.absolute_values:
         d = np.abs(d)
@@ -287,9 +314,9 @@ def _walk(top: str) -> Iterator[tuple[tuple[str, ...], list[str]]]:
             stack.append((e.path, rel + (e.name,), chain + (ident,)))
 
 
-def _found(path: str, limit: int = 8) -> str:
+def _found(tree, path: str, limit: int = 8) -> str:
     """``"found: a/, b.txt (2 entries)"`` for the non-hidden entries of ``path``."""
-    dirs, files = _listing(path)
+    dirs, files = tree.listing(path)
     names = sorted([d + "/" for d in dirs] + files)
     if not names:
         return "found: nothing (empty folder)"
@@ -298,7 +325,98 @@ def _found(path: str, limit: int = 8) -> str:
     return f"found: {shown} ({n} entr{'y' if n == 1 else 'ies'})"
 
 
-def _glob_match(top: str, pattern: str) -> list[tuple[str, ...]]:
+def _local_entries(path: str, keep) -> list[tuple[str, str | None]]:
+    """``(name, "dir" | "file" | None)`` of the entries of ``path`` (hidden ones too,
+    symlinks followed) whose name passes ``keep``; only those are classified."""
+    try:
+        it = list(os.scandir(path))
+    except OSError:
+        return []
+    out = []
+    for e in it:
+        if not keep(e.name):
+            continue
+        try:
+            kind = "dir" if e.is_dir() else "file" if e.is_file() else None
+        except OSError:
+            kind = None
+        out.append((e.name, kind))
+    return out
+
+
+def _local_ident(path: str):
+    """``(st_dev, st_ino)`` of ``path`` (symlinks followed), None if it cannot be
+    stat-ed."""
+    try:
+        s = os.stat(path)
+    except OSError:
+        return None
+    return (s.st_dev, s.st_ino)
+
+
+class _LocalTree:
+    """Discovery's view of a local dataset root: the operating system's calls (the
+    interface :class:`gtcompile._fs.RemoteTree` gives a root at a URL). Sample paths
+    are :class:`pathlib.Path` objects."""
+
+    remote = False
+    join = staticmethod(os.path.join)
+    listing = staticmethod(_listing)
+    walk = staticmethod(_walk)
+    entries = staticmethod(_local_entries)
+    ident = staticmethod(_local_ident)
+    isdir = staticmethod(os.path.isdir)
+    isfile = staticmethod(os.path.isfile)
+    exists = staticmethod(os.path.exists)
+    basename = staticmethod(os.path.basename)
+    dirname = staticmethod(os.path.dirname)
+    abspath = staticmethod(os.path.abspath)
+    path = staticmethod(Path)
+    child = staticmethod(_child)
+
+    @staticmethod
+    def realname(path: str) -> str:
+        return os.path.basename(os.path.realpath(path))
+
+    @staticmethod
+    def stamp(path) -> dict:
+        from gtcompile._fs import source_stamp
+
+        return source_stamp(os.fspath(path))
+
+    @staticmethod
+    def read_text(path: str, what: str) -> str:
+        try:
+            with open(path, encoding="utf-8") as f:
+                return f.read()
+        except FileNotFoundError:
+            raise DatasetLayoutError(f"{what} {path} does not exist") from None
+        except IsADirectoryError:
+            raise DatasetLayoutError(f"{what} {path} is a directory") from None
+        except UnicodeDecodeError as err:
+            raise DatasetLayoutError(f"{what} {path} is not UTF-8 text: {err}") from None
+        except OSError as err:
+            raise DatasetLayoutError(f"cannot read {what} {path}: {err.strerror or err}") \
+                from None
+
+
+_LOCAL = _LocalTree()
+
+
+def _tree_for(root) -> tuple[object, str]:
+    """``(tree, root)``: the local tree and the absolute path of a local root (or a
+    ``file://`` URL), or a :class:`gtcompile._fs.RemoteTree` and the URL."""
+    from gtcompile import _fs
+
+    if not _fs.is_url(root):
+        return _LOCAL, os.path.abspath(os.fspath(root))
+    remote, where = _fs.split_root(root)
+    if not remote:
+        return _LOCAL, where
+    return _fs.RemoteTree(where), where
+
+
+def _glob_match(tree, top: str, pattern: str) -> list[tuple[str, ...]]:
     """Relative parts of the files under ``top`` matching ``pattern`` (``/``-separated,
     ``*``/``?``/``[...]`` within a component, ``**`` for zero or more directories).
     Symlinks followed, hidden names skipped (unless the pattern component itself
@@ -306,9 +424,6 @@ def _glob_match(top: str, pattern: str) -> list[tuple[str, ...]]:
     segs = [s for s in pattern.split("/") if s not in ("", ".")]
     out: set[tuple[str, ...]] = set()
     seen: set[tuple[int, tuple[str, ...]]] = set()
-
-    def visible(name: str, seg: str) -> bool:
-        return not name.startswith(".") or seg.startswith(".")
 
     def rec(path: str, rel: tuple[str, ...], i: int, chain: tuple) -> None:
         if (i, rel) in seen:
@@ -318,53 +433,40 @@ def _glob_match(top: str, pattern: str) -> list[tuple[str, ...]]:
         last = i == len(segs) - 1
         if seg == "**":
             if last:  # a trailing ** matches every file below
-                for sub, files in _walk(path):
+                for sub, files in tree.walk(path):
                     for f in files:
                         out.add(rel + sub + (f,))
                 return
             rec(path, rel, i + 1, chain)
-            dirs, _ = _listing(path)
+            dirs, _ = tree.listing(path)
             for d in dirs:
-                p = os.path.join(path, d)
-                try:
-                    s = os.stat(p)
-                except OSError:
-                    continue
-                ident = (s.st_dev, s.st_ino)
-                if ident not in chain:
+                p = tree.join(path, d)
+                ident = tree.ident(p)
+                if ident is not None and ident not in chain:
                     rec(p, rel + (d,), i, chain + (ident,))
             return
         if not any(c in seg for c in "*?["):
-            p = os.path.join(path, seg)
+            p = tree.join(path, seg)
             if last:
-                if os.path.isfile(p):
+                if tree.isfile(p):
                     out.add(rel + (seg,))
-            elif os.path.isdir(p):
-                s = os.stat(p)
-                rec(p, rel + (seg,), i + 1, chain + ((s.st_dev, s.st_ino),))
+            elif tree.isdir(p):
+                rec(p, rel + (seg,), i + 1, chain + (tree.ident(p),))
             return
-        try:
-            it = list(os.scandir(path))
-        except OSError:
-            return
-        for e in it:
-            if not visible(e.name, seg) or not fnmatch.fnmatchcase(e.name, seg):
-                continue
-            try:
-                if last:
-                    if e.is_file():
-                        out.add(rel + (e.name,))
-                elif e.is_dir():
-                    s = e.stat()
-                    ident = (s.st_dev, s.st_ino)
-                    if ident not in chain:
-                        rec(e.path, rel + (e.name,), i + 1, chain + (ident,))
-            except OSError:
-                continue
+        keep = lambda name: ((not name.startswith(".") or seg.startswith("."))  # noqa: E731
+                             and fnmatch.fnmatchcase(name, seg))
+        for name, kind in tree.entries(path, keep):
+            if last:
+                if kind == "file":
+                    out.add(rel + (name,))
+            elif kind == "dir":
+                p = tree.join(path, name)
+                ident = tree.ident(p)
+                if ident is not None and ident not in chain:
+                    rec(p, rel + (name,), i + 1, chain + (ident,))
 
     if segs:
-        s = os.stat(top)
-        rec(top, (), 0, ((s.st_dev, s.st_ino),))
+        rec(top, (), 0, (tree.ident(top),))
     return sorted(out)
 
 
@@ -375,7 +477,7 @@ class _Options:
     """Validated options of one :func:`discover` call."""
 
     __slots__ = ("split", "views", "kitti_gt", "list_file", "column", "pattern",
-                 "image_columns", "sparse")
+                 "image_columns", "sparse", "tree")
 
     def __init__(self, **kw):
         for k, v in kw.items():
@@ -425,10 +527,10 @@ class Layout:
     def __repr__(self) -> str:
         return f"<{type(self).__name__} {self.name!r}: {self.summary}>"
 
-    def _sample(self, root: str, root_path: Path, key: str, view: str, subset: str,
+    def _sample(self, tree, root: str, root_path: Path, key: str, view: str, subset: str,
                 split: str | None, other: str | None, left: Path | None,
                 right: Path | None, sparse: bool | None = None) -> Sample:
-        return Sample(key=key, path=Path(root, key), dataset=self.name, view=view,
+        return Sample(key=key, path=tree.path(root, key), dataset=self.name, view=view,
                       subset=subset, split=split, other_view_key=other, left_image=left,
                       right_image=right, sparse=self.sparse if sparse is None else sparse,
                       root=root_path)
@@ -486,8 +588,8 @@ class SceneFlowLayout(Layout):
     expected = "FlyingThings3D/, Driving/ or Monkaa/ with disparity/**/{views}/*.pfm"
     images = "frames_cleanpass/ or frames_finalpass/ mirroring disparity/ with .png"
 
-    def _parts(self, root: str, views_glob: str) -> list[tuple[tuple[str, ...], str]]:
-        dirs, _ = _listing(root)
+    def _parts(self, tree, root: str, views_glob: str) -> list[tuple[tuple[str, ...], str]]:
+        dirs, _ = tree.listing(root)
         parts: dict[str, str] = {}
         for d in dirs:
             canon = _SCENEFLOW_PARTS.get(d.lower())
@@ -501,7 +603,7 @@ class SceneFlowLayout(Layout):
             return [((d,), canon) for canon, d in sorted(parts.items())]
         expected = self.expected.format(views=views_glob)
         if "disparity" in dirs:
-            names = [os.path.basename(root), os.path.basename(os.path.realpath(root))]
+            names = [tree.basename(root), tree.realname(root)]
             for n in names:
                 canon = _SCENEFLOW_PARTS.get(n.lower())
                 if canon is not None:
@@ -509,33 +611,34 @@ class SceneFlowLayout(Layout):
             raise DatasetLayoutError(
                 f"expected {expected} under {root}; found disparity/ directly in it, but "
                 f"a single SceneFlow part is recognised by the folder name, and "
-                f"{os.path.basename(root)!r} is none of FlyingThings3D, Driving, Monkaa "
+                f"{tree.basename(root)!r} is none of FlyingThings3D, Driving, Monkaa "
                 f"(pass the folder above it, or name it after its part)")
-        raise DatasetLayoutError(f"expected {expected} under {root}; {_found(root)}")
+        raise DatasetLayoutError(f"expected {expected} under {root}; {_found(tree, root)}")
 
     def find(self, root, opts):
-        root_path = Path(root)
+        tree = opts.tree
+        root_path = tree.path(root)
         views_glob = opts.views[0] if len(opts.views) == 1 else "{left,right}"
         out: list[Sample] = []
-        for prefix, canon in self._parts(root, views_glob):
-            base = os.path.join(root, *prefix)
+        for prefix, canon in self._parts(tree, root, views_glob):
+            base = tree.join(root, *prefix)
             pre = "/".join(prefix + ("disparity",)) + "/"
             where = pre.rstrip("/")
-            disp = os.path.join(base, "disparity")
-            if not os.path.isdir(disp):
+            disp = tree.join(base, "disparity")
+            if not tree.isdir(disp):
                 raise DatasetLayoutError(
                     f"expected {where}/ (SceneFlow ground truth) under {root}; "
-                    f"in {'/'.join(prefix) or '.'}/ {_found(base)}")
+                    f"in {'/'.join(prefix) or '.'}/ {_found(tree, base)}")
             leaves: dict[tuple[str, ...], set[str]] = {}
-            for rel, files in _walk(disp):
+            for rel, files in tree.walk(disp):
                 if rel and rel[-1] in VIEWS:
                     names = {f for f in files if f.endswith(".pfm")}
                     if names:
                         leaves[rel] = names
-            if os.path.isdir(os.path.join(base, "frames_cleanpass")):
-                img_root = os.path.join(base, "frames_cleanpass")
-            elif os.path.isdir(os.path.join(base, "frames_finalpass")):
-                img_root = os.path.join(base, "frames_finalpass")
+            if tree.isdir(tree.join(base, "frames_cleanpass")):
+                img_root = tree.join(base, "frames_cleanpass")
+            elif tree.isdir(tree.join(base, "frames_finalpass")):
+                img_root = tree.join(base, "frames_finalpass")
             else:
                 img_root = None
             img_cache: dict[tuple[str, ...], set[str]] = {}
@@ -545,11 +648,11 @@ class SceneFlowLayout(Layout):
             def images(rel_dir):
                 got = img_cache.get(rel_dir)
                 if got is None:
-                    got = set(_listing(os.path.join(img_root, *rel_dir))[1])
+                    got = set(tree.listing(tree.join(img_root, *rel_dir))[1])
                     img_cache[rel_dir] = got
                 return got
 
-            disp_path = Path(disp)
+            disp_path = tree.path(disp)
 
             counts = {v: 0 for v in opts.views}
             for rel in sorted(leaves):
@@ -571,15 +674,15 @@ class SceneFlowLayout(Layout):
                 other_dir = "/".join(other_rel)
                 seq = seq_paths.get(rel[:-1])
                 if seq is None:  # left/ and right/ share their parent's parsed Path
-                    seq = (disp_path.joinpath(*rel[:-1]),
-                           None if img_root is None else Path(img_root, *rel[:-1]))
+                    seq = (tree.path(disp_path, *rel[:-1]),
+                           None if img_root is None else tree.path(img_root, *rel[:-1]))
                     seq_paths[rel[:-1]] = seq
-                leaf = _child(seq[0], view)
+                leaf = tree.child(seq[0], view)
                 if img_root is not None:
                     img_l = images(rel[:-1] + ("left",))
                     img_r = images(rel[:-1] + ("right",))
-                    img_l_dir = _child(seq[1], "left")
-                    img_r_dir = _child(seq[1], "right")
+                    img_l_dir = tree.child(seq[1], "left")
+                    img_r_dir = tree.child(seq[1], "right")
                 for name in leaves[rel]:
                     other = f"{pre}{other_dir}/{name}" if name in other_names else None
                     left = right = None
@@ -589,10 +692,10 @@ class SceneFlowLayout(Layout):
                             # both views' samples share one pair of Path objects
                             pair = pairs.get((rel[:-1], png))
                             if pair is None:
-                                pair = (_child(img_l_dir, png), _child(img_r_dir, png))
+                                pair = (tree.child(img_l_dir, png), tree.child(img_r_dir, png))
                                 pairs[(rel[:-1], png)] = pair
                             left, right = pair
-                    out.append(Sample(f"{pre}{reldir}/{name}", _child(leaf, name),
+                    out.append(Sample(f"{pre}{reldir}/{name}", tree.child(leaf, name),
                                       self.name, view, canon, split, other, left, right,
                                       False, root_path))
                     counts[view] += 1
@@ -624,21 +727,22 @@ class _KittiLayout(Layout):
     other_name = ""
 
     def find(self, root, opts):
-        root_path = Path(root)
-        training = os.path.join(root, "training")
+        tree = opts.tree
+        root_path = tree.path(root)
+        training = tree.join(root, "training")
         first = self.gt_dirs[(opts.kitti_gt, opts.views[0])]
-        if not os.path.isdir(training):
+        if not tree.isdir(training):
             hint = ""
-            dirs, _ = _listing(root)
+            dirs, _ = tree.listing(root)
             if first in dirs:
                 hint = " (ROOT looks like the training/ folder itself: pass its parent)"
             raise DatasetLayoutError(f"expected training/{first}/*_10.png under {root} "
-                                     f"({self.summary}); {_found(root)}{hint}")
-        train_dirs, _ = _listing(training)
+                                     f"({self.summary}); {_found(tree, root)}{hint}")
+        train_dirs, _ = tree.listing(training)
         gt: dict[str, set[str]] = {}
         for (kind, view), d in self.gt_dirs.items():
             if kind == opts.kitti_gt:
-                gt[view] = {f for f in _listing(os.path.join(training, d))[1]
+                gt[view] = {f for f in tree.listing(tree.join(training, d))[1]
                             if fnmatch.fnmatchcase(f, "*_10.png")}
         for view in opts.views:
             d = self.gt_dirs[(opts.kitti_gt, view)]
@@ -649,12 +753,12 @@ class _KittiLayout(Layout):
                            f"{self.other_name.lower().replace(' ', '')!r})"
                 raise DatasetLayoutError(
                     f"expected training/{d}/*_10.png under {root} ({self.summary}); "
-                    f"in training/ {_found(training)}{hint}")
+                    f"in training/ {_found(tree, training)}{hint}")
             if not gt[view]:
                 raise DatasetLayoutError(f"no KITTI ground truth under {root}: "
                                          f"training/{d}/*_10.png matched nothing")
-        img_l = set(_listing(os.path.join(training, self.image_dirs[0]))[1])
-        img_r = set(_listing(os.path.join(training, self.image_dirs[1]))[1])
+        img_l = set(tree.listing(tree.join(training, self.image_dirs[0]))[1])
+        img_r = set(tree.listing(tree.join(training, self.image_dirs[1]))[1])
         out = []
         for view in opts.views:
             d = self.gt_dirs[(opts.kitti_gt, view)]
@@ -665,9 +769,9 @@ class _KittiLayout(Layout):
                     else None
                 left = right = None
                 if name in img_l and name in img_r:
-                    left = Path(training, self.image_dirs[0], name)
-                    right = Path(training, self.image_dirs[1], name)
-                out.append(self._sample(root, root_path, f"training/{d}/{name}", view,
+                    left = tree.path(training, self.image_dirs[0], name)
+                    right = tree.path(training, self.image_dirs[1], name)
+                out.append(self._sample(tree, root, root_path, f"training/{d}/{name}", view,
                                         "training", "train", other, left, right))
         return out
 
@@ -743,31 +847,32 @@ class _SceneFolderLayout(Layout):
 
     gt_names: tuple[tuple[str, str | None], ...] = ()
 
-    def _image_dir(self, root: str, scenes_dir: str, pre: str, scene: str) -> str:
-        return os.path.join(scenes_dir, scene)
+    def _image_dir(self, tree, root: str, scenes_dir: str, pre: str, scene: str) -> str:
+        return tree.join(scenes_dir, scene)
 
-    def _scan_root(self, root: str) -> tuple[str, str]:
+    def _scan_root(self, tree, root: str) -> tuple[str, str]:
         """(directory holding the scene folders, key prefix)."""
         return root, ""
 
-    def _hint(self, root: str, dirs: list[str]) -> str:
+    def _hint(self, tree, root: str, dirs: list[str]) -> str:
         return ""
 
     def find(self, root, opts):
-        root_path = Path(root)
-        scenes_dir, pre = self._scan_root(root)
-        dirs, _ = _listing(scenes_dir)
+        tree = opts.tree
+        root_path = tree.path(root)
+        scenes_dir, pre = self._scan_root(tree, root)
+        dirs, _ = tree.listing(scenes_dir)
         left_names = " or ".join(g[0] for g in self.gt_names)
         out = []
         no_gt = []
         n_scenes = 0
         found_views = {v: 0 for v in opts.views}
         for scene in dirs:
-            _, files = _listing(os.path.join(scenes_dir, scene))
+            _, files = tree.listing(tree.join(scenes_dir, scene))
             have = [g for g in self.gt_names if g[0] in files]
             if len(have) > 1:
                 raise DatasetLayoutError(
-                    f"{os.path.join(scenes_dir, scene)} holds both "
+                    f"{tree.join(scenes_dir, scene)} holds both "
                     f"{' and '.join(g[0] for g in have)}; keep one ground truth per scene")
             if not have:
                 if "im0.png" in files:
@@ -776,18 +881,18 @@ class _SceneFolderLayout(Layout):
             n_scenes += 1
             gl, gr = have[0]
             exists = {"left": gl, "right": gr if gr in files else None}
-            img_dir = self._image_dir(root, scenes_dir, pre, scene)
-            _, img_files = _listing(img_dir)
+            img_dir = self._image_dir(tree, root, scenes_dir, pre, scene)
+            _, img_files = tree.listing(img_dir)
             left = right = None
             if "im0.png" in img_files and "im1.png" in img_files:
-                left, right = Path(img_dir, "im0.png"), Path(img_dir, "im1.png")
+                left, right = tree.path(img_dir, "im0.png"), tree.path(img_dir, "im1.png")
             for view in opts.views:
                 fname = exists[view]
                 if fname is None:
                     continue
                 oname = exists["right" if view == "left" else "left"]
                 other = f"{pre}{scene}/{oname}" if oname else None
-                out.append(self._sample(root, root_path, f"{pre}{scene}/{fname}", view,
+                out.append(self._sample(tree, root, root_path, f"{pre}{scene}/{fname}", view,
                                         scene, None, other, left, right))
                 found_views[view] += 1
         if n_scenes == 0:
@@ -795,7 +900,7 @@ class _SceneFolderLayout(Layout):
                            if no_gt else "")
             raise DatasetLayoutError(
                 f"expected {self.expected} under {scenes_dir}; "
-                f"{_found(scenes_dir)}{images_only}{self._hint(root, dirs)}")
+                f"{_found(tree, scenes_dir)}{images_only}{self._hint(tree, root, dirs)}")
         if no_gt:
             shown = ", ".join(s + "/" for s in no_gt[:8]) + (", ..." if len(no_gt) > 8 else "")
             raise DatasetLayoutError(
@@ -840,11 +945,11 @@ class MiddleburyLayout(_SceneFolderLayout):
     expected = "scene folders with disp0.pfm or disp0GT.pfm (e.g. Adirondack-perfect/disp0.pfm)"
     images = "im0.png and im1.png in the scene folder"
 
-    def _hint(self, root, dirs):
+    def _hint(self, tree, root, dirs):
         res = [d for d in dirs if re.fullmatch(r"training[FQH]", d)]
         if res:
             return (" (ROOT looks like MiddEval3/ itself: pass one resolution folder, "
-                    + " or ".join(os.path.join(root, d) for d in res) + ")")
+                    + " or ".join(tree.join(root, d) for d in res) + ")")
         return ""
 
 
@@ -872,39 +977,48 @@ class Eth3dLayout(_SceneFolderLayout):
     expected = "scene folders with disp0GT.pfm (e.g. delivery_area_1l/disp0GT.pfm)"
     images = "im0.png and im1.png in the scene folder (or in two_view_training/<scene>/)"
 
-    def _scan_root(self, root):
-        dirs, _ = _listing(root)
+    def _scan_root(self, tree, root):
+        dirs, _ = tree.listing(root)
         if "two_view_training_gt" in dirs and not any(
-                os.path.isfile(os.path.join(root, d, "disp0GT.pfm")) for d in dirs):
-            return os.path.join(root, "two_view_training_gt"), "two_view_training_gt/"
+                tree.isfile(tree.join(root, d, "disp0GT.pfm")) for d in dirs):
+            return tree.join(root, "two_view_training_gt"), "two_view_training_gt/"
         return root, ""
 
-    def _image_dir(self, root, scenes_dir, pre, scene):
+    def _image_dir(self, tree, root, scenes_dir, pre, scene):
         if pre:
-            return os.path.join(root, "two_view_training", scene)
-        if os.path.basename(os.path.normpath(root)) == "two_view_training_gt":
-            sib = os.path.join(os.path.dirname(os.path.normpath(root)), "two_view_training",
+            return tree.join(root, "two_view_training", scene)
+        if tree.basename(root) == "two_view_training_gt":
+            sib = tree.join(tree.dirname(root), "two_view_training",
                                scene)
-            if os.path.isdir(sib):
+            if tree.isdir(sib):
                 return sib
-        return os.path.join(root, scene)
+        return tree.join(root, scene)
 
-    def _hint(self, root, dirs):
-        if "two_view_training" in dirs or os.path.basename(root) == "two_view_training":
+    def _hint(self, tree, root, dirs):
+        if "two_view_training" in dirs or tree.basename(root) == "two_view_training":
             return (" (two_view_training/ holds only images; the ground truth ships "
                     "separately as two_view_training_gt/)")
         return ""
 
 
-def _key_of(root: str, raw: str) -> str | None:
-    """Normalised POSIX key of a path given relative to (or absolute under) ROOT;
-    None if it leaves ROOT."""
-    p = raw.replace(os.sep, "/") if os.sep != "/" else raw
-    if os.path.isabs(raw):
-        try:
-            p = Path(os.path.abspath(raw)).relative_to(root).as_posix()
-        except ValueError:
+def _key_of(tree, root: str, raw: str) -> str | None:
+    """Normalised POSIX key of a path given relative to (or absolute under) ROOT, or
+    (a root at a URL) a URL under ROOT; None if it leaves ROOT."""
+    if tree.remote:
+        if "://" in raw:
+            if not raw.startswith(root.rstrip("/") + "/"):
+                return None
+            raw = raw[len(root.rstrip("/")) + 1:]
+        elif raw.startswith("/"):
             return None
+        p = raw
+    else:
+        p = raw.replace(os.sep, "/") if os.sep != "/" else raw
+        if os.path.isabs(raw):
+            try:
+                p = Path(os.path.abspath(raw)).relative_to(root).as_posix()
+            except ValueError:
+                return None
     p = posixpath.normpath(p)
     if p in (".", "") or p == ".." or p.startswith("../") or p.startswith("/"):
         return None
@@ -913,6 +1027,25 @@ def _key_of(root: str, raw: str) -> str | None:
 
 def _subset_of(key: str) -> str:
     return key.split("/", 1)[0] if "/" in key else "."
+
+
+def _list_location(lf) -> str:
+    """A list file as a local path (``file://`` URLs become their path) or a URL."""
+    from gtcompile import _fs
+
+    if not _fs.is_url(lf):
+        return os.fspath(lf)
+    remote, where = _fs.split_root(lf)
+    return where
+
+
+def _read_list(lf: str) -> str:
+    """The text of a list file, local or at a URL."""
+    from gtcompile import _fs
+
+    if _fs.is_url(lf):
+        return _fs.read_text_url(lf, "list file")
+    return _LOCAL.read_text(lf, "list file")
 
 
 class ListLayout(Layout):
@@ -942,20 +1075,13 @@ class ListLayout(Layout):
     images = "the image_columns of the list file"
 
     def find(self, root, opts):
-        root_path = Path(root)
+        tree = opts.tree
+        root_path = tree.path(root)
         lf = opts.list_file
         if lf is None:
             raise DatasetOptionError("list_file is required for dataset='list'")
-        lf = os.fspath(lf)
-        try:
-            with open(lf, encoding="utf-8") as f:
-                lines = f.read().splitlines()
-        except FileNotFoundError:
-            raise DatasetLayoutError(f"list file {lf} does not exist") from None
-        except IsADirectoryError:
-            raise DatasetLayoutError(f"list file {lf} is a directory") from None
-        except UnicodeDecodeError as err:
-            raise DatasetLayoutError(f"list file {lf} is not UTF-8 text: {err}") from None
+        lf = _list_location(lf)
+        lines = _read_list(lf).splitlines()
         cols = [opts.column] + list(opts.image_columns or ())
         first_line: dict[str, int] = {}
         out = []
@@ -970,7 +1096,7 @@ class ListLayout(Layout):
                         f"{lf}:{lineno}: line has {len(fields)} column(s), column {c} "
                         f"(0-based) does not exist: {s!r}")
             raw = fields[opts.column]
-            key = _key_of(root, raw)
+            key = _key_of(tree, root, raw)
             if key is None:
                 raise DatasetLayoutError(f"{lf}:{lineno}: path {raw!r} is not inside the "
                                          f"dataset root {root}")
@@ -978,16 +1104,17 @@ class ListLayout(Layout):
                 raise DatasetLayoutError(f"{lf}:{lineno}: duplicate disparity key {key} "
                                          f"(first listed on line {first_line[key]})")
             first_line[key] = lineno
-            path = os.path.join(root, key)
-            if not os.path.isfile(path):
+            path = tree.join(root, key)
+            if not tree.isfile(path):
                 raise DatasetLayoutError(f"{lf}:{lineno}: listed disparity file {path} does "
                                          f"not exist")
             left = right = None
             if opts.image_columns:
-                li, ri = (os.path.join(root, fields[c]) for c in opts.image_columns)
-                if os.path.isfile(li) and os.path.isfile(ri):
-                    left, right = Path(os.path.abspath(li)), Path(os.path.abspath(ri))
-            out.append(self._sample(root, root_path, key, "left", _subset_of(key), None,
+                li, ri = (fields[c] if tree.remote and "://" in fields[c]
+                          else tree.join(root, fields[c]) for c in opts.image_columns)
+                if tree.isfile(li) and tree.isfile(ri):
+                    left, right = tree.path(tree.abspath(li)), tree.path(tree.abspath(ri))
+            out.append(self._sample(tree, root, root_path, key, "left", _subset_of(key), None,
                                     None, left, right, opts.sparse))
         if not out:
             raise DatasetLayoutError(f"list file {lf} lists no files (only blank or "
@@ -1016,7 +1143,8 @@ class GlobLayout(Layout):
     images = "none (glob samples carry no images)"
 
     def find(self, root, opts):
-        root_path = Path(root)
+        tree = opts.tree
+        root_path = tree.path(root)
         pat = opts.pattern
         if not isinstance(pat, str) or not pat.strip():
             raise DatasetOptionError(f"pattern is required for dataset='glob' (a glob "
@@ -1027,9 +1155,9 @@ class GlobLayout(Layout):
         if ".." in pat.split("/"):
             raise DatasetOptionError(f"pattern must stay inside ROOT (no '..'), got {pat!r}")
         out = []
-        for parts in _glob_match(root, pat):
+        for parts in _glob_match(tree, root, pat):
             key = "/".join(parts)
-            out.append(self._sample(root, root_path, key, "left", _subset_of(key), None,
+            out.append(self._sample(tree, root, root_path, key, "left", _subset_of(key), None,
                                     None, None, None, opts.sparse))
         if not out:
             raise DatasetLayoutError(f"pattern {pat!r} matched no files under {root}")
@@ -1070,6 +1198,10 @@ def discover(root, dataset: str = "sceneflow", *, split: str = "all",
     ----------
     root : str or os.PathLike
         Dataset root (what the layout's tree calls ROOT). Keys are relative to it.
+        A local path, or an fsspec URL (``s3://bucket/SceneFlow``, ``gs://...``,
+        ``memory://...``; ``file://`` URLs are local paths): the tree is then listed
+        through fsspec and the samples' ``path``, ``root`` and images are URL
+        strings (``ROOT/<key>``) instead of :class:`pathlib.Path` objects.
     dataset : str
         Layout name, one of :data:`LAYOUTS`: ``"sceneflow"``, ``"kitti2015"``,
         ``"kitti2012"``, ``"middlebury"``, ``"eth3d"``, ``"list"``, ``"glob"``.
@@ -1083,7 +1215,8 @@ def discover(root, dataset: str = "sceneflow", *, split: str = "all",
         KITTI ground truth: all pixels (``disp_occ*``) or non-occluded ones
         (``disp_noc*``). KITTI layouts only.
     list_file : str or os.PathLike, optional
-        ``list`` layout: the text file naming the disparity files.
+        ``list`` layout: the text file naming the disparity files (a local path or
+        a URL, whatever ROOT is).
     column : int
         ``list`` layout: 0-based column of the disparity path (negative counts
         from the end).
@@ -1104,11 +1237,26 @@ def discover(root, dataset: str = "sceneflow", *, split: str = "all",
     ------
     gtcompile.errors.DatasetLayoutError
         ROOT does not exist or does not match the layout (the message says what
-        was expected and what was found), or nothing matches the split/views (the
+        was expected and what was found), a URL's file system is not installed
+        (the message names the extra: ``pip install 'gtcompile[s3]'``) or cannot be
+        listed, or nothing matches the split/views (the
         message names the glob that matched nothing), or a list file is wrong.
     DatasetOptionError
         An option is invalid or not honoured by the layout.
     """
+    samples, _tree = _discover(root, dataset, split=split, views=views, kitti_gt=kitti_gt,
+                               list_file=list_file, column=column, pattern=pattern,
+                               image_columns=image_columns, sparse=sparse)
+    return samples
+
+
+def _discover(root, dataset: str = "sceneflow", *, split: str = "all",
+              views: Iterable[str] = ("left",), kitti_gt: str = "occ", list_file=None,
+              column: int = 0, pattern: str | None = None, image_columns=None,
+              sparse: bool | None = None, tree=None):
+    """:func:`discover`, also returning the tree it walked (``(samples, tree)``): a
+    build takes the sources' stamps from the tree's listings. ``tree``: the tree of
+    ``root`` to walk (default: a new one)."""
     if not isinstance(dataset, str) or dataset not in LAYOUTS:
         raise DatasetOptionError(f"dataset must be one of {', '.join(LAYOUTS)}; "
                                  f"got {dataset!r}")
@@ -1153,11 +1301,13 @@ def discover(root, dataset: str = "sceneflow", *, split: str = "all",
                     column=int(column), pattern=pattern, image_columns=image_columns,
                     sparse=None if sparse is None else bool(sparse))
 
-    root_s = os.path.abspath(os.fspath(root))
-    if not os.path.exists(root_s):
+    tree_root, root_s = _tree_for(root)
+    tree = tree_root if tree is None else tree
+    opts.tree = tree
+    if not tree.isdir(root_s):
+        if tree.exists(root_s):
+            raise DatasetLayoutError(f"dataset root {root_s} is not a directory")
         raise DatasetLayoutError(f"dataset root {root_s} does not exist")
-    if not os.path.isdir(root_s):
-        raise DatasetLayoutError(f"dataset root {root_s} is not a directory")
     samples = layout.find(root_s, opts)
     samples.sort(key=lambda s: s.key)
-    return samples
+    return samples, tree

@@ -31,6 +31,11 @@ mode, a decompression bomb. Sizes declared in a header are checked against the
 size of the file *before* anything is allocated, so a hostile header cannot make
 the reader allocate more than the file could hold.
 
+The same holds for a file at an fsspec URL: :func:`read_disparity` fetches it whole
+(one request) and :func:`decode_disparity` decodes the bytes, checking the headers
+against their length; messages name the URL, and a URL whose file system is not
+installed says which extra to install (``pip install 'gtcompile[s3]'``).
+
 Writing
 -------
 :func:`write_pfm`, :func:`write_png16`, :func:`write_disparity` (by suffix) write
@@ -45,6 +50,7 @@ from __future__ import annotations
 import io as _io
 import math
 import os
+import posixpath
 import re
 import struct
 import tempfile
@@ -59,6 +65,7 @@ from gtcompile.errors import DisparityReadError
 
 __all__ = [
     "read_disparity",
+    "decode_disparity",
     "write_disparity",
     "write_pfm",
     "write_png16",
@@ -92,7 +99,10 @@ def read_disparity(path) -> np.ndarray:
     ----------
     path : str or os.PathLike
         A ``.pfm``, 16-bit ``.png`` or ``.npy`` file (other suffixes: sniffed
-        from the content).
+        from the content): a local path or an fsspec URL (``s3://``, ``gs://``,
+        ``memory://``; ``file://`` URLs are local paths). An object at a URL is
+        read whole with one request and decoded by :func:`decode_disparity`; its
+        size is what header sizes are checked against.
 
     Returns
     -------
@@ -107,6 +117,13 @@ def read_disparity(path) -> np.ndarray:
         and the problem.
     """
     path = os.fspath(path)
+    if isinstance(path, str) and ("://" in path or "::" in path):
+        from gtcompile import _fs
+
+        remote, where = _fs.split_root(path)
+        if remote:
+            return decode_disparity(_fs.read_source(where), name=where)
+        path = where
     suffix = Path(path).suffix.lower()
     try:
         f = open(path, "rb")
@@ -123,23 +140,57 @@ def read_disparity(path) -> np.ndarray:
             f.seek(0)
         except OSError as err:
             raise DisparityReadError(path, f"cannot read: {err.strerror or err}") from None
-        if suffix == ".pfm":
-            reader = _read_pfm
-        elif suffix == ".png":
-            reader = _read_png
-        elif suffix == ".npy":
-            reader = _read_npy
-        else:
-            kind = _sniff(head)
-            if kind is None:
-                raise DisparityReadError(
-                    path, f"unknown disparity format: suffix {suffix or '(none)'!r} is not "
-                          f".pfm/.png/.npy and the content is none of PFM, PNG, NPY")
-            reader = {"PFM": _read_pfm, "PNG": _read_png, "NPY": _read_npy}[kind]
         try:
-            return reader(f, size, head, path)
+            return _decode(f, size, head, suffix, path)
         except OSError as err:  # an I/O error while reading, not a format problem
             raise DisparityReadError(path, f"cannot read: {err.strerror or err}") from None
+
+
+def decode_disparity(data, *, name: str) -> np.ndarray:
+    """Decode a disparity map from the bytes of a file.
+
+    Parameters
+    ----------
+    data : bytes-like
+        The whole file.
+    name : str
+        Its path or URL: its suffix chooses the format (as in
+        :func:`read_disparity`) and every error message names it.
+
+    Returns
+    -------
+    numpy.ndarray, float32, shape (H, W)
+        As :func:`read_disparity`.
+
+    Raises
+    ------
+    DisparityReadError
+        The bytes are not a valid disparity file of that format (the message is
+        ``"<name>: <reason>"``).
+    """
+    data = bytes(data)
+    name = os.fspath(name)
+    suffix = posixpath.splitext(name.rsplit("/", 1)[-1])[1].lower()
+    f = _io.BytesIO(data)
+    return _decode(f, len(data), data[:8], suffix, name)
+
+
+def _decode(f, size: int, head: bytes, suffix: str, path: str) -> np.ndarray:
+    """Pick the reader by suffix (else by the first bytes) and run it."""
+    if suffix == ".pfm":
+        reader = _read_pfm
+    elif suffix == ".png":
+        reader = _read_png
+    elif suffix == ".npy":
+        reader = _read_npy
+    else:
+        kind = _sniff(head)
+        if kind is None:
+            raise DisparityReadError(
+                path, f"unknown disparity format: suffix {suffix or '(none)'!r} is not "
+                      f".pfm/.png/.npy and the content is none of PFM, PNG, NPY")
+        reader = {"PFM": _read_pfm, "PNG": _read_png, "NPY": _read_npy}[kind]
+    return reader(f, size, head, path)
 
 
 def _sniff(head: bytes) -> str | None:

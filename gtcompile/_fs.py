@@ -1,0 +1,424 @@
+"""Dataset roots behind fsspec URLs (``s3://``, ``gs://``, ``memory://``, ...).
+
+Discovery (:mod:`gtcompile.datasets`) walks a dataset ROOT through a small *tree*
+interface; local roots get the operating system's calls (``gtcompile.datasets``'
+own, unchanged), a root at a URL gets :class:`RemoteTree` here. Everything a layout
+handles for a remote root is a URL string (the ROOT URL as given, ``/``-joined with
+the names below it), so error messages, ``Sample.path`` and the provenance name the
+object as the user would.
+
+``file://`` (and ``local://``) URLs are local paths: they take the local code, with
+its symlink handling and nanosecond mtimes (see :func:`split_root`).
+
+Source stamps (change detection without reading a file) come from what
+``fs.info``/``fs.ls`` report, see :func:`remote_stamp`.
+"""
+from __future__ import annotations
+
+import datetime
+import hashlib
+import os
+import posixpath
+from typing import Iterator
+
+from gtcompile.errors import DatasetLayoutError, DisparityReadError
+
+__all__ = ["is_url", "split_root", "RemoteTree", "remote_stamp", "source_stamp",
+           "read_source", "source_sha256", "url_fs", "join"]
+
+#: Protocols whose URLs are local paths.
+LOCAL_PROTOCOLS = ("file", "local")
+#: The gtcompile extra that installs the file system of a protocol.
+EXTRAS = {"s3": "s3", "s3a": "s3", "gs": "gcs", "gcs": "gcs"}
+#: ``fs.info`` fields tried, in order, for a source's modification time.
+MTIME_FIELDS = ("mtime", "LastModified", "last_modified", "updated", "modified",
+                "created", "ctime")
+#: ``fs.info`` fields tried, in order, for a version tag of an object.
+ETAG_FIELDS = ("ETag", "etag", "generation", "md5Hash", "version_id", "VersionId")
+_HASH_CHUNK = 1 << 20
+
+
+def is_url(path) -> bool:
+    """True for a string that fsspec would read as a URL (``proto://...`` or a
+    ``::`` chain)."""
+    return isinstance(path, str) and ("://" in path or "::" in path)
+
+
+def _fsspec(what: str):
+    try:
+        import fsspec
+    except ImportError:
+        raise DatasetLayoutError(f"{what}: URLs need fsspec: pip install 'gtcompile[dask]' "
+                                 f"(and s3fs / gcsfs for s3:// / gs://)") from None
+    return fsspec
+
+
+def _protocol(url: str) -> str:
+    head = url.split("::", 1)[0]
+    return head.split("://", 1)[0].lower() if "://" in head else head.lower()
+
+
+def url_fs(url: str, *, what: str = "dataset root"):
+    """``(filesystem, native path)`` of ``url`` (:func:`fsspec.core.url_to_fs`).
+
+    Raises
+    ------
+    DatasetLayoutError
+        fsspec, or the file system of the URL's protocol, is not installed (the
+        message names the extra to install), or fsspec does not know the protocol.
+    """
+    fsspec = _fsspec(f"{what} {url}")
+    try:
+        return fsspec.core.url_to_fs(url)
+    except ImportError as e:
+        proto = _protocol(url)
+        extra = EXTRAS.get(proto)
+        how = (f"pip install 'gtcompile[{extra}]'" if extra else
+               f"install the fsspec implementation of {proto}:// (e.g. adlfs for az://)")
+        raise DatasetLayoutError(f"{what} {url}: the file system for {proto}:// is not "
+                                 f"installed ({e}); {how}") from None
+    except ValueError as e:
+        raise DatasetLayoutError(f"{what} {url}: not a URL fsspec understands ({e})") from None
+
+
+def split_root(root) -> tuple[bool, str]:
+    """``(True, url)`` for a dataset root at a URL of a non-local file system, else
+    ``(False, absolute local path)`` (``file://`` URLs become their path)."""
+    if not is_url(root):
+        return False, os.path.abspath(os.fspath(root))
+    if _protocol(root) in LOCAL_PROTOCOLS and "::" not in root:
+        _fs, local = url_fs(root)
+        return False, os.path.abspath(local)
+    url = root.rstrip("/")
+    if url.endswith(":/") or url.endswith(":"):  # "memory://" itself
+        url = root
+    return True, url
+
+
+def join(base: str, *names: str) -> str:
+    """``base`` and ``/``-separated ``names`` joined with ``/`` (URLs)."""
+    parts = [base.rstrip("/")]
+    for n in names:
+        parts += [p for p in str(n).split("/") if p not in ("", ".")]
+    return "/".join(parts)
+
+
+def _basename(loc: str) -> str:
+    return loc.rstrip("/").rsplit("/", 1)[-1]
+
+
+# --------------------------------------------------------------------------- stamps
+def _as_ns(value) -> int | None:
+    """Nanoseconds since the epoch from a float/int of seconds, a datetime or an ISO
+    8601 string, to the microsecond; None when it is none of them."""
+    if isinstance(value, bool) or value is None:
+        return None
+    if isinstance(value, (int, float)):  # seconds; kept to the microsecond, which a
+        # float of seconds holds exactly (a datetime of the same time gives the same)
+        return int(round(float(value) * 1e6)) * 1000
+    if isinstance(value, str):
+        try:
+            value = datetime.datetime.fromisoformat(value.replace("Z", "+00:00"))
+        except ValueError:
+            return None
+    if isinstance(value, datetime.datetime):
+        if value.tzinfo is None:
+            value = value.replace(tzinfo=datetime.timezone.utc)
+        delta = value - datetime.datetime(1970, 1, 1, tzinfo=datetime.timezone.utc)
+        return (delta.days * 86400 + delta.seconds) * 10**9 + delta.microseconds * 1000
+    return None
+
+
+def remote_stamp(info: dict) -> dict:
+    """``{"size", "mtime_ns", "etag"}`` of an object from its ``fs.info`` entry.
+
+    ``mtime_ns`` is the first of :data:`MTIME_FIELDS` that the file system reports
+    (``mtime`` local/SFTP, ``LastModified`` S3, ``updated`` GCS, ``last_modified``
+    Azure, ``created`` memory://), in nanoseconds; ``etag`` the first of
+    :data:`ETAG_FIELDS` (S3's ``ETag``, GCS's ``generation``, ...) as a string.
+    Either is None when the file system gives none of them; a source without both
+    is then hashed on every build (its content hash decides).
+    """
+    mtime = None
+    for f in MTIME_FIELDS:
+        mtime = _as_ns(info.get(f))
+        if mtime is not None:
+            break
+    etag = None
+    for f in ETAG_FIELDS:
+        v = info.get(f)
+        if v not in (None, ""):
+            etag = str(v)
+            break
+    size = info.get("size")
+    return {"size": None if size is None else int(size), "mtime_ns": mtime, "etag": etag}
+
+
+def source_stamp(path) -> dict:
+    """``{"size", "mtime_ns", "etag"}`` of a source: ``os.stat`` for a local path
+    (``etag`` None), :func:`remote_stamp` of ``fs.info`` for a URL.
+
+    Raises
+    ------
+    OSError
+        The source does not exist or cannot be reached (``FileNotFoundError`` for a
+        missing one).
+    """
+    if not is_url(path):
+        st = os.stat(path)
+        return {"size": int(st.st_size), "mtime_ns": int(st.st_mtime_ns), "etag": None}
+    fs, native = _open_fs(path)
+    info = fs.info(native)
+    if info.get("type") == "directory":
+        raise IsADirectoryError(f"{path} is a directory")
+    return remote_stamp(info)
+
+
+def same_stamp(recorded: dict, stamp: dict) -> bool:
+    """The provenance ``recorded`` names this exact source version: sizes equal,
+    and the mtime and the etag equal wherever ``stamp`` has them (at least one)."""
+    if recorded.get("size") != stamp.get("size"):
+        return False
+    known = False
+    for f in ("mtime_ns", "etag"):
+        if stamp.get(f) is not None:
+            if recorded.get(f) != stamp[f]:
+                return False
+            known = True
+    return known
+
+
+def _open_fs(url: str):
+    try:
+        return url_fs(url, what="source")
+    except DatasetLayoutError as e:
+        raise OSError(str(e)) from None
+
+
+def read_source(url: str) -> bytes:
+    """All bytes of the object at ``url`` (one GET).
+
+    Raises
+    ------
+    DisparityReadError
+        The object is missing, a directory, or cannot be read (names the URL).
+    """
+    try:
+        fs, native = url_fs(url, what="source")
+    except DatasetLayoutError as e:
+        raise DisparityReadError(url, str(e).split(": ", 1)[-1]) from None
+    try:
+        return bytes(fs.cat_file(native))
+    except FileNotFoundError:
+        raise DisparityReadError(url, "no such file") from None
+    except IsADirectoryError:
+        raise DisparityReadError(url, "is a directory, not a disparity file") from None
+    except (OSError, ValueError) as e:  # permissions, network, credentials
+        raise DisparityReadError(url, f"cannot read: {e}") from None
+
+
+def source_sha256(path, data: bytes | None = None) -> str:
+    """Hex sha256 of a source's bytes (``data`` if already read; a local path is
+    hashed in 1 MiB chunks, a URL read with :func:`read_source`)."""
+    if data is not None:
+        return hashlib.sha256(data).hexdigest()
+    if is_url(path):
+        return hashlib.sha256(read_source(path)).hexdigest()
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        while True:
+            chunk = f.read(_HASH_CHUNK)
+            if not chunk:
+                break
+            h.update(chunk)
+    return h.hexdigest()
+
+
+# ---------------------------------------------------------------------------- tree
+class RemoteTree:
+    """Discovery's view of a dataset root at a URL (the interface of
+    ``gtcompile.datasets._LocalTree``), over one fsspec file system.
+
+    Every directory is listed at most once (``fs.ls`` with details; :meth:`walk` uses
+    one recursive ``fs.find``, which object stores page through in 1,000-key
+    requests), and the entries' details are kept, so the stamps of the discovered
+    sources cost no request of their own (:meth:`stamp`). Names starting with ``.``
+    are skipped as in a local walk. Object stores have no symbolic links.
+
+    Parameters
+    ----------
+    url : str
+        The root URL (no trailing ``/``).
+    """
+
+    remote = True
+
+    def __init__(self, url: str):
+        self.url = url
+        self.fs, native = url_fs(url)
+        self.native = native.rstrip("/") if native not in ("", "/") else native
+        self._dirs: dict[str, dict | None] = {}
+
+    # ---- locations
+    def _nat(self, loc: str) -> str:
+        if loc == self.url:
+            return self.native
+        if loc.startswith(self.url + "/"):
+            rest = loc[len(self.url) + 1:]
+            return rest if self.native == "" else f"{self.native.rstrip('/')}/{rest}"
+        return self.fs._strip_protocol(loc).rstrip("/")
+
+    join = staticmethod(join)
+    path = staticmethod(join)
+
+    @staticmethod
+    def child(base: str, name: str) -> str:
+        return f"{base}/{name}"
+
+    basename = staticmethod(_basename)
+    realname = staticmethod(_basename)
+
+    @staticmethod
+    def dirname(loc: str) -> str:
+        head = loc.rstrip("/").rsplit("/", 1)[0]
+        return loc if head.endswith(":/") or "://" not in head else head
+
+    @staticmethod
+    def abspath(loc: str) -> str:
+        return loc
+
+    # ---- listings
+    def _listdir(self, loc: str) -> dict | None:
+        """``{name: info}`` of the entries directly in ``loc``, None if it is not a
+        directory."""
+        nat = self._nat(loc)
+        if nat in self._dirs:
+            return self._dirs[nat]
+        try:
+            entries = self.fs.ls(nat, detail=True)
+        except (FileNotFoundError, NotADirectoryError):
+            entries = None
+        except (OSError, ValueError) as e:  # permissions, credentials, network
+            raise DatasetLayoutError(f"cannot list {loc}: {e}") from None
+        out: dict | None
+        if entries is None:
+            out = None
+        elif (len(entries) == 1 and entries[0].get("type") != "directory"
+              and entries[0]["name"].rstrip("/") == nat):
+            out = None  # ls of a file gives the file itself
+        elif not entries and not self.fs.isdir(nat):
+            out = None
+        else:
+            out = {}
+            for e in entries:
+                name = _basename(e["name"])
+                if name and e["name"].rstrip("/") != nat:
+                    out[name] = e
+        self._dirs[nat] = out
+        return out
+
+    def listing(self, loc: str) -> tuple[list[str], list[str]]:
+        """Non-hidden ``(dirs, files)`` directly in ``loc``, each sorted; ``([], [])``
+        if it is not a directory."""
+        d = self._listdir(loc)
+        if not d:
+            return [], []
+        dirs = sorted(n for n, e in d.items()
+                      if not n.startswith(".") and e.get("type") == "directory")
+        files = sorted(n for n, e in d.items()
+                       if not n.startswith(".") and e.get("type") != "directory")
+        return dirs, files
+
+    def entries(self, loc: str, keep) -> list[tuple[str, str | None]]:
+        """``(name, "dir" | "file")`` of every entry of ``loc`` (hidden ones too) whose
+        name passes ``keep``."""
+        d = self._listdir(loc) or {}
+        return [(n, "dir" if e.get("type") == "directory" else "file")
+                for n, e in sorted(d.items()) if keep(n)]
+
+    def _entry(self, loc: str) -> dict | None:
+        parent, name = self.dirname(loc), _basename(loc)
+        if parent == loc:
+            return None
+        d = self._listdir(parent)
+        return None if d is None else d.get(name)
+
+    def isdir(self, loc: str) -> bool:
+        return self._listdir(loc) is not None
+
+    def isfile(self, loc: str) -> bool:
+        e = self._entry(loc)
+        return e is not None and e.get("type") != "directory"
+
+    def exists(self, loc: str) -> bool:
+        return self.isfile(loc) or self.isdir(loc)
+
+    def ident(self, loc: str):
+        return loc
+
+    def walk(self, top: str) -> Iterator[tuple[tuple[str, ...], list[str]]]:
+        """``(relative dir parts, non-hidden file names)`` of every non-hidden
+        directory under ``top`` (``()`` first), from one recursive listing."""
+        nat = self._nat(top)
+        try:
+            found = self.fs.find(nat, withdirs=True, detail=True)
+        except FileNotFoundError:
+            found = {}
+        except (OSError, ValueError) as e:
+            raise DatasetLayoutError(f"cannot list {top}: {e}") from None
+        base = nat.rstrip("/")
+        dirs: dict[tuple[str, ...], dict] = {(): {}}
+        for name, info in found.items():
+            name = name.rstrip("/")
+            if name == base or not name.startswith(base + "/" if base else ""):
+                continue
+            rel = tuple(name[len(base) + 1 if base else 0:].split("/"))
+            for i in range(len(rel)):  # every ancestor is a directory
+                dirs.setdefault(rel[:i], {})
+            if info.get("type") == "directory":
+                dirs.setdefault(rel, {})
+                dirs[rel[:-1]].setdefault(rel[-1], {"name": name, "type": "directory"})
+            else:
+                dirs[rel[:-1]][rel[-1]] = info
+        for rel in dirs:  # directories known only as ancestors
+            if rel:
+                dirs[rel[:-1]].setdefault(rel[-1], {"name": join(base, *rel),
+                                                    "type": "directory"})
+        for rel, d in dirs.items():
+            self._dirs.setdefault(posixpath.join(base, *rel) if rel else nat, d)
+        for rel in sorted(dirs):
+            if any(p.startswith(".") for p in rel):
+                continue
+            yield rel, [n for n, e in dirs[rel].items()
+                        if not n.startswith(".") and e.get("type") != "directory"]
+
+    # ---- files
+    def stamp(self, loc: str) -> dict:
+        """:func:`remote_stamp` of a file, from the listing when it was listed."""
+        e = self._entry(loc)
+        if e is None or e.get("type") == "directory":
+            return source_stamp(loc)
+        return remote_stamp(e)
+
+    def read_text(self, loc: str, what: str) -> str:
+        """The UTF-8 text of a small file (a list file)."""
+        try:
+            data = self.fs.cat_file(self._nat(loc))
+        except FileNotFoundError:
+            raise DatasetLayoutError(f"{what} {loc} does not exist") from None
+        except IsADirectoryError:
+            raise DatasetLayoutError(f"{what} {loc} is a directory") from None
+        except (OSError, ValueError) as e:
+            raise DatasetLayoutError(f"cannot read {what} {loc}: {e}") from None
+        try:
+            return data.decode("utf-8")
+        except UnicodeDecodeError as err:
+            raise DatasetLayoutError(f"{what} {loc} is not UTF-8 text: {err}") from None
+
+
+def read_text_url(url: str, what: str) -> str:
+    """UTF-8 text of a file at a URL (a ``--list`` file at a URL)."""
+    fs, native = url_fs(url, what=what)
+    tree = RemoteTree.__new__(RemoteTree)
+    tree.url, tree.fs, tree.native, tree._dirs = url, fs, native, {}
+    return tree.read_text(url, what)
