@@ -64,6 +64,48 @@ def test_random_maps_match_sklearn(case, min_pts, eps):
     assert_matches_oracle(d, window, eps=eps, min_pts=min_pts)
 
 
+@st.composite
+def walk_rows(draw):
+    """Rows of a few 1xN-window maps as random walks: steps of exactly eps, one ulp
+    over, small and large jumps, flat runs, holes (NaN, inf, 0, negative, >=
+    max_disp), so the sliding slow path of 1-row windows sees long edge spans."""
+    H = draw(st.integers(1, 2))
+    W = draw(st.integers(1, 40))
+    steps = st.sampled_from([0.0, 0.0, 0.5, -0.5, 3.0, -3.0, 2.5, 3.5, -3.5, 10.0, -10.0,
+                             "up", "down", "hole", "nan", "edge"])
+    rows = []
+    for _ in range(H):
+        v = draw(st.sampled_from([10.0, 13.0, 40.0, 189.0]))
+        row = []
+        for s in draw(st.lists(steps, min_size=W, max_size=W)):
+            if s == "hole":
+                row.append(draw(st.sampled_from([0.0, -2.0, float("inf"), float("-inf"),
+                                                 192.0, 1e9])))
+                continue
+            if s == "nan":
+                row.append(float("nan"))
+                continue
+            if s == "edge":  # just below max_disp or a tiny positive value
+                row.append(draw(st.sampled_from([191.5, float(np.nextafter(f32(192), f32(0))),
+                                                 1e-30, 0.25])))
+                continue
+            if s in ("up", "down"):  # a gap of eps plus or minus one ulp of the value
+                v = float(np.nextafter(f32(v + 3.0), f32(1e9 if s == "up" else 0)))
+            else:
+                v = v + s
+            v = min(max(v, 0.5), 191.0)
+            row.append(v)
+        rows.append(row)
+    return np.array(rows, np.float32)
+
+
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(walk_rows(), st.sampled_from([1, 3, 5, 9, 11, 15]), st.sampled_from([3.0, 0.5, 1.0]))
+def test_1row_windows_slide_along_edge_spans(d, n, eps):
+    t = assert_matches_oracle(d, (1, n), eps=eps)
+    assert gtcompile.window_modes(d, window=(1, n), eps=eps, num_threads=1) == t
+
+
 def test_eps_is_inclusive_to_the_ulp():
     # gap exactly eps: one cluster; one ulp more: two clusters
     d = np.array([[10, 10, 10, 13, 13, 13]], f32)

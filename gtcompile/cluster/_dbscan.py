@@ -259,22 +259,99 @@ def _mark_row(clean, yy, c, eps, mark):
             pv = fv
 
 
+@njit(cache=True, nogil=True, error_model="numpy", inline="always")
+def _sorted_insert(win, nv, v):
+    """Insert ``v`` into the ascending ``win[:nv]`` (room for one more)."""
+    j = nv
+    while j > 0 and win[j - 1] > v:
+        win[j] = win[j - 1]
+        j -= 1
+    win[j] = v
+
+
+@njit(cache=True, nogil=True, error_model="numpy", inline="always")
+def _sorted_remove(win, nv, v):
+    """Remove one value equal to ``v`` from the ascending ``win[:nv]`` (it holds one)."""
+    j = 0
+    while win[j] != v:
+        j += 1
+    for i in range(j, nv - 1):
+        win[i] = win[i + 1]
+
+
 @njit(cache=True, nogil=True, error_model="numpy")
-def _slow_span(clean, y, ry, lo, hi, n, eps, rowcap, npix, nmode, smin, smax, ssum, scnt, sord,
-               pix_x, pix_k, mu_buf, cnt_buf):
-    """Cluster the valid centres ``lo..hi`` of a 1-row window row (slow path).
+def _slide_span(rowv, lo, hi, c, eps, rowcap, ry, npix, nmode, win, pix_x, pix_k,
+                mu_buf, cnt_buf):
+    """Slow path of a 1-row window row, min_pts = 1: cluster the valid centres
+    ``lo..hi`` of the cleaned row ``rowv`` (NaN = invalid).
+
+    The window's valid values are kept sorted in ``win`` as the centre slides
+    (the leaving column removed, the entering one inserted), so each centre only
+    splits the sorted values at gaps > eps: the clusters of DBSCAN with
+    min_pts = 1 in one dimension. Mode 1 is the cluster holding the centre's value
+    (equal values never split, eps >= 0), then the others in ascending order.
     Returns ``(npix, nmode)``, or ``(-1, nmode)`` when the row's slots could
     overflow."""
-    W = clean.shape[1]
-    c = n // 2
+    W = rowv.shape[0]
+    n = 2 * c + 1
     base = ry * rowcap
+    nv = 0
+    for xx in range(max(0, lo - c), min(W, lo + c + 1)):
+        v = rowv[xx]
+        if v == v:
+            _sorted_insert(win, nv, np.float64(v))
+            nv += 1
     for x in range(lo, hi + 1):
-        if clean[y, x] != clean[y, x]:
+        if x > lo:
+            xo = x - c - 1
+            if xo >= 0:
+                v = rowv[xo]
+                if v == v:
+                    _sorted_remove(win, nv, np.float64(v))
+                    nv -= 1
+            xi = x + c
+            if xi < W:
+                v = rowv[xi]
+                if v == v:
+                    _sorted_insert(win, nv, np.float64(v))
+                    nv += 1
+        cx = rowv[x]
+        if cx != cx:
             continue
         if nmode + n > rowcap:
             return -1, nmode
-        K = _window_segments(clean, y, x, y, y + 1, max(0, x - c), min(W, x + c + 1), eps,
-                             smin, smax, ssum, scnt, sord, mu_buf, cnt_buf, base + nmode)
+        at = base + nmode
+        K = 1
+        size = 0
+        tot = 0.0
+        own = False
+        fcx = np.float64(cx)
+        prev = win[0]
+        for j in range(nv):
+            fv = win[j]
+            if fv - prev > eps:
+                if own:
+                    mu_buf[at] = cx
+                    cnt_buf[at] = size
+                else:
+                    mu_buf[at + K] = np.float32(tot / size)
+                    cnt_buf[at + K] = size
+                    K += 1
+                size = 0
+                tot = 0.0
+                own = False
+            size += 1
+            tot += fv
+            if fv == fcx:
+                own = True
+            prev = fv
+        if own:
+            mu_buf[at] = cx
+            cnt_buf[at] = size
+        else:
+            mu_buf[at + K] = np.float32(tot / size)
+            cnt_buf[at + K] = size
+            K += 1
         if K >= 2:
             pix_x[ry, npix] = x
             pix_k[ry, npix] = K
@@ -288,7 +365,8 @@ def _row_1d(d, max_disp, clean, valid, y, ry, n, eps, rowcap, smin, smax, ssum, 
             pix_x, pix_k, mu_buf, cnt_buf, row_np, row_nm):
     """One row of a 1-row window, min_pts = 1: clean the row, then visit only the
     centres whose window holds a step > eps between consecutive valid values (the
-    step test of :func:`_row_steps`, as intervals instead of a per-pixel mark)."""
+    step test of :func:`_row_steps`, as intervals instead of a per-pixel mark), with
+    the sliding sorted window of :func:`_slide_span`."""
     W = d.shape[1]
     c = n // 2
     nan = np.float32(np.nan)
@@ -316,9 +394,8 @@ def _row_1d(d, max_disp, clean, valid, y, ry, n, eps, rowcap, smin, smax, ssum, 
                 hi = max(hi, b)
             else:
                 if hi >= 0:
-                    npix, nmode = _slow_span(clean, y, ry, lo, hi, n, eps, rowcap, npix,
-                                             nmode, smin, smax, ssum, scnt, sord, pix_x,
-                                             pix_k, mu_buf, cnt_buf)
+                    npix, nmode = _slide_span(clean[y], lo, hi, c, eps, rowcap, ry, npix,
+                                              nmode, smin, pix_x, pix_k, mu_buf, cnt_buf)
                     if npix < 0:
                         row_np[ry] = -1
                         return
@@ -327,8 +404,8 @@ def _row_1d(d, max_disp, clean, valid, y, ry, n, eps, rowcap, smin, smax, ssum, 
         p = j
         pv = fv
     if hi >= 0:
-        npix, nmode = _slow_span(clean, y, ry, lo, hi, n, eps, rowcap, npix, nmode, smin,
-                                 smax, ssum, scnt, sord, pix_x, pix_k, mu_buf, cnt_buf)
+        npix, nmode = _slide_span(clean[y], lo, hi, c, eps, rowcap, ry, npix, nmode, smin,
+                                  pix_x, pix_k, mu_buf, cnt_buf)
         if npix < 0:
             row_np[ry] = -1
             return
