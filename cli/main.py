@@ -14,7 +14,8 @@ import sys
 
 import click
 
-__all__ = ["main", "WindowType", "PixelType", "MaxDispType", "ViewsType", "StoreType"]
+__all__ = ["main", "WindowType", "PixelType", "MaxDispType", "ViewsType", "StoreType",
+           "LocationType"]
 
 DATASETS = ("sceneflow", "kitti2015", "kitti2012", "middlebury", "eth3d", "list", "glob")
 CONTEXT = {"help_option_names": ["-h", "--help"], "max_content_width": 100}
@@ -120,6 +121,28 @@ class StoreType(click.ParamType):
         return click.Path(exists=True, path_type=str).convert(value, param, ctx)
 
 
+class LocationType(click.ParamType):
+    """A local path (checked like ``click.Path(exists=..., file_okay=..., dir_okay=...)``)
+    or an fsspec URL (``s3://bucket/SceneFlow``, ``memory://...``; checked by the
+    library when it is listed or read, with a message naming the URL)."""
+
+    name = "PATH|URL"
+
+    def __init__(self, *, exists: bool = False, file_okay: bool = True,
+                 dir_okay: bool = True):
+        self.path = click.Path(exists=exists, file_okay=file_okay, dir_okay=dir_okay,
+                               path_type=str)
+
+    def get_metavar(self, param, ctx=None):
+        return "PATH|URL"
+
+    def convert(self, value, param, ctx):
+        value = str(value)
+        if "://" in value or "::" in value:
+            return value
+        return self.path.convert(value, param, ctx)
+
+
 WINDOW = WindowType()
 STORE = StoreType()
 PIXEL = PixelType()
@@ -214,7 +237,7 @@ def main():
 
 # ------------------------------------------------------------------------ build
 @main.command(context_settings=CONTEXT, short_help="Build or update a mode store from a dataset.")
-@click.argument("root", type=click.Path(file_okay=False, path_type=str))
+@click.argument("root", type=LocationType(file_okay=False))
 @click.option("-o", "--output", "store", required=True, metavar="STORE",
               type=click.Path(path_type=str),
               help="Store to create or bring up to date (.h5/.hdf5: HDF5, else Zarr): a "
@@ -232,9 +255,9 @@ def main():
               help="Views to build: left, right or left,right.")
 @click.option("--kitti-gt", type=click.Choice(["occ", "noc"]), default="occ",
               show_default=True, help="KITTI ground truth: disp_occ (all) or disp_noc.")
-@click.option("--list", "list_file", type=click.Path(exists=True, dir_okay=False,
-                                                        path_type=str),
-              help="--dataset list: text file naming one disparity file per line.")
+@click.option("--list", "list_file", type=LocationType(exists=True, dir_okay=False),
+              help="--dataset list: text file naming one disparity file per line (a path "
+                   "or a URL).")
 @click.option("--column", type=int, default=0, show_default=True,
               help="--dataset list: 0-based whitespace-separated column holding the "
                    "disparity path (-1: the last).")
@@ -277,6 +300,11 @@ def build(root, store, dataset, window, eps, min_pts, max_disp, semantics, split
           kitti_gt, list_file, column, pattern, fmt, workers, executor, scheduler, batch_size,
           commit_interval, keep_going, prune, overwrite, dry_run, as_json, quiet):
     """Build (or bring up to date) the mode store STORE from the dataset at ROOT.
+
+    ROOT is a local folder or an fsspec URL of one (s3://bucket/SceneFlow needs
+    pip install 'gtcompile[s3]', gs://... 'gtcompile[gcs]'; file:// URLs are local
+    paths): the layout is listed and every source read through the URL, by the Dask
+    workers themselves with --executor dask.
 
     Resumable and idempotent: rerunning the same command completes an interrupted
     build, rebuilds changed sources only and does no clustering when everything is
@@ -333,8 +361,9 @@ def info(store, as_json):
 # ----------------------------------------------------------------------- verify
 @main.command(context_settings=CONTEXT, short_help="Check a store is complete, intact and up to date.")
 @click.argument("store", type=STORE)
-@click.option("--sources", type=click.Path(exists=True, file_okay=False, path_type=str),
-              help="Dataset root: check the sources are unchanged and re-cluster a few.")
+@click.option("--sources", type=LocationType(exists=True, file_okay=False),
+              help="Dataset root the store was built from (a path or a URL, like ROOT of "
+                   "build): check the sources are unchanged and re-cluster a few.")
 @click.option("--recluster", type=click.IntRange(min=0), default=3, show_default=True,
               help="With --sources: how many samples (deterministic choice) to re-cluster "
                    "and compare table for table.")
