@@ -78,14 +78,16 @@ def _sample_from_provenance(key: str, prov: dict, root):
                   sparse=bool(fields.get("sparse", False)), root=root)
 
 
-def _recluster(sample, params: TableParams) -> ModeTable:
+def _recluster(sample, params: TableParams) -> tuple[ModeTable, np.ndarray]:
+    """(fresh table, the disparity map it was built from)."""
     from gtcompile.cluster import window_modes
     from gtcompile.datasets import load_disparity
 
     d = load_disparity(sample)
     t = window_modes(d, window=params.window, eps=params.eps, min_pts=params.min_pts,
                      max_disp=params.max_disp, semantics=params.semantics)
-    return ModeTable(t.valid, t.index, t.offsets, t.mu, t.count, t.params, None, check=False)
+    return ModeTable(t.valid, t.index, t.offsets, t.mu, t.count, t.params, None,
+                     check=False), d
 
 
 def recluster_keys(keys: Sequence[str], n: int) -> list[str]:
@@ -289,9 +291,9 @@ def verify_store(path, *, sources=None, recluster: int = 3) -> VerifyReport:
             rep.problems += _unbuilt_sources(root, keys, prov)
             for k in recluster_keys([k for k in keys if prov.get(k)], recluster):
                 try:
-                    fresh = _recluster(_sample_from_provenance(k, prov[k], root), params)
-                    stored = store[k]
-                except (GtcompileError, OSError) as e:
+                    fresh, d = _recluster(_sample_from_provenance(k, prov[k], root), params)
+                    stored = store[k].with_disparity(d)
+                except (GtcompileError, OSError, ValueError) as e:
                     rep.problems.append(f"{k}: cannot re-cluster: {e}")
                     continue
                 rep.reclustered.append(k)
@@ -575,8 +577,11 @@ def render_show(path, key: str | None, output, *, pixels: Iterable[tuple[int, in
             w = mode_weights(cnt, np.array([0, cnt.size]), params.semantics, alpha)
         entry["weights"] = [float(v) for v in w]
         if not np.all(np.isfinite(mu)):
-            draw.text((8, top + 8), f"pixel ({y}, {x}): uni-modal at its ground truth "
-                      f"(source not available to plot it)", fill=(0, 0, 0), font=font)
+            what = "uni-modal at its ground truth" if cnt[0] == 0 else \
+                f"K={mu.size}, mode 1 at its ground truth"
+            draw.text((8, top + 8), f"pixel ({y}, {x}): {what} (the store does not keep "
+                      f"the ground truth and the source is not available to plot it)",
+                      fill=(0, 0, 0), font=font)
             plotted.append(entry)
             continue
         p = mixture(mu, w, b=b, num_disp=num_disp)

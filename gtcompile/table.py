@@ -32,7 +32,7 @@ import numpy as np
 __all__ = ["ModeTable", "TableParams", "FORMAT_VERSION", "SEMANTICS", "concat_ranges"]
 
 #: Version of the table layout (and of the on-disk format that stores it).
-FORMAT_VERSION = "1.0"
+FORMAT_VERSION = "2.0"
 #: The two weight/clustering semantics (see docs/algorithm.md).
 SEMANTICS = ("dbscan", "reference")
 
@@ -336,8 +336,22 @@ class ModeTable:
         }
 
     def with_disparity(self, disparity) -> "ModeTable":
-        """A copy that carries ``disparity`` (for :meth:`modes` / :meth:`to_dense`)."""
-        return ModeTable(self.valid, self.index, self.offsets, self.mu, self.count,
+        """A copy that carries ``disparity`` (for :meth:`modes` / :meth:`to_dense`).
+
+        Mode-1 means that are NaN -- a table read from a store without its ground
+        truth, since the store does not repeat it -- are set to ``disparity`` there.
+        """
+        mu = self.mu
+        if disparity is not None and self.num_kept:
+            d = np.asarray(disparity, dtype=np.float32)
+            if d.shape != self.shape:
+                raise ValueError(f"disparity must have shape {self.shape}, got {d.shape}")
+            first = self.offsets[:-1]
+            missing = np.isnan(mu[first])
+            if missing.any():
+                mu = mu.copy()
+                mu[first[missing]] = d.reshape(-1)[self.index[missing]]
+        return ModeTable(self.valid, self.index, self.offsets, mu, self.count,
                          self.params, disparity, check=False)
 
     # -------------------------------------------------------------- builders

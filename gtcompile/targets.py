@@ -83,6 +83,7 @@ def _one_target(gt: np.ndarray, table: ModeTable | None, D: int, alpha: float, b
             raise TypeError(f"{who} must be a ModeTable or None, got {type(table).__name__}")
         if table.shape != (H, W):
             raise ValueError(f"{who} has shape {table.shape}, but gt has shape {(H, W)}")
+        table = table.with_disparity(gt)  # mode-1 means of a store's table: the gt
         w = table.weights(alpha).astype(np.float64)
         pix = table.index[table.mode_pixel()]
         keep = vflat[pix]

@@ -24,6 +24,7 @@ from gtcompile.progress import ProgressEvent, ProgressPrinter, format_duration
 from gtcompile.store import open_store
 from gtcompile.table import TableParams
 
+from stored import same_table
 from fake_trees import (fake_disparity, make_eth3d, make_kitti2012, make_kitti2015,
                         make_middlebury, make_sceneflow)
 
@@ -41,13 +42,6 @@ def oracle_tables(root, dataset="sceneflow", params=TableParams(), **discover_kw
                                    semantics=params.semantics)
         out[s.key] = t
     return out
-
-
-def same_table(a, b) -> bool:
-    return (a.shape == b.shape and np.array_equal(a.valid, b.valid)
-            and np.array_equal(a.index, b.index) and np.array_equal(a.offsets, b.offsets)
-            and np.array_equal(a.mu.view(np.uint32), b.mu.view(np.uint32))
-            and np.array_equal(a.count, b.count) and a.params == b.params)
 
 
 def store_tables(path):

@@ -15,6 +15,7 @@ import pytest
 from gtcompile.store import open_store
 
 from fake_trees import make_sceneflow
+from stored import same_table as _same
 
 pytestmark = pytest.mark.slow
 
@@ -38,13 +39,6 @@ def _tables(path):
         return {k: s[k] for k in keys}, dict(s.provenance_all())
     finally:
         getattr(s, "close", lambda: None)()
-
-
-def _same(a, b):
-    return (a.shape == b.shape and np.array_equal(a.valid, b.valid)
-            and np.array_equal(a.index, b.index) and np.array_equal(a.offsets, b.offsets)
-            and np.array_equal(a.mu.view(np.uint32), b.mu.view(np.uint32))
-            and np.array_equal(a.count, b.count) and a.params == b.params)
 
 
 def _committed(path) -> int:

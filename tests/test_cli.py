@@ -273,7 +273,7 @@ def test_show_picture_and_mixture(built, tmp_path):
     sf, store = built
     t = tables(store)
     key = sorted(t)[0]
-    tb = t[key]
+    tb = t[key].with_disparity(sf.arrays[key])  # mode 1 from the source, as show does
     kept = tb.index[np.argmax(tb.k)]  # a multi-modal pixel
     y, x = divmod(int(kept), tb.shape[1])
     out = tmp_path / "m.png"

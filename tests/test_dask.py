@@ -24,6 +24,7 @@ from gtcompile.store import open_store, write_part  # noqa: E402
 from gtcompile.table import TableParams  # noqa: E402
 
 from fake_trees import make_sceneflow  # noqa: E402
+from stored import same_table as _same
 
 pytestmark = pytest.mark.timeout(180)
 
@@ -58,13 +59,6 @@ def _oracle(root, params=TableParams()):
         out[s.key] = gtcompile.window_modes(d, window=params.window, eps=params.eps,
                                             min_pts=params.min_pts, max_disp=params.max_disp)
     return out
-
-
-def _same(a, b) -> bool:
-    return (a.shape == b.shape and np.array_equal(a.valid, b.valid)
-            and np.array_equal(a.index, b.index) and np.array_equal(a.offsets, b.offsets)
-            and np.array_equal(a.mu.view(np.uint32), b.mu.view(np.uint32))
-            and np.array_equal(a.count, b.count) and a.params == b.params)
 
 
 def _tables(path) -> dict:

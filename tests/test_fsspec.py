@@ -20,6 +20,7 @@ from gtcompile.store import open_store, write_part  # noqa: E402
 from gtcompile.table import TableParams  # noqa: E402
 
 from fake_trees import fake_disparity, make_sceneflow  # noqa: E402
+from stored import same_table as _same
 
 PARAMS = TableParams()
 
@@ -43,13 +44,6 @@ def mem():
 def _tables(n=5, seed=0, size=(20, 40)):
     return {f"a/{i:03d}.pfm": gtcompile.window_modes(fake_disparity(size, seed + i))
             for i in range(n)}
-
-
-def _same(a, b) -> bool:
-    return (a.shape == b.shape and np.array_equal(a.valid, b.valid)
-            and np.array_equal(a.index, b.index) and np.array_equal(a.offsets, b.offsets)
-            and np.array_equal(a.mu.view(np.uint32), b.mu.view(np.uint32))
-            and np.array_equal(a.count, b.count) and a.params == b.params)
 
 
 @pytest.fixture(autouse=True)

@@ -25,6 +25,8 @@ from gtcompile.errors import StoreCorruptError, StoreError, StoreFormatError, St
 from gtcompile.store import PartInfo, chunk_codec, open_store, sample_checksum, write_part
 from gtcompile.store._codec import decode_table, encode_table
 
+from stored import as_stored, lacks_mode1, same_table
+
 PARAMS = TableParams(window=(1, 9), eps=3.0)
 SPECIAL = np.array([np.nan, np.inf, -np.inf, -0.0, 0.0, 1e-38, 3.4e38], np.float32)
 
@@ -47,6 +49,14 @@ def random_table(rng, H, W, *, kept=0.2, kmax=4, cmax=9, valid=0.9, params=PARAM
         mu[: M // 3] = np.float32(rng.uniform(0, 100)) + np.arange(M // 3, dtype=np.float32) * 0.01
     count = rng.integers(1, cmax + 1, M).astype(np.uint16)
     return ModeTable(vmask, index, offsets, mu, count, params)
+
+
+def mode1_map(table):
+    """A float32 (H, W) map holding each kept pixel's mode-1 mean (1.0 elsewhere): the
+    ground truth such a table is consistent with."""
+    d = np.ones(table.shape, np.float32)
+    d.reshape(-1)[table.index] = table.mu[table.offsets[:-1]]
+    return d
 
 
 def random_crop(rng, H, W):
@@ -102,7 +112,10 @@ def test_codec_roundtrip_and_crops(seed, H, W, kept, kmax, cmax):
     t = random_table(rng, H, W, kept=kept, kmax=kmax, cmax=cmax)
     seg, meta = encode_table(t)
     assert seg.shape == (meta.nbytes,)
-    assert decode_table(mem_fetch(seg), 0, meta, PARAMS, None, check=True) == t
+    got = decode_table(mem_fetch(seg), 0, meta, PARAMS, None, check=True)
+    assert got == as_stored(t) and (lacks_mode1(got) or not t.num_kept)
+    gt = mode1_map(t)
+    assert decode_table(mem_fetch(seg), 0, meta, PARAMS, None, disparity=gt) == t
     for _ in range(8):
         c = random_crop(rng, H, W)
         y0, y1, x0, x1 = c
@@ -110,7 +123,8 @@ def test_codec_roundtrip_and_crops(seed, H, W, kept, kmax, cmax):
             with pytest.raises(ValueError, match="inverted crop"):
                 decode_table(mem_fetch(seg), 0, meta, PARAMS, c)
             continue
-        assert decode_table(mem_fetch(seg), 0, meta, PARAMS, c) == t.crop(*c), c
+        assert decode_table(mem_fetch(seg), 0, meta, PARAMS, c) == as_stored(t.crop(*c)), c
+        assert decode_table(mem_fetch(seg), 0, meta, PARAMS, c, disparity=gt) == t.crop(*c), c
 
 
 def _oracle_segment(table):
@@ -145,8 +159,7 @@ def _oracle_segment(table):
     seg = np.concatenate([
         np.packbits(table.valid, axis=1).reshape(-1), planes(rp, 4), planes(mp, 4),
         planes(row_delta(index % max(W, 1), rp), cs), planes(k, ks),
-        planes(table.count, ns), planes(row_delta(bits[first], rp), 4),
-        planes(row_delta(bits[~first], mp - rp), 4)])
+        planes(table.count, ns), planes(row_delta(bits[~first], mp - rp), 4)])
     return seg.astype(np.uint8), (cs, ks, ns)
 
 
@@ -183,9 +196,15 @@ def test_sample_checksum_is_sensitive_and_stable():
     t = random_table(rng, 10, 12, kept=0.5)
     c = sample_checksum(t)
     assert c == sample_checksum(ModeTable(t.valid, t.index, t.offsets, t.mu, t.count, PARAMS))
+    rest = np.flatnonzero(np.diff(t.offsets) > 1)
+    assert rest.size
     mu = t.mu.copy()
-    mu[0] = np.nextafter(mu[0], np.float32(np.inf))
+    mu[t.offsets[rest[0]] + 1] = np.nextafter(mu[t.offsets[rest[0]] + 1], np.float32(np.inf))
     assert sample_checksum(ModeTable(t.valid, t.index, t.offsets, mu, t.count, PARAMS)) != c
+    # mode-1 means are the ground truth, not stored, so not part of the checksum
+    mu = t.mu.copy()
+    mu[t.offsets[:-1]] = np.float32(7.0)
+    assert sample_checksum(ModeTable(t.valid, t.index, t.offsets, mu, t.count, PARAMS)) == c
     cnt = t.count.copy()
     cnt[-1] += 1
     assert sample_checksum(ModeTable(t.valid, t.index, t.offsets, t.mu, cnt, PARAMS)) != c
@@ -206,7 +225,7 @@ def test_roundtrip_and_random_crops(spath, fmt):
         assert s.params == PARAMS
         for key, t in tables.items():
             got = s[key]
-            assert got == t, key
+            assert same_table(got, t), key
             assert got.disparity is None
             np.testing.assert_array_equal(s.num_modes(key), t.num_modes())
             assert s.shape(key) == t.shape
@@ -216,10 +235,10 @@ def test_roundtrip_and_random_crops(spath, fmt):
                 c = random_crop(rng, H, W)
                 if min(H, c[1]) < max(0, c[0]) or min(W, c[3]) < max(0, c[2]):
                     continue
-                assert s.read(key, crop=c) == t.crop(*c), (key, c)
+                assert same_table(s.read(key, crop=c), t.crop(*c)), (key, c)
             for c in [(0, H, 0, W), (0, 1, 0, 1), (H - 1, H, W - 1, W), (0, H, W - 1, W),
                       (H - 1, H, 0, W), (0, 0, 0, W), (-10, H + 10, -10, W + 10)]:
-                assert s.read(key, crop=c) == t.crop(*c), (key, c)
+                assert same_table(s.read(key, crop=c), t.crop(*c)), (key, c)
         assert s.provenance("one_row") == {"source": "one_row", "size": 1}
         assert s.provenance_all() == {k: {"source": k, "size": 1} for k in sorted(tables)}
         with pytest.raises(KeyError, match="nope"):
@@ -239,13 +258,26 @@ def test_motorcycle_roundtrip(spath, motorcycle):
         w.put("Motorcycle/disp0.pfm", t, {"source": "skimage"})
     rng = np.random.default_rng(4)
     with open_store(spath) as s:
-        assert s["Motorcycle/disp0.pfm"] == t
+        assert same_table(s["Motorcycle/disp0.pfm"], t)
         s.verify("Motorcycle/disp0.pfm")
         H, W = t.shape
         for _ in range(30):
             y0, x0 = int(rng.integers(0, H - 64)), int(rng.integers(0, W - 64))
             c = (y0, y0 + int(rng.integers(1, 300)), x0, x0 + int(rng.integers(1, 600)))
-            assert s.read("Motorcycle/disp0.pfm", crop=c) == t.crop(*c), c
+            assert same_table(s.read("Motorcycle/disp0.pfm", crop=c), t.crop(*c)), c
+            # with the ground truth, the read is the whole table, mode-1 means included
+            assert s.read("Motorcycle/disp0.pfm", crop=c, disparity=motorcycle) == t.crop(*c)
+        assert lacks_mode1(s["Motorcycle/disp0.pfm"])
+        full = s.read("Motorcycle/disp0.pfm", disparity=motorcycle)
+        assert full == t and np.array_equal(full.mu[full.offsets[:-1]],
+                                            motorcycle.reshape(-1)[t.index])
+        other = motorcycle.copy()
+        y, x = divmod(int(t.index[0]), W)
+        other[y, x] = np.inf  # a kept pixel made invalid: not this table's ground truth
+        with pytest.raises(StoreError, match="not the one its table was built from"):
+            s.read("Motorcycle/disp0.pfm", crop=(y, y + 1, 0, W), disparity=other)
+        with pytest.raises(ValueError, match="whole map of shape"):
+            s.read("Motorcycle/disp0.pfm", crop=(0, 5, 0, 5), disparity=motorcycle[:5, :5])
         info = s.info()
     assert info["bytes_on_disk"] < t.valid.size * 1.0  # compressed well under 1 B/px
 
@@ -302,7 +334,7 @@ def test_keys_with_slashes_and_unicode(spath):
     with open_store(spath) as s:
         assert s.keys() == sorted(keys)
         for k, t in tables.items():
-            assert s[k] == t and s.provenance(k) == {"k": k}
+            assert same_table(s[k], t) and s.provenance(k) == {"k": k}
 
 
 # ------------------------------------------------------- params and overwriting
@@ -327,7 +359,7 @@ def test_params_mismatch_refused_and_overwrite(spath):
         assert len(w) == 0 and w.params == other
         w.put("c", t3, {})
     with open_store(spath) as s:
-        assert s.keys() == ["c"] and s["c"] == t3 and s.params == other
+        assert s.keys() == ["c"] and same_table(s["c"], t3) and s.params == other
 
 
 def test_create_needs_params(spath):
@@ -366,14 +398,18 @@ def test_newer_major_refused_newer_minor_read(spath, fmt):
     t = random_table(np.random.default_rng(9), 5, 6)
     with open_store(spath, "a", params=PARAMS) as w:
         w.put("a", t, {})
-    _rewrite_manifest(spath, fmt, lambda m: m.update(format_version="1.7", new_field=[1]))
+    _rewrite_manifest(spath, fmt, lambda m: m.update(format_version="2.7", new_field=[1]))
     with open_store(spath) as s:
-        assert s["a"] == t and s.format_version == "1.7"
-    with pytest.raises(StoreFormatError, match="1.7; this gtcompile writes 1.0"):
+        assert same_table(s["a"], t) and s.format_version == "2.7"
+    with pytest.raises(StoreFormatError, match="2.7; this gtcompile writes 2.0"):
         open_store(spath, "a")
-    _rewrite_manifest(spath, fmt, lambda m: m.update(format_version="2.0"))
+    _rewrite_manifest(spath, fmt, lambda m: m.update(format_version="1.0"))
+    with pytest.raises(StoreFormatError, match=r"has format 1\.0, older than this gtcompile "
+                                               r"reads \(2\.x\); rebuild it"):
+        open_store(spath)
+    _rewrite_manifest(spath, fmt, lambda m: m.update(format_version="3.0"))
     with pytest.raises(StoreFormatError,
-                       match=r"has format 2\.0; this gtcompile reads 1\.x; upgrade gtcompile"):
+                       match=r"has format 3\.0; this gtcompile reads 2\.x; upgrade gtcompile"):
         open_store(spath)
     with pytest.raises(StoreFormatError, match="upgrade gtcompile"):
         open_store(spath, "a", params=PARAMS, overwrite=True)
@@ -507,7 +543,7 @@ def test_zarr_file_budget(tmp_path):
     with open_store(path) as s:
         assert len(s) == 500
         for i in range(0, 500, 37):
-            assert s[f"seq{i // 50}/{i:04d}.pfm"] == tables[i % 25]
+            assert same_table(s[f"seq{i // 50}/{i:04d}.pfm"], tables[i % 25])
             assert s.provenance(f"seq{i // 50}/{i:04d}.pfm") == {"i": i}
 
 
@@ -523,11 +559,11 @@ def test_hdf5_is_one_file_at_rest(tmp_path):
     # while the build runs: committed parts live in the sidecar, and readers see them
     assert (tmp_path / "s.h5.parts").is_dir()
     with open_store(path) as s:
-        assert len(s) == 40 and s["k3"] == tables["k3"]
+        assert len(s) == 40 and same_table(s["k3"], tables["k3"])
     w.close()
     assert os.listdir(tmp_path) == ["s.h5"]
     with open_store(path) as s:
-        assert len(s) == 40 and all(s[k] == t for k, t in tables.items())
+        assert len(s) == 40 and all(same_table(s[k], t) for k, t in tables.items())
 
 
 # --------------------------------------------------------- readers and writers
@@ -569,16 +605,16 @@ def test_concurrent_reader_sees_committed_snapshots(spath):
     assert "extra" not in open_store(spath)  # buffered, not committed
     w.flush()
     r_mid = open_store(spath)
-    assert len(r_mid) == 11 and r_mid["k0"] == new["k0"]
+    assert len(r_mid) == 11 and same_table(r_mid["k0"], new["k0"])
     w.close()  # compacts: the old parts are deleted
-    assert len(r_old) == 10 and "extra" not in r_old and r_old["k1"] == old["k1"]
+    assert len(r_old) == 10 and "extra" not in r_old and same_table(r_old["k1"], old["k1"])
     for k in old:  # still readable: from parts it holds open, or from the newer state
         got = r_old[k]
-        assert got == old[k] or got == new.get(k, old[k]), k
+        assert same_table(got, old[k]) or same_table(got, new.get(k, old[k])), k
     for k in old:
-        assert r_mid[k] == new.get(k, old[k])
+        assert same_table(r_mid[k], new.get(k, old[k]))
     r_old.refresh()
-    assert len(r_old) == 11 and all(r_old[k] == new.get(k, old[k]) for k in old)
+    assert len(r_old) == 11 and all(same_table(r_old[k], new.get(k, old[k])) for k in old)
     r_old.close()
     r_mid.close()
 
@@ -644,15 +680,15 @@ def test_reader_used_in_a_forked_child(spath):
         for k, t in tables.items():
             w.put(k, t, {})
     s = open_store(spath)
-    assert s["k0"] == tables["k0"]  # parent has parts open
+    assert same_table(s["k0"], tables["k0"])  # parent has parts open
     pid = os.fork()
     if pid == 0:
-        ok = all(s[k] == t for k, t in tables.items()) and s.read("k1", crop=(2, 9, 3, 30)) \
-            == tables["k1"].crop(2, 9, 3, 30)
+        ok = all(same_table(s[k], t) for k, t in tables.items()) and same_table(
+            s.read("k1", crop=(2, 9, 3, 30)), tables["k1"].crop(2, 9, 3, 30))
         os._exit(0 if ok else 1)
     _, status = os.waitpid(pid, 0)
     assert os.waitstatus_to_exitcode(status) == 0
-    assert all(s[k] == t for k, t in tables.items())  # the parent's handles still work
+    assert all(same_table(s[k], t) for k, t in tables.items())  # the parent's handles still work
     s.close()
 
 
@@ -663,7 +699,7 @@ def test_exception_in_with_block_still_commits(spath):
             w.put("a", t, {})
             raise RuntimeError("boom")
     with open_store(spath, "a") as w:  # lock released
-        assert w["a"] == t
+        assert same_table(w["a"], t)
 
 
 # --------------------------------------------------------- failures and deletes
@@ -679,7 +715,7 @@ def test_failures_deletes_and_replacement(spath):
         w.delete("b")
     with open_store(spath) as s:
         assert s.failures() == {"a": "later failure", "c": "disp0.pfm: truncated data"}
-        assert s.keys() == ["a"] and s["a"] == t1
+        assert s.keys() == ["a"] and same_table(s["a"], t1)
         assert s.info()["failures"] == 2
     with open_store(spath, "a") as w:
         w.put("c", t3, {"v": 2})  # success clears the failure
@@ -688,7 +724,7 @@ def test_failures_deletes_and_replacement(spath):
         w.delete("zzz")  # deleting a missing key is fine
     with open_store(spath) as s:
         assert s.failures() == {}
-        assert s["c"] == t3 and s["a"] == t3 and s.provenance("a") == {"v": 3}
+        assert same_table(s["c"], t3) and same_table(s["a"], t3) and s.provenance("a") == {"v": 3}
 
 
 def test_set_provenance_keeps_the_table(spath):
@@ -698,7 +734,7 @@ def test_set_provenance_keeps_the_table(spath):
     with open_store(spath, "a") as w:
         w.set_provenance("a", {"v": 2})
     with open_store(spath) as s:
-        assert s["a"] == t and s.provenance("a") == {"v": 2}
+        assert same_table(s["a"], t) and s.provenance("a") == {"v": 2}
         s.verify("a")
 
 
@@ -722,7 +758,7 @@ def test_info(spath, fmt):
         w.record_failure("b", "bad")
     with open_store(spath) as s:
         info = s.info()
-    assert info["backend"] == fmt and info["format_version"] == "1.0"
+    assert info["backend"] == fmt and info["format_version"] == "2.0"
     assert info["params"] == PARAMS.to_dict() and info["samples"] == 1 and info["failures"] == 1
     assert info["bytes_on_disk"] > 0 and info["created"] <= info["updated"]
     import gtcompile
@@ -738,7 +774,7 @@ def test_reader_pickles_as_reopen(spath):
             pickle.dumps(w)
     with open_store(spath) as s:
         s2 = pickle.loads(pickle.dumps(s))
-        assert s2["a"] == t
+        assert same_table(s2["a"], t)
         s2.close()
 
 
@@ -753,14 +789,14 @@ def test_compaction_merges_small_and_dead_parts(spath, fmt):
     w.close()
     with open_store(spath) as s:
         assert s.info()["parts"] == 1
-        assert all(s[k] == t for k, t in tables.items())
+        assert all(same_table(s[k], t) for k, t in tables.items())
     with open_store(spath, "a") as w:  # replace most samples: the old part is mostly dead
         for k in list(tables)[:20]:
             tables[k] = random_table(rng, 5, 5)
             w.put(k, tables[k], {})
     with open_store(spath) as s:
         assert s.info()["parts"] == 1
-        assert all(s[k] == t for k, t in tables.items())
+        assert all(same_table(s[k], t) for k, t in tables.items())
         assert s.verify_all() == {}
 
 
@@ -799,7 +835,7 @@ def test_write_part_in_other_process_then_commit(spath):
     w.close()
     with open_store(spath) as s:
         assert s.keys() == ["own", "w/task1/0", "w/task1/1", "w/task1/2", "w/task2/0"]
-        assert s["w/task2/0"] == t and s.provenance("w/task1/2") == {"i": 2}
+        assert same_table(s["w/task2/0"], t) and s.provenance("w/task1/2") == {"i": 2}
         assert s.verify_all() == {}
     # the orphan is garbage collected by the next writer
     with open_store(spath, "a") as w:
@@ -827,7 +863,7 @@ def test_close_auto_compacts_only_over_the_file_budget(tmp_path):
         w.close(compact="auto")
         with open_store(path) as s:
             assert s.info()["parts"] == (1 if merged else n)
-            assert all(s[k] == t for k, t in tables.items()) and s.verify_all() == {}
+            assert all(same_table(s[k], t) for k, t in tables.items()) and s.verify_all() == {}
             files = sum(len(f) for _, _, f in os.walk(path))
             assert files <= n / 50 + 40
     # mostly dead parts are merged whatever the budget
@@ -891,6 +927,6 @@ def test_parts_are_aligned_plain_readable_and_compaction_copies_chunks(spath, fm
         got = b._backend.raw_chunks(name, entry, chunk_codec(fmt),
                                     [(off // c, pad_end // c)])[0]
         assert got == raw_before[k]  # byte-identical compressed chunks
-        assert b[k] == tables[k] and b.provenance(k) == {"k": k}
+        assert same_table(b[k], tables[k]) and b.provenance(k) == {"k": k}
     assert b.verify_all() == {}
     b.close()

@@ -21,6 +21,7 @@ import pytest
 
 from gtcompile.errors import StoreError
 from gtcompile.store import open_store
+from stored import same_table
 
 pytestmark = pytest.mark.slow
 
@@ -127,7 +128,7 @@ def _check_complete(path, ns):
         for k in keys:
             i = by_key[k]
             t = s[k]
-            assert t == ns["make_table"](i), k
+            assert same_table(t, ns["make_table"](i)), k
             assert prov[k] == ns["provenance_of"](i), k
             out[k] = t
         failures = s.failures()

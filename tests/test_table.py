@@ -137,3 +137,16 @@ def test_flip_lr_equals_table_of_flipped_map(motorcycle, window):
     np.testing.assert_array_equal(flipped.count, f.count)
     np.testing.assert_allclose(flipped.mu, f.mu, rtol=2e-7)
     assert flipped.flip_lr() == t
+
+
+def test_with_disparity_fills_only_missing_mode1_means():
+    v = np.ones((3, 4), bool)
+    t = ModeTable.from_pixels(v, {(0, 1): ([np.nan, 9.0], [4, 2]), (2, 3): ([5.0, 1.0], [1, 1])},
+                              TableParams())
+    d = np.arange(12, dtype=np.float32).reshape(3, 4) + 0.5
+    got = t.with_disparity(d)
+    assert got.mu.tolist() == [1.5, 9.0, 5.0, 1.0]  # NaN filled from d; 5.0 left alone
+    assert np.isnan(t.mu[0]) and got.disparity is not None  # the original is untouched
+    assert got.modes(0, 1)[0].tolist() == [1.5, 9.0] and got.modes(1, 1)[0].tolist() == [5.5]
+    with pytest.raises(ValueError, match="disparity must have shape"):
+        t.with_disparity(d[:2])

@@ -106,6 +106,13 @@ def test_collate_errors():
         collate_modes([])
     with pytest.raises(TypeError, match=r"tables\[0\] must be a ModeTable"):
         collate_modes([np.zeros((4, 6))])
+    # a store read without its ground truth has NaN mode-1 means: refused, not NaN loss
+    t = ModeTable.from_pixels(v, {(1, 2): ([np.nan, 7.0], [3, 2])}, TableParams())
+    with pytest.raises(ValueError, match=r"tables\[1\] has no mode-1 means.*disparity=gt"):
+        collate_modes([a, t])
+    gt = np.full((4, 6), 2.5, np.float32)
+    mb = collate_modes([a, t.with_disparity(gt)])
+    assert mb.mu.tolist() == [2.5, 7.0]
 
 
 def test_batch_invariants_checked():

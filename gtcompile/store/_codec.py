@@ -17,8 +17,8 @@ col       ``P``      cs       column ``x``; after the first kept pixel of a row,
                               step from the previous kept pixel of that row
 k         ``P``      ks       modes per kept pixel
 count     ``M``      ns       cluster size of each mode
-mu1       ``P``      4        float32 bits of mode 1, as a row-wise delta (mod 2**32)
 mun       ``M-P``    4        float32 bits of modes 2.. (pixel order), row-wise delta
+                              (mod 2**32)
 ========  =========  =======  =====================================================
 
 Every multi-byte field is stored *byte-plane split* (all low bytes, then all next
@@ -26,6 +26,12 @@ bytes, ...; little endian), which is what makes the deltas compress, and each pl
 is addressable by value index, so rows ``y0:y1`` of any field are one byte range per
 plane. ``cs`` is 2 (4 when ``W > 65536``); ``ks``/``ns`` are the smallest of 1/2/4 that
 hold the sample's largest ``k``/``count``.
+
+Mode 1's mean is not stored: in both semantics it is the pixel's own ground-truth
+disparity, which every consumer of a table has (the loss needs it for the plain
+pixels anyway), and it is half of what a lossless segment would otherwise cost. A
+decoded table has NaN there until :func:`fill_mode1` (``Store.read(...,
+disparity=d)``) puts the ground truth back.
 """
 from __future__ import annotations
 
@@ -37,7 +43,7 @@ import numpy as np
 from gtcompile.table import ModeTable, TableParams
 
 __all__ = ["SampleMeta", "CorruptData", "encode_table", "decode_table", "decode_num_modes",
-           "sample_checksum", "segment_layout"]
+           "sample_checksum", "segment_layout", "fill_mode1"]
 
 
 Fetch = Callable[[Sequence[tuple[int, int]]], list]
@@ -68,7 +74,7 @@ def segment_layout(H: int, W: int, P: int, M: int, cs: int, ks: int, ns: int):
     """``({field: (offset, itemsize, n_values)}, total_bytes)`` of a segment."""
     Wb = (W + 7) // 8
     fields = (("valid", 1, H * Wb), ("rows", 4, H + 1), ("mrows", 4, H + 1), ("col", cs, P),
-              ("k", ks, P), ("count", ns, M), ("mu1", 4, P), ("mun", 4, M - P))
+              ("k", ks, P), ("count", ns, M), ("mun", 4, M - P))
     out, off = {}, 0
     for name, size, n in fields:
         out[name] = (off, size, n)
@@ -90,21 +96,25 @@ def _row_undelta(d: np.ndarray, ptr: np.ndarray) -> np.ndarray:
 
 
 def sample_checksum(table: ModeTable) -> str:
-    """Stable checksum of a table's arrays (what :meth:`Store.verify` compares).
+    """Stable checksum of what the store keeps of a table (what :meth:`Store.verify`
+    compares).
 
     BLAKE2b (128 bit, hex) over the shape and the canonical little-endian bytes of
-    ``valid`` (bit-packed per row), ``index`` (int64), ``offsets`` (int64), ``mu``
-    (float32 bit patterns, so NaN payloads and -0.0 count) and ``count`` (uint16).
+    ``valid`` (bit-packed per row), ``index`` (int64), ``offsets`` (int64), the means
+    of modes 2.. (float32 bit patterns, so NaN payloads and -0.0 count; mode 1's mean
+    is the ground truth, not stored, so not hashed) and ``count`` (uint16).
     Independent of the params, the disparity and the storage layout.
     """
     h = hashlib.blake2b(digest_size=16)
     H, W = table.shape
-    h.update(b"gtcompile-table-v1")
+    h.update(b"gtcompile-table-v2")
     h.update(np.array([H, W, table.num_kept, table.num_mode_entries], "<i8").tobytes())
     h.update(np.packbits(table.valid, axis=1).tobytes())
     h.update(np.ascontiguousarray(table.index, "<i8").tobytes())
     h.update(np.ascontiguousarray(table.offsets, "<i8").tobytes())
-    h.update(np.ascontiguousarray(table.mu, np.float32).view("<u4").tobytes())
+    rest = np.ones(table.num_mode_entries, bool)
+    rest[table.offsets[:-1]] = False
+    h.update(np.ascontiguousarray(table.mu[rest], np.float32).view("<u4").tobytes())
     h.update(np.ascontiguousarray(table.count, "<u2").tobytes())
     return h.hexdigest()
 
@@ -132,7 +142,7 @@ def encode_table(table: ModeTable) -> tuple[np.ndarray, SampleMeta]:
     ok = _encode_fields(table.index, offsets, table.mu.view(np.uint32), table.count, H, W,
                         cs, ks, ns, seg, layout["rows"][0], layout["mrows"][0],
                         layout["col"][0], layout["k"][0], layout["count"][0],
-                        layout["mu1"][0], layout["mun"][0])
+                        layout["mun"][0])
     if not ok:
         raise ValueError("table index is not ascending within the image (not a valid table)")
     return seg, SampleMeta(H, W, P, M, cs, ks, ns, total)
@@ -209,15 +219,24 @@ def _unpack_valid(vbytes: np.ndarray, nr: int, Wb: int, x0: int, x1: int) -> np.
     return np.ascontiguousarray(bits[:, s:s + (x1 - x0)]).view(np.bool_)
 
 
+def fill_mode1(table: ModeTable, disparity: np.ndarray) -> None:
+    """Set ``table``'s mode-1 means (in place) to ``disparity`` (float32-cast, the
+    table's shape) at its kept pixels: the ground truth that the store does not keep."""
+    if table.num_kept:
+        d = np.asarray(disparity).reshape(-1)[table.index]
+        table.mu[table.offsets[:-1]] = d.astype(np.float32, copy=False)
+
+
 def decode_table(fetch: Fetch, base: int, meta: SampleMeta, params: TableParams,
-                 crop=None, *, check: bool = False) -> ModeTable:
+                 crop=None, *, check: bool = False, disparity=None) -> ModeTable:
     """Decode the ``crop`` (``(y0, y1, x0, x1)`` clipped like :meth:`ModeTable.crop`;
     ``None`` = all) of the segment at byte ``base`` of a part.
 
     ``fetch(ranges)`` returns one uint8 array per ``(start, stop)`` byte range of the
     part. Two calls are made: row pointers + valid rows, then the crop rows' fields.
-    The result equals ``full_table.crop(*crop)``; inconsistent bytes raise
-    :class:`CorruptData`.
+    Mode-1 means are NaN, or taken from ``disparity`` (the whole map, ``(H, W)``,
+    already checked by the caller). The result equals ``full_table.crop(*crop)``
+    with the same ground truth; inconsistent bytes raise :class:`CorruptData`.
     """
     from gtcompile.store._kernels import DECODE_ERRORS, _decode_rows, _join
 
@@ -225,14 +244,17 @@ def decode_table(fetch: Fetch, base: int, meta: SampleMeta, params: TableParams,
     y0, y1, x0, x1 = _clip_crop(crop, H, W)
     layout, vbytes, rp, rq = _rows_and_cols(fetch, base, meta, y0, y1)
     a, b, qa, qb = int(rp[0]), int(rp[-1]), int(rq[0]), int(rq[-1])
-    col, kk, cnt, d1, dn = _gather(fetch, base, layout, [
-        ("col", a, b), ("k", a, b), ("count", a + qa, b + qb), ("mu1", a, b), ("mun", qa, qb)])
-    index, offsets, mu, count, code = _decode_rows(_join(col), _join(kk), _join(cnt), _join(d1),
+    col, kk, cnt, dn = _gather(fetch, base, layout, [
+        ("col", a, b), ("k", a, b), ("count", a + qa, b + qb), ("mun", qa, qb)])
+    index, offsets, mu, count, code = _decode_rows(_join(col), _join(kk), _join(cnt),
                                                    _join(dn), rp - a, rq - qa, x0, x1, W)
     if code:
         raise CorruptData(DECODE_ERRORS.get(code, f"decode error {code}"))
     valid = _unpack_valid(vbytes, y1 - y0, (W + 7) // 8, x0, x1)
-    return ModeTable(valid, index, offsets, mu.view(np.float32), count, params, check=check)
+    table = ModeTable(valid, index, offsets, mu.view(np.float32), count, params, check=check)
+    if disparity is not None:
+        fill_mode1(table, disparity[y0:y1, x0:x1])
+    return table
 
 
 def decode_num_modes(fetch: Fetch, base: int, meta: SampleMeta) -> np.ndarray:

@@ -1,8 +1,9 @@
 """Numba kernels of the sample codec's read path (one pass over the crop's rows).
 
 ``_join`` reassembles byte planes into values. ``_decode_rows`` undoes the per-row
-deltas of the columns and of the mean bit patterns, interleaves mode 1 with modes
-2.., and keeps the kept pixels whose column lies in ``[x0, x1)``, checking the
+deltas of the columns and of the mean bit patterns, puts a NaN placeholder for each
+pixel's mode 1 (its mean is the ground truth, which the store does not repeat; the
+wrapper fills it when given the disparity) before its modes 2.., and keeps the kept pixels whose column lies in ``[x0, x1)``, checking the
 stream for consistency as it goes (a non-zero return code names what is wrong).
 The Python wrapper is :func:`gtcompile.store._codec.decode_table`. Serial on
 purpose: readers run in DataLoader workers.
@@ -22,6 +23,10 @@ DECODE_ERRORS = {
 }
 
 
+#: Bit pattern of the float32 quiet NaN that stands for a mode-1 mean not stored.
+_NAN_BITS = np.uint32(0x7FC00000)
+
+
 @njit(cache=True, nogil=True)
 def _join(planes):
     """Little-endian values (uint32) of a byte-plane-split array ``(itemsize, n)``,
@@ -36,14 +41,15 @@ def _join(planes):
 
 
 @njit(cache=True, nogil=True)
-def _decode_rows(col, kk, cnt, d1, dn, rpl, rql, x0, x1, W):
+def _decode_rows(col, kk, cnt, dn, rpl, rql, x0, x1, W):
     """Decode rows ``0..nr-1`` of a crop.
 
-    ``col``/``kk``/``d1`` ``(n,)`` uint32 values of the rows' kept pixels, ``cnt``
+    ``col``/``kk`` ``(n,)`` uint32 values of the rows' kept pixels, ``cnt``
     ``(m,)`` of their mode entries, ``dn`` ``(m - n,)`` of their modes 2..;
     ``rpl``/``rql`` ``(nr + 1,)`` local row pointers into the kept pixels / modes 2...
     Returns ``(index, offsets, mu_bits, count, code)`` of the kept pixels with
-    ``x0 <= x < x1`` (index local to the crop, ``code`` 0 when consistent).
+    ``x0 <= x < x1`` (index local to the crop, ``code`` 0 when consistent). Mode 1's
+    mean is not stored (it is the pixel's ground truth): its bits are a quiet NaN.
     """
     n = col.shape[0]
     m = cnt.shape[0]
@@ -65,21 +71,17 @@ def _decode_rows(col, kk, cnt, d1, dn, rpl, rql, x0, x1, W):
             code = 1
             break
         x = np.int64(0)
-        v1 = np.uint32(0)
         vn = np.uint32(0)
         first_rest = True
         for i in range(rpl[r], rpl[r + 1]):
             dx = np.int64(col[i])
-            d = d1[i]
             if i == rpl[r]:
                 x = dx
-                v1 = d
             else:
                 if dx < 1:
                     code = 2
                     break
                 x += dx
-                v1 = v1 + d  # uint32: wraps mod 2**32
             if x >= W:
                 code = 3
                 break
@@ -90,7 +92,7 @@ def _decode_rows(col, kk, cnt, d1, dn, rpl, rql, x0, x1, W):
             sel = x >= x0 and x < x1
             if sel:
                 index[p] = r * cw + (x - x0)
-                mu[q] = v1
+                mu[q] = _NAN_BITS
                 count[q] = np.uint16(cnt[mpos])
                 q += 1
             mpos += 1
@@ -135,12 +137,12 @@ def _put(out, off, n, i, v, size):
 
 @njit(cache=True, nogil=True)
 def _encode_fields(index, offsets, bits, count, H, W, cs, ks, ns, out, o_rows, o_mrows,
-                   o_col, o_k, o_count, o_mu1, o_mun):
+                   o_col, o_k, o_count, o_mun):
     """Write the ``rows`` .. ``mun`` fields of a segment into ``out`` (uint8), one pass.
 
     ``index``/``offsets`` int64, ``bits`` uint32 (the means' bit patterns), ``count``
     uint16 of a table of shape ``(H, W)``; ``o_*`` are the fields' byte offsets in
-    ``out``. Layout and deltas as in ``docs/format.md`` (section "Sample segment");
+    ``out``. Mode 1's mean (the pixel's own ground truth) is not written. Layout and deltas as in ``docs/format.md`` (section "Sample segment");
     :func:`gtcompile.store._codec.encode_table` is the wrapper.
     """
     P = index.shape[0]
@@ -156,22 +158,17 @@ def _encode_fields(index, offsets, bits, count, H, W, cs, ks, ns, out, o_rows, o
         first = True
         first_rest = True
         px = np.int64(0)
-        pv = np.uint32(0)
         pn = np.uint32(0)
         while i < P and index[i] < end:
             x = index[i] - y * W
             a = offsets[i]
             b = offsets[i + 1]
-            v = bits[a]
             if first:
                 _put(out, o_col, P, i, np.uint64(x), cs)
-                _put(out, o_mu1, P, i, np.uint64(v), 4)
                 first = False
             else:
                 _put(out, o_col, P, i, np.uint64(x - px), cs)
-                _put(out, o_mu1, P, i, np.uint64(np.uint32(v - pv)), 4)
             px = x
-            pv = v
             _put(out, o_k, P, i, np.uint64(b - a), ks)
             for q in range(a, b):
                 _put(out, o_count, M, q, np.uint64(count[q]), ns)

@@ -29,8 +29,9 @@ from typing import Any, Iterable, Iterator
 import numpy as np
 
 from gtcompile.errors import StoreCorruptError, StoreError, StoreFormatError
+from gtcompile.cluster import valid_mask
 from gtcompile.store._codec import (CorruptData, _clip_crop, decode_num_modes, decode_table,
-                                    sample_checksum)
+                                    fill_mode1, sample_checksum)
 from gtcompile.store._hdf5 import Hdf5Backend
 from gtcompile.store._keys import validate_key, validate_part_id
 from gtcompile.store._parts import (GZIP_LEVEL, ZSTD_LEVEL, ChunkCodec, EncodedSample,
@@ -362,21 +363,43 @@ class Store:
                                         f"corrupt: {e}") from None
 
     # -------------------------------------------------------------- reads
-    def read(self, key: str, *, crop=None) -> ModeTable:
+    def read(self, key: str, *, crop=None, disparity=None) -> ModeTable:
         """The table of ``key``, or of its ``crop = (y0, y1, x0, x1)`` (half-open, clipped
         to the image like :meth:`ModeTable.crop`, whose result it equals).
 
         Only the chunks holding rows ``y0:y1`` of the sample are read and decompressed.
         The table has ``valid`` (so ``num_modes()`` works) but no disparity.
+
+        The store does not repeat the ground truth: mode 1's mean of a kept pixel is
+        its own disparity. Pass ``disparity``, the sample's whole map ``(H, W)`` as
+        :func:`gtcompile.io.read_disparity` returns it (not cropped), to get those
+        means filled in; it must be valid exactly where the table is (else
+        :class:`StoreError`). Without it they are NaN (``ModeTable.with_disparity``
+        fills them later).
         """
+        if disparity is not None:
+            disparity = np.asarray(disparity)
+
         def fn(meta, slot, reader):
             sm = meta.samples[slot]
             box = _clip_crop(crop, sm.H, sm.W)  # bad crops are the caller's ValueError
+            if disparity is not None and disparity.shape != (sm.H, sm.W):
+                raise ValueError(f"disparity for {key!r} must be the whole map of shape "
+                                 f"{(sm.H, sm.W)}, got {disparity.shape}")
             try:
-                return decode_table(reader.read, meta.offset[slot], sm, self._params, box,
-                                    check=crop is None)
+                table = decode_table(reader.read, meta.offset[slot], sm, self._params, box,
+                                     check=crop is None)
             except ValueError as e:
                 raise CorruptData(f"decoded table breaks an invariant ({e})") from None
+            if disparity is not None:
+                y0, y1, x0, x1 = box
+                d = disparity[y0:y1, x0:x1]
+                if not np.array_equal(valid_mask(d, self._params.max_disp), table.valid):
+                    raise StoreError(f"store {self.path}: the disparity given for {key!r} is "
+                                     f"not the one its table was built from (valid pixels "
+                                     f"differ); rebuild the store if the file changed")
+                fill_mode1(table, d)
+            return table
         return self._run(key, fn)
 
     def __getitem__(self, key: str) -> ModeTable:

@@ -210,6 +210,12 @@ def collate_modes(tables: Sequence[ModeTable]) -> ModeBatch:
         if t.semantics != sem:
             raise ValueError(f"tables[{i}] has semantics {t.semantics!r}, tables[0] has "
                              f"{sem!r}; a batch needs one weight rule")
+    for i, t in enumerate(tables):
+        if t.num_kept and np.isnan(t.mu[t.offsets[:-1]]).any():
+            raise ValueError(f"tables[{i}] has no mode-1 means (a table read from a store "
+                             f"without its ground truth): read it with "
+                             f"store.read(key, crop=..., disparity=gt) or use "
+                             f"table.with_disparity(gt)")
     index = np.concatenate([t.index + b * H * W for b, t in enumerate(tables)])
     kps = np.concatenate([t.k for t in tables])
     offsets = np.zeros(kps.shape[0] + 1, np.int64)

@@ -141,6 +141,13 @@ def _pair(value, who: str) -> tuple[int, int] | None:
     return h, w
 
 
+def _with_mode1(table: ModeTable, gt: np.ndarray) -> ModeTable:
+    """``table`` (read from a store, so without mode-1 means) with them set to its
+    ground truth ``gt`` (the crop, as presented); carries no disparity."""
+    t = table.with_disparity(gt)
+    return ModeTable(t.valid, t.index, t.offsets, t.mu, t.count, t.params, None, check=False)
+
+
 def _scale_range(scale) -> tuple[float, float] | None:
     if scale is None:
         return None
@@ -549,6 +556,7 @@ class StereoModesDataset(torch.utils.data.Dataset):
                     raise StoreError(f"store {self.store_path}: the table of {gs.key!r} does "
                                      f"not match {gs.path} (valid pixels differ; the file "
                                      f"changed since the build?); rebuild the store")
+                table = _with_mode1(table, gt)
         gt = np.where(valid, gt, np.float32(0))
 
         lt = self._image_tensor(left[y0:y1, x0:x1])
