@@ -69,10 +69,17 @@ def _sample_from_provenance(key: str, prov: dict, root):
 
     from gtcompile.datasets import Sample
 
+    from gtcompile import _fs
+
     fields = dict(prov.get("sample") or {})
     source = prov.get("source") or key
-    root = Path(os.path.abspath(os.fspath(root)))
-    return Sample(key=key, path=root / source, dataset=fields.get("dataset") or "glob",
+    remote, where = _fs.split_root(root)
+    if remote:  # a root at a URL: the sample's path is the URL ROOT/<source>
+        root, path = where, _fs.join(where, source)
+    else:
+        root = Path(where)
+        path = root / source
+    return Sample(key=key, path=path, dataset=fields.get("dataset") or "glob",
                   view=fields.get("view") or "left", subset=fields.get("subset") or ".",
                   split=fields.get("split"), other_view_key=fields.get("other_view_key"),
                   sparse=bool(fields.get("sparse", False)), root=root)
@@ -229,9 +236,11 @@ def verify_store(path, *, sources=None, recluster: int = 3) -> VerifyReport:
     ----------
     path : path
         The store.
-    sources : path, optional
-        Dataset root the store was built from. Every sample's source must exist
-        with the recorded size and mtime, or else the recorded sha256; sources the
+    sources : path or URL, optional
+        Dataset root the store was built from (a local path, or an fsspec URL as
+        ``gtcompile build`` takes it). Every sample's source must exist with the
+        recorded size and mtime (at a URL: the stamp ``fs.info`` gives, see
+        ``docs/datasets.md``), or else the recorded sha256; sources the
         layout finds that the store lacks are reported; ``recluster`` samples are
         re-clustered and compared table for table.
     recluster : int
@@ -241,7 +250,7 @@ def verify_store(path, *, sources=None, recluster: int = 3) -> VerifyReport:
     -------
     VerifyReport
     """
-    from gtcompile.build import file_sha256
+    from gtcompile import _fs
 
     t0 = time.perf_counter()
     rep = VerifyReport(store=os.fspath(path))
@@ -264,24 +273,36 @@ def verify_store(path, *, sources=None, recluster: int = 3) -> VerifyReport:
             if not prov.get(k):
                 rep.problems.append(f"{k}: no provenance recorded")
         if sources is not None:
-            root = os.fspath(sources)
+            remote, root = _fs.split_root(sources)
+            if not remote:
+                root = os.fspath(sources) if not _fs.is_url(sources) else root
             for k in keys:
                 p = prov.get(k)
                 if not p:
                     continue
-                src = os.path.join(root, p.get("source") or k)
+                rel = p.get("source") or k
+                src = _fs.join(root, rel) if remote else os.path.join(root, rel)
                 rep.sources_checked += 1
                 try:
-                    st = os.stat(src)
-                except OSError:
+                    stamp = _fs.source_stamp(src)  # os.stat, or fs.info at a URL
+                except FileNotFoundError:
                     rep.problems.append(f"{k}: source {src} is missing")
                     continue
-                if st.st_size == p.get("size") and st.st_mtime_ns == p.get("mtime_ns"):
+                except OSError as e:
+                    if not remote:
+                        rep.problems.append(f"{k}: source {src} is missing")
+                    else:
+                        rep.problems.append(f"{k}: cannot reach source {src} ({e})")
+                    continue
+                if _fs.same_stamp(p, stamp):
                     continue
                 try:
-                    same = file_sha256(src) == p.get("sha256")
+                    same = _fs.source_sha256(src) == p.get("sha256")
                 except OSError as e:
                     rep.problems.append(f"{k}: cannot read source {src} ({e.strerror or e})")
+                    continue
+                except GtcompileError as e:  # an object at a URL that cannot be read
+                    rep.problems.append(f"{k}: cannot read source: {e}")
                     continue
                 if same:
                     rep.sources_touched += 1

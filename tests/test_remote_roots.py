@@ -425,3 +425,40 @@ def test_dask_builds_from_url_roots(mem, tmp_path):
                        scheduler=cluster.scheduler_address, batch_size=4)
         assert s.built == 8 and s.workers == 2
     _assert_same_store(tmp_path / "f.h5", local)
+
+
+# ------------------------------------------------------------------------ verify
+def test_verify_sources_at_a_url(mem, tmp_path):
+    from click.testing import CliRunner
+
+    from gtcompile.report import verify_store
+    from gtcompile_cli.main import main
+
+    tree = make_sceneflow(tmp_path / "sf", n=1, size=(16, 32), with_images=False)
+    url = _upload(mem, tree.root)
+    store = tmp_path / "s.zarr"
+    build(url, store, workers=1)
+    rep = verify_store(store, sources=url, recluster=2)
+    assert rep.ok, rep.problems
+    assert rep.sources_checked == 4 and rep.sources_touched == 0 and len(rep.reclustered) == 2
+    r = CliRunner().invoke(main, ["verify", str(store), "--sources", url])
+    assert r.exit_code == 0, r.output
+    keys = tree.keys(view="left")
+    touched, changed, gone = keys[0], keys[1], keys[2]
+    mem.pipe(_native(f"{url}/{touched}"), mem.cat_file(_native(f"{url}/{touched}")))
+    mem.pipe(_native(f"{url}/{changed}"), _pfm_bytes(tmp_path, tree.arrays[changed] * 2))
+    mem.rm(_native(f"{url}/{gone}"))
+    rep = verify_store(store, sources=url, recluster=0)
+    assert rep.sources_touched == 1
+    assert sorted(rep.problems) == sorted([
+        f"{changed}: source {url}/{changed} changed since the build (content hash "
+        f"differs; rebuild)",
+        f"{gone}: source {url}/{gone} is missing"])
+    r = CliRunner().invoke(main, ["verify", str(store), "--sources", url, "--recluster", "0"])
+    assert r.exit_code == 1 and "2 problem(s)" in r.output and f"{url}/{gone}" in r.output
+    # a source the store lacks is reported
+    mem.pipe(_native(f"{url}/{gone}"), b"")
+    mem.pipe(_native(f"{url}/Monkaa/disparity/a_rain_of_stones_x2/left/0099.pfm"),
+             _pfm_bytes(tmp_path, tree.arrays[keys[0]]))
+    rep = verify_store(store, sources=url, recluster=0)
+    assert any("1 source(s) under" in p and "0099.pfm" in p for p in rep.problems)
