@@ -73,11 +73,13 @@ def walk_rows(draw):
     W = draw(st.integers(1, 40))
     steps = st.sampled_from([0.0, 0.0, 0.5, -0.5, 3.0, -3.0, 2.5, 3.5, -3.5, 10.0, -10.0,
                              "up", "down", "hole", "nan", "edge"])
+    holes = draw(st.booleans())  # rows without holes take the vectorised step test
     rows = []
     for _ in range(H):
         v = draw(st.sampled_from([10.0, 13.0, 40.0, 189.0]))
         row = []
-        for s in draw(st.lists(steps, min_size=W, max_size=W)):
+        for s in draw(st.lists(steps if holes else steps.filter(lambda s: s not in (
+                "hole", "nan")), min_size=W, max_size=W)):
             if s == "hole":
                 row.append(draw(st.sampled_from([0.0, -2.0, float("inf"), float("-inf"),
                                                  192.0, 1e9])))
@@ -249,3 +251,19 @@ def test_row_slot_overflow_retry_gives_the_same_table(motorcycle, monkeypatch):
     for w, t in want.items():
         assert gtcompile.window_modes(motorcycle, window=w) == t
         assert gtcompile.window_modes(motorcycle, window=w, num_threads=1) == t
+
+
+def test_blocks_of_rows_give_the_same_table(motorcycle, monkeypatch):
+    from gtcompile.cluster import _dbscan
+
+    crop = motorcycle[100:160]
+    cases = [((1, 9), 1), ((3, 9), 1), ((1, 9), 3), ((3, 5), 2)]
+    want = {c: gtcompile.window_modes(crop, window=c[0], min_pts=c[1]) for c in cases}
+    W = crop.shape[1]
+    for rows in (1, 7):  # rows per block of the first try (4 mode slots per pixel)
+        monkeypatch.setattr(_dbscan, "_BLOCK_SLOTS", rows * (4 * W + 9))
+        for (window, min_pts), t in want.items():
+            for num_threads in (None, 1):
+                got = gtcompile.window_modes(crop, window=window, min_pts=min_pts,
+                                             num_threads=num_threads)
+                assert got == t, (window, min_pts, rows, num_threads)

@@ -360,52 +360,79 @@ def _slide_span(rowv, lo, hi, c, eps, rowcap, ry, npix, nmode, win, pix_x, pix_k
     return npix, nmode
 
 
+@njit(cache=True, nogil=True, error_model="numpy", inline="always")
+def _add_step(spans, ns, a, b):
+    """Add the centres ``a..b`` (ascending ``a``) to the merged intervals; returns ns."""
+    if ns > 0 and a <= spans[1, ns - 1] + 1:
+        if b > spans[1, ns - 1]:
+            spans[1, ns - 1] = b
+        return ns
+    spans[0, ns] = a
+    spans[1, ns] = b
+    return ns + 1
+
+
 @njit(cache=True, nogil=True, error_model="numpy")
-def _row_1d(d, max_disp, clean, valid, y, ry, n, eps, rowcap, smin, smax, ssum, scnt, sord,
-            pix_x, pix_k, mu_buf, cnt_buf, row_np, row_nm):
-    """One row of a 1-row window, min_pts = 1: clean the row, then visit only the
-    centres whose window holds a step > eps between consecutive valid values (the
-    step test of :func:`_row_steps`, as intervals instead of a per-pixel mark), with
-    the sliding sorted window of :func:`_slide_span`."""
+def _row_spans(d, max_disp, valid, y, c, eps, rowv, flags, spans):
+    """Clean row ``y`` into ``rowv`` (NaN at invalid pixels) and the valid mask, and
+    return the number of *edge spans*: merged intervals ``spans[:, s]`` of the
+    centres whose window holds a step > eps between consecutive valid values. A bad
+    step from valid column ``p`` to the next valid column ``j`` lies inside the
+    windows of the centres ``j - c .. p + c``."""
     W = d.shape[1]
-    c = n // 2
     nan = np.float32(np.nan)
-    for x in range(W):
-        v = d[y, x]
-        ok = v > 0 and v < max_disp
-        valid[y, x] = ok
-        clean[y, x] = v if ok else nan
-    npix = 0
-    nmode = 0
-    lo = -1
-    hi = -1
+    ninv = 0
+    for j in range(W):  # branch-free: vectorised
+        v = d[y, j]
+        ok = (v > 0) & (v < max_disp)  # False for NaN; inf fails the bound
+        valid[y, j] = ok
+        rowv[j] = v if ok else nan
+        ninv += 0 if ok else 1
+    ns = 0
+    if ninv == 0:
+        # no holes: consecutive valid values are neighbours, so the steps are
+        # flagged in a vectorised pass and the flags read eight at a time
+        flags[0] = 0
+        for j in range(1, W):
+            flags[j] = abs(np.float64(rowv[j]) - np.float64(rowv[j - 1])) > eps
+        nw = (W + 7) // 8
+        for j in range(W, nw * 8):
+            flags[j] = 0
+        words = flags[:nw * 8].view(np.uint64)
+        for k in range(nw):
+            if words[k] != 0:
+                for j in range(8 * k, 8 * k + 8):
+                    if flags[j] != 0:
+                        ns = _add_step(spans, ns, max(0, j - c), min(W - 1, j - 1 + c))
+        return ns
     p = -1
     pv = np.float64(0.0)
     for j in range(W):
-        v = clean[y, j]
+        v = rowv[j]
         if v != v:
             continue
         fv = np.float64(v)
         if p >= 0 and abs(fv - pv) > eps:
-            # the bad step p -> j lies in the windows of the centres j-c .. p+c
-            a = max(0, j - c)
-            b = min(W - 1, p + c)
-            if hi >= 0 and a <= hi + 1:
-                hi = max(hi, b)
-            else:
-                if hi >= 0:
-                    npix, nmode = _slide_span(clean[y], lo, hi, c, eps, rowcap, ry, npix,
-                                              nmode, smin, pix_x, pix_k, mu_buf, cnt_buf)
-                    if npix < 0:
-                        row_np[ry] = -1
-                        return
-                lo = a
-                hi = b
+            ns = _add_step(spans, ns, max(0, j - c), min(W - 1, p + c))
         p = j
         pv = fv
-    if hi >= 0:
-        npix, nmode = _slide_span(clean[y], lo, hi, c, eps, rowcap, ry, npix, nmode, smin,
-                                  pix_x, pix_k, mu_buf, cnt_buf)
+    return ns
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _row_1d(d, max_disp, valid, y, ry, n, eps, rowcap, rowv, flags, spans, win, pix_x,
+            pix_k, mu_buf, cnt_buf, row_np, row_nm):
+    """One row of a 1-row window, min_pts = 1: clean the row into the thread's row
+    buffer ``rowv`` and find its edge spans (:func:`_row_spans`: the step test of
+    :func:`_row_steps`, as intervals of centres); only those centres are clustered,
+    with the sliding sorted window of :func:`_slide_span`."""
+    c = n // 2
+    ns = _row_spans(d, max_disp, valid, y, c, eps, rowv, flags, spans)
+    npix = 0
+    nmode = 0
+    for s in range(ns):
+        npix, nmode = _slide_span(rowv, spans[0, s], spans[1, s], c, eps, rowcap, ry, npix,
+                                  nmode, win, pix_x, pix_k, mu_buf, cnt_buf)
         if npix < 0:
             row_np[ry] = -1
             return
@@ -565,67 +592,61 @@ def _prep_row(d, y, max_disp, clean, valid, c, eps, marks, links, with_marks):
 
 @njit(cache=True, nogil=True, error_model="numpy")
 def _one_row(d, max_disp, clean, valid, marks, links, prep, y, y0blk, m, n, eps, min_pts,
-             rowcap, pix_x, pix_k, mu_buf, cnt_buf, row_np, row_nm):
-    W = clean.shape[1]
-    cap = m * n
+             rowcap, f8, i8, f4, vals, core, flags, spans, pix_x, pix_k, mu_buf, cnt_buf,
+             row_np, row_nm):
     ry = y - y0blk
     if prep and min_pts <= 1:
         # 1-row windows read only their own row: clean it and visit its edge spans
-        smin = np.empty(cap, np.float64)
-        smax = np.empty(cap, np.float64)
-        ssum = np.empty(cap, np.float64)
-        scnt = np.empty(cap, np.int64)
-        sord = np.empty(cap, np.int64)
-        _row_1d(d, max_disp, clean, valid, y, ry, n, eps, rowcap, smin, smax, ssum, scnt, sord,
-                pix_x, pix_k, mu_buf, cnt_buf, row_np, row_nm)
+        _row_1d(d, max_disp, valid, y, ry, n, eps, rowcap, f4[0], flags, spans, f8[0], pix_x,
+                pix_k, mu_buf, cnt_buf, row_np, row_nm)
         return
     if prep:  # 1-row windows read only their own row: prepare it here
         _prep_row(d, y, max_disp, clean, valid, n // 2, eps, marks, links, False)
     if min_pts <= 1:
-        smin = np.empty(cap, np.float64)
-        smax = np.empty(cap, np.float64)
-        ssum = np.empty(cap, np.float64)
-        scnt = np.empty(cap, np.int64)
-        sord = np.empty(cap, np.int64)
-        _row_steps(clean, marks, links, y, ry, m, n, eps, rowcap, smin, smax, ssum, scnt,
-                   sord, pix_x, pix_k, mu_buf, cnt_buf, row_np, row_nm)
+        _row_steps(clean, marks, links, y, ry, m, n, eps, rowcap, f8[0], f8[1], f8[2], i8[0],
+                   i8[1], pix_x, pix_k, mu_buf, cnt_buf, row_np, row_nm)
     else:
-        colmin = np.empty(W, np.float32)
-        colmax = np.empty(W, np.float32)
-        vals = np.empty(cap, np.float32)
-        order = np.empty(cap, np.int64)
-        comp = np.empty(cap, np.int64)
-        core = np.empty(cap, np.bool_)
-        cfirst = np.empty(cap, np.int64)
-        csize = np.empty(cap, np.int64)
-        csum = np.empty(cap, np.float64)
-        _row_general(clean, y, ry, m, n, eps, min_pts, rowcap, colmin, colmax, vals, order,
-                     comp, core, cfirst, csize, csum, pix_x, pix_k, mu_buf, cnt_buf, row_np,
+        _row_general(clean, y, ry, m, n, eps, min_pts, rowcap, f4[0], f4[1], vals, i8[0],
+                     i8[1], core, i8[2], i8[3], f8[3], pix_x, pix_k, mu_buf, cnt_buf, row_np,
                      row_nm)
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _rows_strided(d, max_disp, clean, valid, marks, links, prep, y0, y1, t, S, m, n, eps,
+                  min_pts, rowcap, pix_x, pix_k, mu_buf, cnt_buf, row_np, row_nm):
+    """Rows ``y0 + t, y0 + t + S, ...`` below ``y1``, with one set of scratch (a few
+    hundred bytes, and a few row buffers of W values that stay in L1)."""
+    W = d.shape[1]
+    cap = m * n
+    f8 = np.empty((4, cap), np.float64)
+    i8 = np.empty((4, cap), np.int64)
+    f4 = np.empty((2, W), np.float32)
+    vals = np.empty(cap, np.float32)
+    core = np.empty(cap, np.bool_)
+    flags = np.empty((W + 7) // 8 * 8, np.uint8)
+    spans = np.empty((2, W), np.int64)
+    for y in range(y0 + t, y1, S):
+        _one_row(d, max_disp, clean, valid, marks, links, prep, y, y0, m, n, eps, min_pts,
+                 rowcap, f8, i8, f4, vals, core, flags, spans, pix_x, pix_k, mu_buf, cnt_buf,
+                 row_np, row_nm)
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
 def _rows_serial(d, max_disp, clean, valid, marks, links, prep, y0, y1, m, n, eps, min_pts,
                  rowcap, pix_x, pix_k, mu_buf, cnt_buf, row_np, row_nm, S=1):
-    for y in range(y0, y1):
-        _one_row(d, max_disp, clean, valid, marks, links, prep, y, y0, m, n, eps, min_pts,
-                 rowcap, pix_x, pix_k, mu_buf, cnt_buf, row_np, row_nm)
+    _rows_strided(d, max_disp, clean, valid, marks, links, prep, y0, y1, 0, 1, m, n, eps,
+                  min_pts, rowcap, pix_x, pix_k, mu_buf, cnt_buf, row_np, row_nm)
 
 
 @njit(cache=True, nogil=True, error_model="numpy", parallel=True)
 def _rows_parallel(d, max_disp, clean, valid, marks, links, prep, y0, y1, m, n, eps,
                    min_pts, rowcap, pix_x, pix_k, mu_buf, cnt_buf, row_np, row_nm, S):
     # Edge windows cluster between scenes' rows unevenly (an object in the middle of
-    # the image), so rows are dealt out interleaved: with the iteration space split
-    # into one contiguous chunk per thread, thread t of S gets rows t, t + S, ...
-    R = y1 - y0
-    q = (R + S - 1) // S
-    for i in prange(q * S):
-        y = y0 + (i % q) * S + i // q
-        if y < y1:
-            # each row allocates its own scratch (a few hundred bytes)
-            _one_row(d, max_disp, clean, valid, marks, links, prep, y, y0, m, n, eps,
-                     min_pts, rowcap, pix_x, pix_k, mu_buf, cnt_buf, row_np, row_nm)
+    # the image), so rows are dealt out interleaved: thread t of S gets rows
+    # t, t + S, ... (one prange iteration each, with its own scratch)
+    for t in prange(S):
+        _rows_strided(d, max_disp, clean, valid, marks, links, prep, y0, y1, t, S, m, n,
+                      eps, min_pts, rowcap, pix_x, pix_k, mu_buf, cnt_buf, row_np, row_nm)
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
@@ -641,30 +662,60 @@ def _prep_parallel(d, max_disp, clean, valid, c, eps, marks, links, with_marks):
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def _compact(y0, W, rowcap, pix_x, pix_k, mu_buf, cnt_buf, row_np, row_nm):
+def _compact_alloc(row_np, row_nm):
+    """Where each row's pixels and modes start in the flat arrays, and the arrays."""
     R = row_np.shape[0]
-    P = 0
-    M = 0
+    pstart = np.empty(R + 1, np.int64)
+    mstart = np.empty(R + 1, np.int64)
+    pstart[0] = 0
+    mstart[0] = 0
     for ry in range(R):
-        P += row_np[ry]
-        M += row_nm[ry]
+        pstart[ry + 1] = pstart[ry] + row_np[ry]
+        mstart[ry + 1] = mstart[ry] + row_nm[ry]
+    P = pstart[R]
+    M = mstart[R]
     index = np.empty(P, np.int64)
-    k = np.empty(P, np.int64)
+    offsets = np.empty(P + 1, np.int64)
+    offsets[P] = M
     mu = np.empty(M, np.float32)
     cnt = np.empty(M, np.uint16)
-    p = 0
-    q = 0
-    for ry in range(R):
+    return pstart, mstart, index, offsets, mu, cnt
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _compact_rows(t, S, y0, W, rowcap, pix_x, pix_k, mu_buf, cnt_buf, row_np, row_nm,
+                  pstart, mstart, index, offsets, mu, cnt):
+    """Copy rows ``t, t + S, ...`` of the block buffers into the flat arrays."""
+    for ry in range(t, row_np.shape[0], S):
+        p = pstart[ry]
+        q = mstart[ry]
+        yw = (y0 + ry) * W
         for i in range(row_np[ry]):
-            index[p] = (y0 + ry) * W + pix_x[ry, i]
-            k[p] = pix_k[ry, i]
-            p += 1
+            index[p + i] = yw + pix_x[ry, i]
+            offsets[p + i] = q
+            q += pix_k[ry, i]
+        q = mstart[ry]
         base = ry * rowcap
         for j in range(row_nm[ry]):
-            mu[q] = mu_buf[base + j]
-            cnt[q] = cnt_buf[base + j]
-            q += 1
-    return index, k, mu, cnt
+            mu[q + j] = mu_buf[base + j]
+            cnt[q + j] = cnt_buf[base + j]
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _compact_serial(y0, W, rowcap, pix_x, pix_k, mu_buf, cnt_buf, row_np, row_nm, S=1):
+    pstart, mstart, index, offsets, mu, cnt = _compact_alloc(row_np, row_nm)
+    _compact_rows(0, 1, y0, W, rowcap, pix_x, pix_k, mu_buf, cnt_buf, row_np, row_nm,
+                  pstart, mstart, index, offsets, mu, cnt)
+    return index, offsets, mu, cnt
+
+
+@njit(cache=True, nogil=True, error_model="numpy", parallel=True)
+def _compact_parallel(y0, W, rowcap, pix_x, pix_k, mu_buf, cnt_buf, row_np, row_nm, S):
+    pstart, mstart, index, offsets, mu, cnt = _compact_alloc(row_np, row_nm)
+    for t in prange(S):
+        _compact_rows(t, S, y0, W, rowcap, pix_x, pix_k, mu_buf, cnt_buf, row_np, row_nm,
+                      pstart, mstart, index, offsets, mu, cnt)
+    return index, offsets, mu, cnt
 
 
 def _scratch(name: str, size: int, dtype) -> np.ndarray:
@@ -701,7 +752,10 @@ def dbscan_modes(d: np.ndarray, max_disp: float, m: int, n: int, eps: float,
     md = np.float32(max_disp)
     with_marks = min_pts <= 1 and m > 1  # 1-row windows find their spans in the row pass
     valid = np.empty((H, W), np.bool_)
-    clean = _scratch("clean", H * W, np.float32).reshape(H, W)
+    # 1-row windows with min_pts = 1 clean each row into a per-thread row buffer
+    full = not (m == 1 and min_pts <= 1)
+    clean = _scratch("clean", H * W if full else 0, np.float32).reshape(
+        (H, W) if full else (0, 0))
     marks = _scratch("marks", H * W if with_marks else 0, np.uint8).reshape(
         (H, W) if with_marks else (0, 0))
     # 1-row windows prepare each row inside the row pass (one parallel region);
@@ -712,7 +766,9 @@ def dbscan_modes(d: np.ndarray, max_disp: float, m: int, n: int, eps: float,
     if not prep and H:
         (_prep_serial if serial else _prep_parallel)(d, md, clean, valid, n // 2, float(eps),
                                                      marks, links, with_marks)
-    drive = _rows_serial if serial else _rows_parallel
+    drive, compact = ((_rows_serial, _compact_serial) if serial
+                      else (_rows_parallel, _compact_parallel))
+    S = 1 if serial else max(1, numba.get_num_threads())
     # Each row owns `rowcap` mode slots: a few modes per pixel on average is far more
     # than real maps need; a row that could overflow flags itself and its block is
     # redone with room for every pixel to have `cap` modes.
@@ -730,21 +786,21 @@ def dbscan_modes(d: np.ndarray, max_disp: float, m: int, n: int, eps: float,
             row_np = np.zeros(R, np.int64)
             row_nm = np.zeros(R, np.int64)
             drive(d, md, clean, valid, marks, links, prep, y0, y1, m, n, float(eps),
-                  int(min_pts), rowcap, pix_x, pix_k, mu_buf, cnt_buf, row_np, row_nm,
-                  1 if serial else max(1, numba.get_num_threads()))
+                  int(min_pts), rowcap, pix_x, pix_k, mu_buf, cnt_buf, row_np, row_nm, S)
             if row_np.min() >= 0:
                 break
-        parts.append(_compact(y0, W, rowcap, pix_x, pix_k, mu_buf, cnt_buf, row_np, row_nm))
+        parts.append(compact(y0, W, rowcap, pix_x, pix_k, mu_buf, cnt_buf, row_np, row_nm, S))
         y0 = y1
     if not parts:  # H == 0
-        index, k = np.zeros(0, np.int64), np.zeros(0, np.int64)
+        index, offsets = np.zeros(0, np.int64), np.zeros(1, np.int64)
         mu, count = np.zeros(0, np.float32), np.zeros(0, np.uint16)
     elif len(parts) == 1:
-        index, k, mu, count = parts[0]
+        index, offsets, mu, count = parts[0]
     else:
-        index, k, mu, count = (np.concatenate([p[i] for p in parts]) for i in range(4))
-    offsets = np.zeros(index.shape[0] + 1, np.int64)
-    np.cumsum(k, out=offsets[1:])
+        index, mu, count = (np.concatenate([p[i] for p in parts]) for i in (0, 2, 3))
+        first = np.cumsum([0] + [p[2].shape[0] for p in parts])
+        offsets = np.concatenate([p[1][:-1] + f for p, f in zip(parts, first)]
+                                 + [first[-1:]])
     return valid, index, offsets, mu, count
 
 
