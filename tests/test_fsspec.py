@@ -5,6 +5,7 @@ into URLs with the local build, and the lease lock that replaces flock on object
 storage is checked for exclusion, expiry and take-over."""
 from __future__ import annotations
 
+import hashlib
 import os
 import uuid
 
@@ -150,6 +151,7 @@ def test_write_part_takes_samples_encoded_in_advance(mem, tmp_path, where):
     """What a Dask task does: compress each table as it is computed, write the part
     from the compressed chunks; the part reads back like one written from tables."""
     from gtcompile.store import chunk_codec, encode_sample
+    from gtcompile.store._parts import ChunkCodec
 
     tables = _tables(4)
     path = _url() if where == "memory" else str(tmp_path / "s.zarr")
@@ -163,8 +165,8 @@ def test_write_part_takes_samples_encoded_in_advance(mem, tmp_path, where):
         assert r.keys() == sorted(tables) and r.verify_all() == {}
         assert all(_same(r[k], tables[k]) and r.provenance(k) == {"k": k} for k in tables)
     wrong = [encode_sample("x", tables[sorted(tables)[0]], {}, PARAMS,
-                           codec=chunk_codec("hdf5"))]
-    with pytest.raises(ValueError, match="compressed for gzip"):
+                           codec=ChunkCodec("zstd", 1, 4096))]
+    with pytest.raises(ValueError, match="compressed for zstd/4096"):
         write_part(path, "bad", wrong, PARAMS)
     with pytest.raises(ValueError, match="appears twice"):
         write_part(path, "dup", enc[:1] + [(enc[0].key, tables[enc[0].key], {})], PARAMS)
@@ -344,8 +346,11 @@ def test_local_build_into_a_memory_store_and_resume(mem, tmp_path):
     gtcompile.io.write_pfm(tree.path(key), tree.arrays[key] + 7.0)     # changed
     s = build(tree.root, url, dataset="sceneflow", workers=1)
     assert s.rebuilt == 1 and s.skipped == 7
-    with open_store(url) as r:
-        assert not _same(r[key], expected[key])
+    with open_store(url) as r:  # rebuilt: the new map's table and file hash
+        new = gtcompile.io.read_disparity(tree.path(key))
+        assert r.read(key, disparity=new) == gtcompile.window_modes(new)
+        assert r.provenance(key)["sha256"] == hashlib.sha256(
+            tree.path(key).read_bytes()).hexdigest()
         old_parts = set(r._state["parts"])
     # --overwrite with other parameters: a new store in place, the old parts deleted
     s = build(tree.root, url, dataset="sceneflow", workers=1, window=(1, 5), overwrite=True)

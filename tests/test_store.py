@@ -480,10 +480,11 @@ def _data_chunk(spath: Path, fmt: str):
         return shard, int(index[0, 0] + index[0, 1] // 2), len(raw) - 10
     import h5py
 
-    with h5py.File(spath, "r") as f:
+    with h5py.File(spath, "r") as f:  # zstd frames in a contiguous dataset
         part = next(iter(f["parts"]))
-        ci = f[f"parts/{part}/data"].id.get_chunk_info(0)
-        return spath, int(ci.byte_offset + ci.size // 2), None
+        base = f[f"parts/{part}/data"].id.get_offset()
+        o, n = f[f"parts/{part}/index"][0]
+        return spath, int(base + o + n // 2), None
 
 
 def test_verify_detects_flipped_bytes(spath, fmt):
@@ -888,7 +889,8 @@ def test_close_auto_compacts_only_over_the_file_budget(tmp_path):
 
 
 def test_parts_are_aligned_plain_readable_and_compaction_copies_chunks(spath, fmt):
-    """Direct-written chunks read back through plain zarr-python / h5py as the samples'
+    """Direct-written chunks read back through plain zarr-python (or h5py plus any zstd
+    decoder) as the samples
     segments (each on a chunk boundary, zero padded); compaction moves the stored
     chunks unchanged (no re-encoding) and the result still decodes to the tables."""
     import h5py
@@ -913,8 +915,12 @@ def test_parts_are_aligned_plain_readable_and_compaction_copies_chunks(spath, fm
     if fmt == "zarr":
         whole = np.asarray(zarr.open_array(str(spath / "parts" / name), mode="r")[:])
     else:
+        from numcodecs import Zstd
+
         with h5py.File(spath, "r", locking=False) as f:  # the store has it open too
-            whole = f[f"parts/{name}/data"][:]
+            frames, index = f[f"parts/{name}/data"][:], f[f"parts/{name}/index"][:]
+            whole = np.concatenate([np.frombuffer(Zstd().decode(frames[o:o + n]), np.uint8)
+                                    for o, n in index])
     assert meta.aligned and whole.shape[0] == meta.nbytes == entry["nbytes"]
     c = meta.chunk_bytes
     for slot, k in enumerate(meta.keys):

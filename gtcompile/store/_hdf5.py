@@ -5,8 +5,10 @@ Layout (see ``docs/format.md``)::
     store.h5                   consolidated file, never modified in place:
         attrs: gtcompile_format, format_version, generation
         /manifest              uint8 dataset: the state (JSON, UTF-8)
-        /parts/<name>/data     uint8 (nbytes,), chunks of chunk_bytes, deflate (written as
-                               compressed chunks; older parts: gzip + fletcher32)
+        /parts/<name>/data     uint8, contiguous: the part's zstd frames back to back
+                               (attrs codec="zstd", chunk_bytes, length); parts of
+                               early writers: chunked, deflate
+        /parts/<name>/index    uint64 (n_chunks, 2): offset and size of each frame
         /parts/<name>/meta     uint8 dataset: the part metadata (JSON, UTF-8)
     store.h5.lock              the writer's flock (removed when the writer closes)
     store.h5.parts/            sidecar, only while a build runs (or after a crash):
@@ -37,6 +39,7 @@ from gtcompile.store import _fsutil
 from gtcompile.store._codec import CorruptData
 from gtcompile.store._lock import WriteLock
 from gtcompile.store._parts import CHUNK_BYTES, PartMissing, read_ranges
+from gtcompile.store._zarr import ZarrPartReader
 
 __all__ = ["Hdf5Backend"]
 
@@ -92,6 +95,65 @@ class Hdf5PartReader:
         return read_ranges(ranges, self.chunk, self.length, self._span)
 
     def close(self) -> None:
+        owner, self._owner = self._owner, None
+        if owner is not None:
+            try:
+                owner.close()
+            except Exception:
+                pass
+
+
+class Hdf5FramePartReader(ZarrPartReader):
+    """Byte ranges of a part stored as zstd frames: ``/parts/<name>/data`` (contiguous,
+    unfiltered uint8) holds the frames back to back -- byte for byte the inner chunks a
+    Zarr part holds -- and ``/parts/<name>/index`` their ``(offset, size)`` rows. Reads
+    are one ``pread`` at the dataset's offset in the file plus zstd decoding (the Zarr
+    reader's fast path), with none of HDF5's per-selection cost."""
+
+    def __init__(self, group, where: str, owner=None):  # noqa: D107 (no super().__init__)
+        data = group["data"]
+        try:
+            self.chunk = int(data.attrs["chunk_bytes"])
+            self.length = int(data.attrs["length"])
+            index = np.asarray(group["index"][()], dtype="<u8")
+        except (KeyError, ValueError, TypeError, OSError) as e:
+            raise CorruptData(f"{where}: frame part attributes cannot be read ({e})") from None
+        self.n_chunks = -(-self.length // self.chunk) if self.chunk > 0 else -1
+        self._nbytes = int(data.shape[0])
+        if (self.chunk < 1 or index.shape != (self.n_chunks, 2)
+                or np.any(index[:, 0] + index[:, 1] > self._nbytes)):
+            raise CorruptData(f"{where}: the frame index does not match the data")
+        self._base = data.id.get_offset() if self._nbytes else 0
+        if self._base is None:
+            raise CorruptData(f"{where}: its data are not stored contiguously")
+        self.fast = True
+        self.path = Path(group.file.filename)
+        self.shard_path = where
+        # the file HDF5 has open (not a new open of the path, which a consolidation may
+        # have replaced since): the dataset offset belongs to that file
+        self._fd = os.dup(group.file.id.get_vfd_handle())
+        self._index = index
+        self._zarr = None
+        self._zstd = None
+        self._owner = owner
+
+    def _open(self) -> int:
+        if self._fd is None:
+            raise PartMissing(f"{self.shard_path} (reader closed)")
+        return self._fd
+
+    def _size(self) -> int:
+        return self._nbytes
+
+    def _pread(self, n: int, offset: int) -> bytes:
+        n = max(0, min(n, self._nbytes - offset))
+        return os.pread(self._open(), n, self._base + offset)
+
+    def _load_index(self) -> np.ndarray:
+        return self._index
+
+    def close(self) -> None:
+        super().close()
         owner, self._owner = self._owner, None
         if owner is not None:
             try:
@@ -284,26 +346,26 @@ class Hdf5Backend:
 
     # -- parts -----------------------------------------------------------------
     def write_part(self, name: str, chunks, meta: dict, codec) -> dict:
-        """Write an immutable part into the sidecar from its compressed chunks (zlib
-        streams made by ``codec``, a gzip :class:`~gtcompile.store._parts.ChunkCodec`),
-        stored as they are (``write_direct_chunk``) into a dataset whose filter is
-        deflate: any HDF5 reader decompresses them."""
+        """Write an immutable part into the sidecar from its compressed chunks (zstd
+        frames made by ``codec``, a zstd :class:`~gtcompile.store._parts.ChunkCodec`):
+        the frames back to back in a contiguous dataset plus their index (see
+        :class:`Hdf5FramePartReader`)."""
         h5py = _h5py()
-        if codec.kind != "gzip":
-            raise ValueError(f"an HDF5 part needs gzip chunks, got {codec!r}")
+        if codec.kind != "zstd":
+            raise ValueError(f"an HDF5 part needs zstd chunks, got {codec!r}")
         self.side.mkdir(exist_ok=True)
         final = self.side / f"{name}.h5"
         tmp = self.side / f".tmp-{name}-{uuid.uuid4().hex[:8]}.h5"
-        n = len(chunks) * codec.chunk
+        sizes = np.array([len(c) for c in chunks], dtype="<u8")
+        index = np.stack([np.cumsum(sizes) - sizes, sizes], axis=1).astype("<u8")
         try:
             with h5py.File(tmp, "w", locking=False) as f:
                 g = f.create_group(f"parts/{name}")
-                d = g.create_dataset("data", shape=(n,), dtype=np.uint8,
-                                     chunks=(codec.chunk,), maxshape=(None,),
-                                     compression="gzip", compression_opts=codec.level)
-                write = d.id.write_direct_chunk
-                for i, c in enumerate(chunks):
-                    write((i * codec.chunk,), c)
+                d = g.create_dataset("data", data=np.frombuffer(b"".join(chunks), np.uint8))
+                d.attrs["codec"] = "zstd"
+                d.attrs["chunk_bytes"] = codec.chunk
+                d.attrs["length"] = len(chunks) * codec.chunk
+                g.create_dataset("index", data=index.reshape(-1, 2))
                 _json_dataset(g, "meta", json.dumps(meta, separators=(",", ":")).encode())
             fd = os.open(tmp, os.O_RDONLY)
             try:
@@ -321,30 +383,29 @@ class Hdf5Backend:
 
     def raw_chunks(self, name: str, entry: dict, codec, spans) -> list | None:
         """The stored (compressed) chunks ``c0:c1`` of each ``(c0, c1)`` in ``spans`` of a
-        part, if they are interchangeable with what ``codec`` writes (deflate only, same
-        chunk size), else None (the caller decodes and re-encodes)."""
-        h5py = _h5py()
+        part, if they are interchangeable with what ``codec`` writes (zstd frames of
+        the same chunk size), else None (the caller decodes and re-encodes)."""
         g, f = self._open_group(name, entry)
         try:
             d = g["data"]
-            plist = d.id.get_create_plist()
-            filters = [plist.get_filter(i)[0] for i in range(plist.get_nfilters())]
-            if (codec.kind != "gzip" or d.chunks != (codec.chunk,)
-                    or filters != [h5py.h5z.FILTER_DEFLATE]):
-                return None
-            out = []
-            for c0, c1 in spans:
-                got = []
-                for i in range(c0, c1):
-                    try:
-                        mask, raw = d.id.read_direct_chunk((i * codec.chunk,))
-                    except (OSError, KeyError, ValueError):
-                        return None  # unallocated chunk (fill value): re-encode
-                    if mask:
-                        return None
-                    got.append(bytes(raw))
-                out.append(tuple(got))
-            return out
+            if "index" in g:  # zstd frames
+                if codec.kind != "zstd" or int(d.attrs.get("chunk_bytes", -1)) != codec.chunk:
+                    return None
+                index = np.asarray(g["index"][()], dtype=np.int64)
+                out = []
+                for c0, c1 in spans:
+                    if not 0 <= c0 <= c1 <= index.shape[0]:
+                        raise CorruptData(f"{g.file.filename}:/parts/{name}: chunks "
+                                          f"{c0}:{c1} are not in the part")
+                    if c1 == c0:
+                        out.append(())
+                        continue
+                    start = int(index[c0, 0])
+                    blob = np.asarray(d[start:int(index[c1 - 1, 0] + index[c1 - 1, 1])])
+                    out.append(tuple(bytes(blob[int(o) - start:int(o + n) - start])
+                                     for o, n in index[c0:c1]))
+                return out
+            return None  # a chunked (deflate) part of an early writer: re-encode
         except KeyError:
             raise CorruptData(f"{g.file.filename}:/parts/{name} has no data") from None
         finally:
@@ -399,7 +460,15 @@ class Hdf5Backend:
             if f is not None:
                 f.close()
             raise CorruptData(f"{g.file.filename}:/parts/{name} has no data") from None
-        return Hdf5PartReader(dset, f"{g.file.filename}:/parts/{name}", owner=f)
+        where = f"{g.file.filename}:/parts/{name}"
+        if "index" in g:
+            try:
+                return Hdf5FramePartReader(g, where, owner=f)
+            except BaseException:
+                if f is not None:
+                    f.close()
+                raise
+        return Hdf5PartReader(dset, where, owner=f)
 
     def remove_parts(self, entries: dict) -> None:
         for name, entry in entries.items():

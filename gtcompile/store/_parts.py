@@ -9,7 +9,6 @@ from __future__ import annotations
 import bisect
 import datetime as _dt
 import json
-import zlib
 from typing import Callable, NamedTuple, Sequence
 
 import numpy as np
@@ -30,18 +29,17 @@ CHUNK_BYTES = 65536
 #: partial reads: a 288-row crop of a 540x960 map decodes a little more than half
 #: its chunks; smaller chunks cost more to compress than they save a crop).
 WRITE_CHUNK_BYTES = 32768
-#: zstd level of the Zarr backend, gzip level of the HDF5 backend (fast levels: the
-#: noise-like low mantissa bytes gain nothing from slower ones).
+#: zstd level of both backends (a fast level: the noise-like low mantissa bytes gain
+#: nothing from slower ones).
 ZSTD_LEVEL = 1
-GZIP_LEVEL = 1
 
 
 class ChunkCodec:
     """How a backend compresses one chunk of a part (picklable, cheap to send).
 
-    ``kind`` ``"zstd"`` (Zarr: a zstd frame with its content checksum, what the Zarr v3
-    ``zstd`` codec writes) or ``"gzip"`` (HDF5: a zlib stream, what the HDF5 deflate
-    filter writes); ``chunk`` uncompressed bytes per chunk. Every sample's segment
+    ``kind`` ``"zstd"``, the only one: a zstd frame with its content checksum, what
+    the Zarr v3 ``zstd`` codec writes (the HDF5 backend stores the same frames);
+    ``chunk`` uncompressed bytes per chunk. Every sample's segment
     starts on a chunk boundary, so its chunks can be compressed on their own (in a
     worker, before the part exists) and copied between parts without re-encoding.
     """
@@ -49,8 +47,8 @@ class ChunkCodec:
     __slots__ = ("kind", "level", "chunk", "_z")
 
     def __init__(self, kind: str, level: int, chunk: int = WRITE_CHUNK_BYTES):
-        if kind not in ("zstd", "gzip"):
-            raise ValueError(f"chunk codec kind must be 'zstd' or 'gzip', got {kind!r}")
+        if kind != "zstd":
+            raise ValueError(f"chunk codec kind must be 'zstd', got {kind!r}")
         if int(chunk) < 1:
             raise ValueError(f"chunk must be >= 1 bytes, got {chunk!r}")
         self.kind, self.level, self.chunk = kind, int(level), int(chunk)
@@ -77,15 +75,11 @@ class ChunkCodec:
         n = segment.shape[0]
         full = n // c
         out = []
-        if self.kind == "zstd":
-            if self._z is None:
-                from numcodecs import Zstd
+        if self._z is None:
+            from numcodecs import Zstd
 
-                self._z = Zstd(level=self.level, checksum=True)
-            enc = self._z.encode
-        else:
-            lvl = self.level
-            enc = lambda b: zlib.compress(b, lvl)  # noqa: E731
+            self._z = Zstd(level=self.level, checksum=True)
+        enc = self._z.encode
         mv = memoryview(np.ascontiguousarray(segment, np.uint8))
         for i in range(full):
             out.append(bytes(enc(mv[i * c:(i + 1) * c])))

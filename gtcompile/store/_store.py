@@ -34,7 +34,7 @@ from gtcompile.store._codec import (CorruptData, _clip_crop, decode_num_modes, d
                                     fill_mode1, sample_checksum)
 from gtcompile.store._hdf5 import Hdf5Backend
 from gtcompile.store._keys import validate_key, validate_part_id
-from gtcompile.store._parts import (GZIP_LEVEL, ZSTD_LEVEL, ChunkCodec, EncodedSample,
+from gtcompile.store._parts import (ZSTD_LEVEL, ChunkCodec, EncodedSample,
                                     PartMeta, PartMissing, assemble_part, check_provenance,
                                     check_version, encode_sample, now_iso)
 from gtcompile.store._remote import HDF5_URL_MESSAGE, RemoteZarrBackend, parse_location
@@ -58,7 +58,7 @@ def chunk_codec(kind: str) -> ChunkCodec:
     if kind == "zarr":
         return ChunkCodec("zstd", ZSTD_LEVEL)
     if kind == "hdf5":
-        return ChunkCodec("gzip", GZIP_LEVEL)
+        return ChunkCodec("zstd", ZSTD_LEVEL)
     raise ValueError(f"backend must be 'zarr' or 'hdf5', got {kind!r}")
 
 

@@ -167,19 +167,21 @@ class ZarrPartReader:
             self._index = index
         return self._index
 
-    def _decode_into(self, i: int, raw, out: np.ndarray) -> None:
+    def _decode_into(self, i: int, raw, out: np.ndarray, n: int = 1) -> None:
+        """Decode the ``n`` frames in ``raw`` (chunks ``i:i+n``) into ``out``."""
         if self._zstd is None:
             from numcodecs import Zstd
 
             self._zstd = Zstd()
+        what = f"chunk {i}" if n == 1 else f"chunks {i}:{i + n}"
         try:
             data = self._zstd.decode(raw)
         except Exception as e:  # numcodecs raises RuntimeError on bad frames
-            raise CorruptData(f"chunk {i} of {self.shard_path} does not decompress "
+            raise CorruptData(f"{what} of {self.shard_path} does not decompress "
                               f"({e})") from None
-        if len(data) != self.chunk:  # (decode(out=) would not tell a short frame)
-            raise CorruptData(f"chunk {i} of {self.shard_path} decompresses to "
-                              f"{len(data)} bytes, expected {self.chunk}")
+        if len(data) != n * self.chunk:  # (decode(out=) would not tell a short frame)
+            raise CorruptData(f"{what} of {self.shard_path} decompress to "
+                              f"{len(data)} bytes, expected {n * self.chunk}")
         out[:] = np.frombuffer(data, np.uint8)
 
     def _span_fast(self, c0: int, c1: int) -> np.ndarray:
@@ -194,17 +196,13 @@ class ZarrPartReader:
         present = offs != _MAX_U64
         contiguous = bool(present.all()) and (c1 - c0 == 1 or bool(
             np.all(offs[1:] == offs[:-1] + sizes[:-1])))
-        if contiguous:
+        if contiguous:  # one read, one decode call: zstd decodes concatenated frames
             start = int(offs[0])
             total = int(offs[-1] + sizes[-1]) - start
-            raw = memoryview(self._pread(total, start))
+            raw = self._pread(total, start)
             if len(raw) != total:
                 raise CorruptData(f"{self.shard_path} is shorter than its index says")
-            pos = 0
-            for j in range(c1 - c0):
-                nb = int(sizes[j])
-                self._decode_into(c0 + j, raw[pos:pos + nb], out[j * ch:(j + 1) * ch])
-                pos += nb
+            self._decode_into(c0, raw, out, c1 - c0)
         else:
             for j in range(c1 - c0):
                 view = out[j * ch:(j + 1) * ch]
