@@ -360,12 +360,13 @@ def test_local_build_into_a_memory_store_and_resume(mem, tmp_path):
         assert not old_parts & set(r._state["parts"])
     root = "/" + url.split("://", 1)[1]
     assert not any(mem.exists(f"{root}/parts/{p}") for p in old_parts)
-    # dataset roots are local: a file:// root works, a remote one is refused clearly
+    # a file:// root is the local one; a missing remote root is a clear error (remote
+    # roots themselves: tests/test_remote_roots.py)
     s = build(tree.root.as_uri(), tmp_path / "f.zarr", dataset="sceneflow", workers=1)
     assert s.built == 8
     from gtcompile.errors import DatasetLayoutError
 
-    with pytest.raises(DatasetLayoutError, match="sources are read from local paths; mount"):
+    with pytest.raises(DatasetLayoutError, match="memory://somewhere/sf' does not exist"):
         build("memory://somewhere/sf", tmp_path / "g.zarr", dataset="sceneflow")
 
 

@@ -43,7 +43,7 @@ import numpy as np
 from gtcompile.table import ModeTable, TableParams
 
 __all__ = ["SampleMeta", "CorruptData", "encode_table", "decode_table", "decode_num_modes",
-           "sample_checksum", "segment_layout", "fill_mode1"]
+           "sample_checksum", "segment_checksum", "segment_layout", "fill_mode1"]
 
 
 Fetch = Callable[[Sequence[tuple[int, int]]], list]
@@ -95,28 +95,22 @@ def _row_undelta(d: np.ndarray, ptr: np.ndarray) -> np.ndarray:
     return cs - np.repeat(base, np.diff(ptr))
 
 
-def sample_checksum(table: ModeTable) -> str:
-    """Stable checksum of what the store keeps of a table (what :meth:`Store.verify`
-    compares).
-
-    BLAKE2b (128 bit, hex) over the shape and the canonical little-endian bytes of
-    ``valid`` (bit-packed per row), ``index`` (int64), ``offsets`` (int64), the means
-    of modes 2.. (float32 bit patterns, so NaN payloads and -0.0 count; mode 1's mean
-    is the ground truth, not stored, so not hashed) and ``count`` (uint16).
-    Independent of the params, the disparity and the storage layout.
-    """
-    h = hashlib.blake2b(digest_size=16)
-    H, W = table.shape
-    h.update(b"gtcompile-table-v2")
-    h.update(np.array([H, W, table.num_kept, table.num_mode_entries], "<i8").tobytes())
-    h.update(np.packbits(table.valid, axis=1).tobytes())
-    h.update(np.ascontiguousarray(table.index, "<i8").tobytes())
-    h.update(np.ascontiguousarray(table.offsets, "<i8").tobytes())
-    rest = np.ones(table.num_mode_entries, bool)
-    rest[table.offsets[:-1]] = False
-    h.update(np.ascontiguousarray(table.mu[rest], np.float32).view("<u4").tobytes())
-    h.update(np.ascontiguousarray(table.count, "<u2").tobytes())
+def segment_checksum(segment) -> str:
+    """Checksum of a sample's segment (what :meth:`Store.verify` compares): BLAKE2b,
+    128 bit, hex, over ``b"gtcompile-segment-v2"`` and the segment's bytes."""
+    h = hashlib.blake2b(b"gtcompile-segment-v2", digest_size=16)
+    h.update(memoryview(np.ascontiguousarray(segment, np.uint8)))
     return h.hexdigest()
+
+
+def sample_checksum(table: ModeTable) -> str:
+    """Stable checksum of what the store keeps of a table: :func:`segment_checksum` of
+    its segment. It covers ``valid``, ``index``, ``offsets``, ``count`` and the means
+    of modes 2.. bit for bit (NaN payloads and -0.0 count); mode 1's mean is the
+    ground truth, not stored, so not covered. Independent of the params, the
+    disparity, the backend and the chunking.
+    """
+    return segment_checksum(encode_table(table)[0])
 
 
 def encode_table(table: ModeTable) -> tuple[np.ndarray, SampleMeta]:

@@ -14,7 +14,7 @@ from typing import Callable, NamedTuple, Sequence
 import numpy as np
 
 from gtcompile.errors import StoreCorruptError, StoreFormatError
-from gtcompile.store._codec import SampleMeta, encode_table, sample_checksum
+from gtcompile.store._codec import SampleMeta, encode_table, segment_checksum
 from gtcompile.store._keys import validate_key
 from gtcompile.table import FORMAT_VERSION, ModeTable, TableParams
 
@@ -167,7 +167,7 @@ def encode_sample(key, table, provenance, params: TableParams, *,
                          f"but the store holds tables built with {params.to_dict()}")
     provenance = check_provenance(key, provenance)
     segment, meta = encode_table(table)
-    checksum = sample_checksum(table)
+    checksum = segment_checksum(segment)
     if codec is None:
         return EncodedSample(key, segment, meta, checksum, provenance)
     return EncodedSample(key, None, meta, checksum, provenance, codec.encode(segment),

@@ -31,7 +31,7 @@ import numpy as np
 from gtcompile.errors import StoreCorruptError, StoreError, StoreFormatError
 from gtcompile.cluster import valid_mask
 from gtcompile.store._codec import (CorruptData, _clip_crop, decode_num_modes, decode_table,
-                                    fill_mode1, sample_checksum)
+                                    fill_mode1, segment_checksum)
 from gtcompile.store._hdf5 import Hdf5Backend
 from gtcompile.store._keys import validate_key, validate_part_id
 from gtcompile.store._parts import (ZSTD_LEVEL, ChunkCodec, EncodedSample,
@@ -475,15 +475,17 @@ class Store:
         checksum (written at commit time) and the table invariants hold."""
         def fn(meta, slot, reader):
             sm = meta.samples[slot]
-            try:
-                table = decode_table(reader.read, meta.offset[slot], sm, self._params, None,
-                                     check=True)
-            except (ValueError, IndexError) as e:
-                raise CorruptData(f"decoded table breaks an invariant ({e})") from None
-            got = sample_checksum(table)
+            off = meta.offset[slot]
+            seg = reader.read([(off, off + sm.nbytes)])[0]
+            got = segment_checksum(seg)
             if got != meta.checksum[slot]:
                 raise CorruptData(f"checksum mismatch: stored {meta.checksum[slot]}, the "
                                   f"data give {got}")
+            try:
+                decode_table(lambda ranges: [seg[a:b] for a, b in ranges], 0, sm,
+                             self._params, None, check=True)
+            except (ValueError, IndexError) as e:
+                raise CorruptData(f"decoded table breaks an invariant ({e})") from None
         self._run(key, fn)
 
     def verify_all(self, keys: Iterable[str] | None = None) -> dict[str, str]:
