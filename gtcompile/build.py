@@ -338,6 +338,11 @@ def _failure(sample, exc: BaseException) -> SampleResult:
     return SampleResult(key=sample.key, path=path, error=msg)
 
 
+#: Local sources up to this size are read into memory once, hashed and decoded from
+#: those bytes (a 540x960 PFM is 2 MB); larger ones are hashed in a streaming pass.
+_READ_WHOLE = 256 << 20
+
+
 def process_sample(sample, params: TableParams, *, root=None, expect_sha256: str | None = None,
                    num_threads: int | None = None, options: dict | None = None,
                    codec=None) -> SampleResult:
@@ -381,7 +386,12 @@ def process_sample(sample, params: TableParams, *, root=None, expect_sha256: str
     else:
         try:
             st = os.stat(path)
-            sha = file_sha256(path)
+            if st.st_size <= _READ_WHOLE:  # read once, for the hash and the decoding
+                with open(path, "rb") as f:
+                    data = f.read()
+                sha = hashlib.sha256(data).hexdigest()
+            else:
+                sha = file_sha256(path)
         except OSError as e:
             return _failure(sample, e)
         size, mtime_ns, stamp = int(st.st_size), int(st.st_mtime_ns), None

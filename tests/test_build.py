@@ -104,7 +104,10 @@ class _NoClustering:
 
 # --------------------------------------------------------------- basic correctness
 @pytest.mark.parametrize("fmt", FORMATS)
-def test_build_equals_oracle_and_records_provenance(sf, tmp_path, fmt):
+@pytest.mark.parametrize("whole", [True, False], ids=["read-once", "streamed-hash"])
+def test_build_equals_oracle_and_records_provenance(sf, tmp_path, fmt, whole, monkeypatch):
+    if not whole:  # sources above the read-once size are hashed in a separate pass
+        monkeypatch.setattr(gbuild, "_READ_WHOLE", 0)
     store = tmp_path / f"s{SUFFIX[fmt]}"
     summary = _build(sf, store)
     expected = oracle_tables(sf.root)
