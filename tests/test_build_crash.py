@@ -82,7 +82,7 @@ def test_kill9_repeatedly_then_resume(tmp_path, fmt, workers):
     from gtcompile.build import build
     from gtcompile.errors import StoreLockedError
 
-    tree = make_sceneflow(tmp_path / "sf", n=16, size=(128, 224), views=("left",),
+    tree = make_sceneflow(tmp_path / "sf", n=64, size=(160, 288), views=("left",),
                           with_images=False)
     n = len(tree.keys())
     suffix = ".zarr" if fmt == "zarr" else ".h5"
