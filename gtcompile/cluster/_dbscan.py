@@ -152,6 +152,46 @@ def _cluster_window(vals, nv, ci, eps, min_pts, order, comp, core, cfirst, csize
 
 
 @njit(cache=True, nogil=True, error_model="numpy", inline="always")
+def _merge_segments(smin, smax, ssum, scnt, sord, nseg, cseg, cx, eps, out_mu, out_cnt,
+                    out_at):
+    """Clusters of ``nseg`` connected segments (value ranges ``[smin, smax]``, sums and
+    counts; segment ``cseg`` holds the centre, of value ``cx``): the unions of
+    segments whose ranges overlap or lie within eps, by an interval merge over the
+    segments sorted by their min. Writes mode 1 (the centre's cluster, at the
+    centre's value) and the other clusters in ascending order (disjoint ranges, so
+    ascending mean) from ``out_at``; returns K."""
+    # segments by ascending min (a handful of indices)
+    _insertion_argsort(smin, sord, nseg)
+    # interval merge; the centre's cluster is written first
+    K = 1
+    i = 0
+    while i < nseg:
+        hi = smax[sord[i]]
+        tot = 0.0
+        cnt = 0
+        own = False
+        j = i
+        while j < nseg and smin[sord[j]] - hi <= eps:
+            sj = sord[j]
+            if smax[sj] > hi:
+                hi = smax[sj]
+            tot += ssum[sj]
+            cnt += scnt[sj]
+            if sj == cseg:
+                own = True
+            j += 1
+        if own:
+            out_mu[out_at] = cx
+            out_cnt[out_at] = cnt
+        else:
+            out_mu[out_at + K] = np.float32(tot / cnt)
+            out_cnt[out_at + K] = cnt
+            K += 1
+        i = j
+    return K
+
+
+@njit(cache=True, nogil=True, error_model="numpy", inline="always")
 def _window_segments(clean, y, x, ya, yb, xa, xb, eps, smin, smax, ssum, scnt, sord,
                      out_mu, out_cnt, out_at):
     """Slow path for min_pts = 1, without sorting the values.
@@ -206,35 +246,8 @@ def _window_segments(clean, y, x, ya, yb, xa, xb, eps, smin, smax, ssum, scnt, s
             ssum[nseg] = tot
             scnt[nseg] = cnt
             nseg += 1
-    # segments by ascending min (a handful of indices)
-    _insertion_argsort(smin, sord, nseg)
-    # interval merge; the centre's cluster is written first
-    K = 1
-    i = 0
-    while i < nseg:
-        hi = smax[sord[i]]
-        tot = 0.0
-        cnt = 0
-        own = False
-        j = i
-        while j < nseg and smin[sord[j]] - hi <= eps:
-            sj = sord[j]
-            if smax[sj] > hi:
-                hi = smax[sj]
-            tot += ssum[sj]
-            cnt += scnt[sj]
-            if sj == cseg:
-                own = True
-            j += 1
-        if own:
-            out_mu[out_at] = cx
-            out_cnt[out_at] = cnt
-        else:
-            out_mu[out_at + K] = np.float32(tot / cnt)
-            out_cnt[out_at + K] = cnt
-            K += 1
-        i = j
-    return K
+    return _merge_segments(smin, smax, ssum, scnt, sord, nseg, cseg, cx, eps, out_mu,
+                           out_cnt, out_at)
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
@@ -259,99 +272,136 @@ def _mark_row(clean, yy, c, eps, mark):
             pv = fv
 
 
-@njit(cache=True, nogil=True, error_model="numpy", inline="always")
-def _sorted_insert(win, nv, v):
-    """Insert ``v`` into the ascending ``win[:nv]`` (room for one more)."""
-    j = nv
-    while j > 0 and win[j - 1] > v:
-        win[j] = win[j - 1]
-        j -= 1
-    win[j] = v
-
-
-@njit(cache=True, nogil=True, error_model="numpy", inline="always")
-def _sorted_remove(win, nv, v):
-    """Remove one value equal to ``v`` from the ascending ``win[:nv]`` (it holds one)."""
-    j = 0
-    while win[j] != v:
-        j += 1
-    for i in range(j, nv - 1):
-        win[i] = win[i + 1]
-
-
 @njit(cache=True, nogil=True, error_model="numpy")
-def _slide_span(rowv, lo, hi, c, eps, rowcap, ry, npix, nmode, win, pix_x, pix_k,
-                mu_buf, cnt_buf):
+def _span_modes(rowv, lo, hi, c, eps, rowcap, ry, npix, nmode, agg, idx, smin, smax, ssum,
+                scnt, sord, pix_x, pix_k, mu_buf, cnt_buf):
     """Slow path of a 1-row window row, min_pts = 1: cluster the valid centres
     ``lo..hi`` of the cleaned row ``rowv`` (NaN = invalid).
 
-    The window's valid values are kept sorted in ``win`` as the centre slides
-    (the leaving column removed, the entering one inserted), so each centre only
-    splits the sorted values at gaps > eps: the clusters of DBSCAN with
-    min_pts = 1 in one dimension. Mode 1 is the cluster holding the centre's value
-    (equal values never split, eps >= 0), then the others in ascending order.
-    Returns ``(npix, nmode)``, or ``(-1, nmode)`` when the row's slots could
-    overflow."""
+    The columns the span's windows read split into *runs*: maximal sequences of
+    consecutive valid values whose steps are <= eps (the segments of
+    :func:`_window_segments`). One pass forward and one backward store, at each
+    valid column, the min, max, sum and count of its run up to it and from it on
+    (``agg``, ``idx`` rows 0-1), the run's last column (``idx[4]``) and the nearest
+    valid column at or before / after it (``idx[2]``, ``idx[3]``); all indexed
+    relative to the span's first column. A window then has as segments the tail of
+    its first run, the whole runs in between and the head of its last run, each
+    read in O(1), and :func:`_merge_segments` gives its clusters. Returns
+    ``(npix, nmode)``, or ``(-1, nmode)`` when the row's slots could overflow."""
     W = rowv.shape[0]
     n = 2 * c + 1
     base = ry * rowcap
-    nv = 0
-    for xx in range(max(0, lo - c), min(W, lo + c + 1)):
-        v = rowv[xx]
-        if v == v:
-            _sorted_insert(win, nv, np.float64(v))
-            nv += 1
+    A = max(0, lo - c)
+    B = min(W - 1, hi + c)
+    fmin, fmax, fsum, bmin, bmax, bsum = agg[0], agg[1], agg[2], agg[3], agg[4], agg[5]
+    fcnt, bcnt, prev, nxt, rend = idx[0], idx[1], idx[2], idx[3], idx[4]
+    last = -1
+    pv = 0.0
+    mn = 0.0
+    mx = 0.0
+    tot = 0.0
+    cnt = 0
+    for t in range(B - A + 1):
+        v = rowv[A + t]
+        if v != v:
+            prev[t] = last
+            continue
+        fv = np.float64(v)
+        if last < 0 or abs(fv - pv) > eps:  # a run starts
+            mn = fv
+            mx = fv
+            tot = 0.0
+            cnt = 0
+        mn = min(mn, fv)
+        mx = max(mx, fv)
+        tot += fv
+        cnt += 1
+        fmin[t] = mn
+        fmax[t] = mx
+        fsum[t] = tot
+        fcnt[t] = cnt
+        prev[t] = t
+        last = t
+        pv = fv
+    last = -1
+    end = 0
+    for t in range(B - A, -1, -1):
+        v = rowv[A + t]
+        if v != v:
+            nxt[t] = last
+            continue
+        fv = np.float64(v)
+        if last < 0 or abs(fv - pv) > eps:  # a run ends (seen backwards: starts)
+            mn = fv
+            mx = fv
+            tot = 0.0
+            cnt = 0
+            end = t
+        mn = min(mn, fv)
+        mx = max(mx, fv)
+        tot += fv
+        cnt += 1
+        bmin[t] = mn
+        bmax[t] = mx
+        bsum[t] = tot
+        bcnt[t] = cnt
+        rend[t] = end
+        nxt[t] = t
+        last = t
+        pv = fv
     for x in range(lo, hi + 1):
-        if x > lo:
-            xo = x - c - 1
-            if xo >= 0:
-                v = rowv[xo]
-                if v == v:
-                    _sorted_remove(win, nv, np.float64(v))
-                    nv -= 1
-            xi = x + c
-            if xi < W:
-                v = rowv[xi]
-                if v == v:
-                    _sorted_insert(win, nv, np.float64(v))
-                    nv += 1
         cx = rowv[x]
         if cx != cx:
             continue
         if nmode + n > rowcap:
             return -1, nmode
-        at = base + nmode
-        K = 1
-        size = 0
-        tot = 0.0
-        own = False
-        fcx = np.float64(cx)
-        prev = win[0]
-        for j in range(nv):
-            fv = win[j]
-            if fv - prev > eps:
-                if own:
-                    mu_buf[at] = cx
-                    cnt_buf[at] = size
-                else:
-                    mu_buf[at + K] = np.float32(tot / size)
-                    cnt_buf[at + K] = size
-                    K += 1
-                size = 0
-                tot = 0.0
-                own = False
-            size += 1
-            tot += fv
-            if fv == fcx:
-                own = True
-            prev = fv
-        if own:
+        xt = x - A
+        r = nxt[max(0, x - c) - A]  # first and last valid column of the window
+        lb = prev[min(W - 1, x + c) - A]
+        e = rend[r]
+        if e >= lb:
+            continue  # one run: one cluster
+        r2 = nxt[e + 1]
+        if rend[r2] >= lb:
+            # two segments (most edge windows): the tail of r's run and the head of
+            # r2's; they are one cluster iff their ranges overlap or lie within eps
+            if max(bmin[r], fmin[lb]) - min(bmax[r], fmax[lb]) <= eps:
+                continue
+            at = base + nmode
             mu_buf[at] = cx
-            cnt_buf[at] = size
-        else:
-            mu_buf[at + K] = np.float32(tot / size)
-            cnt_buf[at + K] = size
-            K += 1
+            if xt <= e:
+                cnt_buf[at] = bcnt[r]
+                mu_buf[at + 1] = np.float32(fsum[lb] / fcnt[lb])
+                cnt_buf[at + 1] = fcnt[lb]
+            else:
+                cnt_buf[at] = fcnt[lb]
+                mu_buf[at + 1] = np.float32(bsum[r] / bcnt[r])
+                cnt_buf[at + 1] = bcnt[r]
+            pix_x[ry, npix] = x
+            pix_k[ry, npix] = 2
+            npix += 1
+            nmode += 2
+            continue
+        nseg = 0
+        cseg = 0
+        while rend[r] < lb:  # the tail of the first run, then whole runs
+            smin[nseg] = bmin[r]
+            smax[nseg] = bmax[r]
+            ssum[nseg] = bsum[r]
+            scnt[nseg] = bcnt[r]
+            if r <= xt:
+                cseg = nseg
+            nseg += 1
+            r = nxt[rend[r] + 1]
+        smin[nseg] = fmin[lb]  # the head of the last run (it starts at r)
+        smax[nseg] = fmax[lb]
+        ssum[nseg] = fsum[lb]
+        scnt[nseg] = fcnt[lb]
+        if r <= xt:
+            cseg = nseg
+        nseg += 1
+        K = _merge_segments(smin, smax, ssum, scnt, sord, nseg, cseg, cx, eps, mu_buf,
+                            cnt_buf, base + nmode)
         if K >= 2:
             pix_x[ry, npix] = x
             pix_k[ry, npix] = K
@@ -420,8 +470,8 @@ def _row_spans(d, max_disp, valid, y, c, eps, rowv, flags, spans):
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def _row_1d(d, max_disp, valid, y, ry, n, eps, rowcap, rowv, flags, spans, win, pix_x,
-            pix_k, mu_buf, cnt_buf, row_np, row_nm):
+def _row_1d(d, max_disp, valid, y, ry, n, eps, rowcap, rowv, flags, spans, agg, idx, smin,
+            smax, ssum, scnt, sord, pix_x, pix_k, mu_buf, cnt_buf, row_np, row_nm):
     """One row of a 1-row window, min_pts = 1: clean the row into the thread's row
     buffer ``rowv`` and find its edge spans (:func:`_row_spans`: the step test of
     :func:`_row_steps`, as intervals of centres); only those centres are clustered,
@@ -431,8 +481,9 @@ def _row_1d(d, max_disp, valid, y, ry, n, eps, rowcap, rowv, flags, spans, win, 
     npix = 0
     nmode = 0
     for s in range(ns):
-        npix, nmode = _slide_span(rowv, spans[0, s], spans[1, s], c, eps, rowcap, ry, npix,
-                                  nmode, win, pix_x, pix_k, mu_buf, cnt_buf)
+        npix, nmode = _span_modes(rowv, spans[0, s], spans[1, s], c, eps, rowcap, ry, npix,
+                                  nmode, agg, idx, smin, smax, ssum, scnt, sord, pix_x,
+                                  pix_k, mu_buf, cnt_buf)
         if npix < 0:
             row_np[ry] = -1
             return
@@ -592,13 +643,14 @@ def _prep_row(d, y, max_disp, clean, valid, c, eps, marks, links, with_marks):
 
 @njit(cache=True, nogil=True, error_model="numpy")
 def _one_row(d, max_disp, clean, valid, marks, links, prep, y, y0blk, m, n, eps, min_pts,
-             rowcap, f8, i8, f4, vals, core, flags, spans, pix_x, pix_k, mu_buf, cnt_buf,
-             row_np, row_nm):
+             rowcap, f8, i8, f4, vals, core, flags, spans, agg, idx, pix_x, pix_k, mu_buf,
+             cnt_buf, row_np, row_nm):
     ry = y - y0blk
     if prep and min_pts <= 1:
         # 1-row windows read only their own row: clean it and visit its edge spans
-        _row_1d(d, max_disp, valid, y, ry, n, eps, rowcap, f4[0], flags, spans, f8[0], pix_x,
-                pix_k, mu_buf, cnt_buf, row_np, row_nm)
+        _row_1d(d, max_disp, valid, y, ry, n, eps, rowcap, f4[0], flags, spans, agg, idx,
+                f8[0], f8[1], f8[2], i8[0], i8[1], pix_x, pix_k, mu_buf, cnt_buf, row_np,
+                row_nm)
         return
     if prep:  # 1-row windows read only their own row: prepare it here
         _prep_row(d, y, max_disp, clean, valid, n // 2, eps, marks, links, False)
@@ -625,10 +677,13 @@ def _rows_strided(d, max_disp, clean, valid, marks, links, prep, y0, y1, t, S, m
     core = np.empty(cap, np.bool_)
     flags = np.empty((W + 7) // 8 * 8, np.uint8)
     spans = np.empty((2, W), np.int64)
+    w1 = W if m == 1 else 0  # run tables of the 1-row slow path
+    agg = np.empty((6, w1), np.float64)
+    idx = np.empty((5, w1), np.int64)
     for y in range(y0 + t, y1, S):
         _one_row(d, max_disp, clean, valid, marks, links, prep, y, y0, m, n, eps, min_pts,
-                 rowcap, f8, i8, f4, vals, core, flags, spans, pix_x, pix_k, mu_buf, cnt_buf,
-                 row_np, row_nm)
+                 rowcap, f8, i8, f4, vals, core, flags, spans, agg, idx, pix_x, pix_k, mu_buf,
+                 cnt_buf, row_np, row_nm)
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
