@@ -7,7 +7,10 @@ multi-modal pixels), on a synthetic 540x960 SceneFlow-like map and on the real
 Middlebury Motorcycle map, for 1x9 and 3x9 windows with 1 and 2 threads. Prints
 Mpx/s of both and their ratio, and the compile / cache-load times separately.
 
-Run:  .venv/bin/python benchmarks/bench_cluster.py [--repeat 15]
+Run:  .venv/bin/python benchmarks/bench_cluster.py [--repeat 15] [--maps sceneflow]
+      [--windows 1x9] [--no-ref]
+Both kernels are timed in alternating rounds and each keeps its fastest round, so
+load from other processes falls on both alike.
 Targets (ratio to the straightforward kernel, 2 threads): >= 3.75x for 1x9 and
 >= 5.5x for 3x9 (dbscan semantics). Rows marked (ref) time
 ``semantics="reference"`` against the same baseline (no target).
@@ -80,7 +83,7 @@ def run_baseline(clean, m, n, eps=3.0):
     return nm
 
 
-def median_time(fn, repeat):
+def min_time(fn, repeat):
     fn()  # warm-up (compile / cache load / page faults)
     ts = []
     for _ in range(repeat):
@@ -88,6 +91,20 @@ def median_time(fn, repeat):
         fn()
         ts.append(time.perf_counter() - t)
     return float(np.min(ts))  # min: robust to other load on the machine
+
+
+def paired_min_times(fa, fb, repeat):
+    """Min times of ``fa`` and ``fb`` timed in alternation (a, b, a, b, ...), so that
+    load from other processes, which comes and goes, falls on both alike."""
+    fa()
+    fb()
+    ta, tb = [], []
+    for _ in range(repeat):
+        for fn, ts in ((fa, ta), (fb, tb)):
+            t = time.perf_counter()
+            fn()
+            ts.append(time.perf_counter() - t)
+    return float(np.min(ta)), float(np.min(tb))
 
 
 def cold_import_time():
@@ -103,15 +120,23 @@ def cold_import_time():
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--repeat", type=int, default=15)
+    ap.add_argument("--repeat", type=int, default=15,
+                    help="timed rounds per row (baseline and window_modes alternate)")
+    ap.add_argument("--maps", nargs="+", choices=["sceneflow", "motorcycle"],
+                    default=["sceneflow", "motorcycle"], help="maps to time")
+    ap.add_argument("--windows", nargs="+", default=["1x9", "3x9"], help="windows to time")
+    ap.add_argument("--no-ref", action="store_true",
+                    help="skip the rows of the reference semantics")
     args = ap.parse_args(argv)
 
     from skimage.data import stereo_motorcycle
 
-    maps = {
-        "sceneflow-like 540x960": sceneflow_like(540, 960, seed=0),
-        "Motorcycle 500x741": np.ascontiguousarray(stereo_motorcycle()[2], np.float32),
-    }
+    maps = {}
+    if "sceneflow" in args.maps:
+        maps["sceneflow-like 540x960"] = sceneflow_like(540, 960, seed=0)
+    if "motorcycle" in args.maps:
+        maps["Motorcycle 500x741"] = np.ascontiguousarray(stereo_motorcycle()[2], np.float32)
+    windows = [gtcompile.cluster.parse_window(w) for w in args.windows]
     t = time.perf_counter()
     gtcompile.window_modes(np.ones((8, 16), np.float32))
     first = time.perf_counter() - t
@@ -126,7 +151,7 @@ def main(argv=None):
     for name, d in maps.items():
         valid = gtcompile.cluster.valid_mask(d)
         clean = np.where(valid, d, np.nan).astype(np.float32)
-        for window in [(1, 9), (3, 9)]:
+        for window in windows:
             m, n = window
             table = gtcompile.window_modes(d, window=window)
             # sanity: both agree on which pixels are multi-modal (min_pts=1)
@@ -135,21 +160,23 @@ def main(argv=None):
                                   table.num_modes()), "baseline disagrees"
             for threads in (1, 2):
                 numba.set_num_threads(min(threads, numba.config.NUMBA_NUM_THREADS))
-                tb = median_time(lambda: run_baseline(clean, m, n), args.repeat)
-                tw = median_time(lambda: gtcompile.window_modes(d, window=window),
-                                 args.repeat)
+                tb, tw = paired_min_times(lambda: run_baseline(clean, m, n),
+                                          lambda: gtcompile.window_modes(d, window=window),
+                                          args.repeat)
                 mpx = d.size / 1e6
                 ratio = tb / tw
-                tgt = TARGETS[window] if threads == 2 else None
+                tgt = TARGETS.get(window) if threads == 2 else None
                 mark = "" if tgt is None else (f">={tgt:g} " + ("ok" if ratio >= tgt else "MISS"))
                 print(f"{name:24s} {m}x{n:<4d} {threads:3d} {mpx / tb:15.1f} {mpx / tw:19.1f} "
                       f"{ratio:6.2f} {mark:>7s} {table.num_kept / d.size:6.1%}")
             numba.set_num_threads(numba.config.NUMBA_NUM_THREADS)
+            if args.no_ref:
+                continue
             # the reference semantics (authors' code), same baseline, 2 threads
-            tb = median_time(lambda: run_baseline(clean, m, n), args.repeat)
-            tr = median_time(lambda: gtcompile.window_modes(d, window=window,
-                                                            semantics="reference"),
-                             args.repeat)
+            tb, tr = paired_min_times(
+                lambda: run_baseline(clean, m, n),
+                lambda: gtcompile.window_modes(d, window=window, semantics="reference"),
+                args.repeat)
             print(f"{name:24s} {m}x{n:<4d} {2:3d} {d.size / 1e6 / tb:15.1f} "
                   f"{d.size / 1e6 / tr:19.1f} {tb / tr:6.2f} {'(ref)':>7s}")
 
