@@ -745,15 +745,17 @@ def _compact_rows(t, S, y0, W, rowcap, pix_x, pix_k, mu_buf, cnt_buf, row_np, ro
         p = pstart[ry]
         q = mstart[ry]
         yw = (y0 + ry) * W
+        px = pix_x[ry]
+        pk = pix_k[ry]
         for i in range(row_np[ry]):
-            index[p + i] = yw + pix_x[ry, i]
+            index[p + i] = yw + px[i]
             offsets[p + i] = q
-            q += pix_k[ry, i]
+            q += pk[i]
         q = mstart[ry]
         base = ry * rowcap
-        for j in range(row_nm[ry]):
-            mu[q + j] = mu_buf[base + j]
-            cnt[q + j] = cnt_buf[base + j]
+        k = row_nm[ry]
+        mu[q:q + k] = mu_buf[base:base + k]
+        cnt[q:q + k] = cnt_buf[base:base + k]
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
