@@ -273,8 +273,8 @@ def _mark_row(clean, yy, c, eps, mark):
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def _span_modes(rowv, lo, hi, c, eps, rowcap, ry, npix, nmode, agg, idx, smin, smax, ssum,
-                scnt, sord, pix_x, pix_k, mu_buf, cnt_buf):
+def _span_modes(rowv, lo, hi, c, eps, slot, npix, nmode, agg, idx, smin, smax, ssum, scnt,
+                sord, pix_x, pix_k, mu_buf, cnt_buf):
     """Slow path of a 1-row window row, min_pts = 1: cluster the valid centres
     ``lo..hi`` of the cleaned row ``rowv`` (NaN = invalid).
 
@@ -290,7 +290,8 @@ def _span_modes(rowv, lo, hi, c, eps, rowcap, ry, npix, nmode, agg, idx, smin, s
     ``(npix, nmode)``, or ``(-1, nmode)`` when the row's slots could overflow."""
     W = rowv.shape[0]
     n = 2 * c + 1
-    base = ry * rowcap
+    pb = slot[0]
+    base = slot[1]
     A = max(0, lo - c)
     B = min(W - 1, hi + c)
     fmin, fmax, fsum, bmin, bmax, bsum = agg[0], agg[1], agg[2], agg[3], agg[4], agg[5]
@@ -353,7 +354,7 @@ def _span_modes(rowv, lo, hi, c, eps, rowcap, ry, npix, nmode, agg, idx, smin, s
         cx = rowv[x]
         if cx != cx:
             continue
-        if nmode + n > rowcap:
+        if base + nmode + n > slot[2]:
             return -1, nmode
         xt = x - A
         r = nxt[max(0, x - c) - A]  # first and last valid column of the window
@@ -377,8 +378,8 @@ def _span_modes(rowv, lo, hi, c, eps, rowcap, ry, npix, nmode, agg, idx, smin, s
                 cnt_buf[at] = fcnt[lb]
                 mu_buf[at + 1] = np.float32(bsum[r] / bcnt[r])
                 cnt_buf[at + 1] = bcnt[r]
-            pix_x[ry, npix] = x
-            pix_k[ry, npix] = 2
+            pix_x[pb + npix] = x
+            pix_k[pb + npix] = 2
             npix += 1
             nmode += 2
             continue
@@ -403,8 +404,8 @@ def _span_modes(rowv, lo, hi, c, eps, rowcap, ry, npix, nmode, agg, idx, smin, s
         K = _merge_segments(smin, smax, ssum, scnt, sord, nseg, cseg, cx, eps, mu_buf,
                             cnt_buf, base + nmode)
         if K >= 2:
-            pix_x[ry, npix] = x
-            pix_k[ry, npix] = K
+            pix_x[pb + npix] = x
+            pix_k[pb + npix] = K
             npix += 1
             nmode += K
     return npix, nmode
@@ -470,7 +471,7 @@ def _row_spans(d, max_disp, valid, y, c, eps, rowv, flags, spans):
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def _row_1d(d, max_disp, valid, y, ry, n, eps, rowcap, rowv, flags, spans, agg, idx, smin,
+def _row_1d(d, max_disp, valid, y, ry, n, eps, slot, rowv, flags, spans, agg, idx, smin,
             smax, ssum, scnt, sord, pix_x, pix_k, mu_buf, cnt_buf, row_np, row_nm):
     """One row of a 1-row window, min_pts = 1: clean the row into the thread's row
     buffer ``rowv`` and find its edge spans (:func:`_row_spans`: the step test of
@@ -481,9 +482,9 @@ def _row_1d(d, max_disp, valid, y, ry, n, eps, rowcap, rowv, flags, spans, agg, 
     npix = 0
     nmode = 0
     for s in range(ns):
-        npix, nmode = _span_modes(rowv, spans[0, s], spans[1, s], c, eps, rowcap, ry, npix,
-                                  nmode, agg, idx, smin, smax, ssum, scnt, sord, pix_x,
-                                  pix_k, mu_buf, cnt_buf)
+        npix, nmode = _span_modes(rowv, spans[0, s], spans[1, s], c, eps, slot, npix, nmode,
+                                  agg, idx, smin, smax, ssum, scnt, sord, pix_x, pix_k,
+                                  mu_buf, cnt_buf)
         if npix < 0:
             row_np[ry] = -1
             return
@@ -492,7 +493,7 @@ def _row_1d(d, max_disp, valid, y, ry, n, eps, rowcap, rowv, flags, spans, agg, 
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def _row_steps(clean, marks, links, y, ry, m, n, eps, rowcap, smin, smax, ssum, scnt, sord,
+def _row_steps(clean, marks, links, y, ry, m, n, eps, slot, smin, smax, ssum, scnt, sord,
                pix_x, pix_k, mu_buf, cnt_buf, row_np, row_nm):
     """One row, min_pts = 1.
 
@@ -508,7 +509,8 @@ def _row_steps(clean, marks, links, y, ry, m, n, eps, rowcap, smin, smax, ssum, 
     c = n // 2
     ya = max(0, y - m // 2)
     yb = min(H, y + m // 2 + 1)
-    base = ry * rowcap
+    pb = slot[0]
+    base = slot[1]
     npix = 0
     nmode = 0
     for x in range(W):
@@ -529,14 +531,14 @@ def _row_steps(clean, marks, links, y, ry, m, n, eps, rowcap, smin, smax, ssum, 
                     break
         if ok:
             continue
-        if nmode + m * n > rowcap:  # this row's slots could overflow: caller retries
+        if base + nmode + m * n > slot[2]:  # the slots could overflow: caller retries
             row_np[ry] = -1
             return
         K = _window_segments(clean, y, x, ya, yb, max(0, x - c), min(W, x + c + 1), eps,
                              smin, smax, ssum, scnt, sord, mu_buf, cnt_buf, base + nmode)
         if K >= 2:
-            pix_x[ry, npix] = x
-            pix_k[ry, npix] = K
+            pix_x[pb + npix] = x
+            pix_k[pb + npix] = K
             npix += 1
             nmode += K
     row_np[ry] = npix
@@ -544,7 +546,7 @@ def _row_steps(clean, marks, links, y, ry, m, n, eps, rowcap, smin, smax, ssum, 
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def _row_general(clean, y, ry, m, n, eps, min_pts, rowcap, colmin, colmax, vals, order,
+def _row_general(clean, y, ry, m, n, eps, min_pts, slot, colmin, colmax, vals, order,
                  comp, core, cfirst, csize, csum, pix_x, pix_k, mu_buf, cnt_buf, row_np,
                  row_nm):
     """One row, any min_pts.
@@ -570,7 +572,8 @@ def _row_general(clean, y, ry, m, n, eps, min_pts, rowcap, colmin, colmax, vals,
                     hi = v
         colmin[x] = lo
         colmax[x] = hi
-    base = ry * rowcap
+    pb = slot[0]
+    base = slot[1]
     npix = 0
     nmode = 0
     for x in range(W):
@@ -601,14 +604,14 @@ def _row_general(clean, y, ry, m, n, eps, min_pts, rowcap, colmin, colmax, vals,
                         ci = nv
                     vals[nv] = v
                     nv += 1
-        if nmode + m * n > rowcap:  # this row's slots could overflow: caller retries
+        if base + nmode + m * n > slot[2]:  # the slots could overflow: caller retries
             row_np[ry] = -1
             return
         K = _cluster_window(vals, nv, ci, eps, min_pts, order, comp, core, cfirst, csize,
                             csum, mu_buf, cnt_buf, base + nmode)
         if K >= 2:
-            pix_x[ry, npix] = x
-            pix_k[ry, npix] = K
+            pix_x[pb + npix] = x
+            pix_k[pb + npix] = K
             npix += 1
             nmode += K
     row_np[ry] = npix
@@ -643,33 +646,47 @@ def _prep_row(d, y, max_disp, clean, valid, c, eps, marks, links, with_marks):
 
 @njit(cache=True, nogil=True, error_model="numpy")
 def _one_row(d, max_disp, clean, valid, marks, links, prep, y, y0blk, m, n, eps, min_pts,
-             rowcap, f8, i8, f4, vals, core, flags, spans, agg, idx, pix_x, pix_k, mu_buf,
+             slot, f8, i8, f4, vals, core, flags, spans, agg, idx, pix_x, pix_k, mu_buf,
              cnt_buf, row_np, row_nm):
     ry = y - y0blk
     if prep and min_pts <= 1:
         # 1-row windows read only their own row: clean it and visit its edge spans
-        _row_1d(d, max_disp, valid, y, ry, n, eps, rowcap, f4[0], flags, spans, agg, idx,
+        _row_1d(d, max_disp, valid, y, ry, n, eps, slot, f4[0], flags, spans, agg, idx,
                 f8[0], f8[1], f8[2], i8[0], i8[1], pix_x, pix_k, mu_buf, cnt_buf, row_np,
                 row_nm)
         return
     if prep:  # 1-row windows read only their own row: prepare it here
         _prep_row(d, y, max_disp, clean, valid, n // 2, eps, marks, links, False)
     if min_pts <= 1:
-        _row_steps(clean, marks, links, y, ry, m, n, eps, rowcap, f8[0], f8[1], f8[2], i8[0],
+        _row_steps(clean, marks, links, y, ry, m, n, eps, slot, f8[0], f8[1], f8[2], i8[0],
                    i8[1], pix_x, pix_k, mu_buf, cnt_buf, row_np, row_nm)
     else:
-        _row_general(clean, y, ry, m, n, eps, min_pts, rowcap, f4[0], f4[1], vals, i8[0],
+        _row_general(clean, y, ry, m, n, eps, min_pts, slot, f4[0], f4[1], vals, i8[0],
                      i8[1], core, i8[2], i8[3], f8[3], pix_x, pix_k, mu_buf, cnt_buf, row_np,
                      row_nm)
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
 def _rows_strided(d, max_disp, clean, valid, marks, links, prep, y0, y1, t, S, m, n, eps,
-                  min_pts, rowcap, pix_x, pix_k, mu_buf, cnt_buf, row_np, row_nm):
+                  min_pts, rowcap, pix_x, pix_k, mu_buf, cnt_buf, row_np, row_nm, row_pb,
+                  row_mb):
     """Rows ``y0 + t, y0 + t + S, ...`` below ``y1``, with one set of scratch (a few
-    hundred bytes, and a few row buffers of W values that stay in L1)."""
+    hundred bytes, and a few row buffers of W values that stay in L1).
+
+    The thread appends its rows' kept pixels and modes to its own region of the
+    block buffers (``rowcap`` mode slots per row of the thread, shared by its rows),
+    so what it writes is contiguous; ``row_pb``/``row_mb`` say where each row's part
+    starts. A row that could overflow the region sets ``row_np = -1`` and the thread
+    stops: the caller redoes the block with more room."""
     W = d.shape[1]
     cap = m * n
+    R = y1 - y0
+    q = (R + S - 1) // S  # rows per thread, at most
+    nr = (R - t + S - 1) // S  # rows of this thread
+    slot = np.empty(3, np.int64)  # next pixel slot, next mode slot, end of mode slots
+    slot[0] = t * q * W
+    slot[1] = t * q * rowcap
+    slot[2] = slot[1] + nr * rowcap
     f8 = np.empty((4, cap), np.float64)
     i8 = np.empty((4, cap), np.int64)
     f4 = np.empty((2, W), np.float32)
@@ -681,27 +698,37 @@ def _rows_strided(d, max_disp, clean, valid, marks, links, prep, y0, y1, t, S, m
     agg = np.empty((6, w1), np.float64)
     idx = np.empty((5, w1), np.int64)
     for y in range(y0 + t, y1, S):
+        ry = y - y0
+        row_pb[ry] = slot[0]
+        row_mb[ry] = slot[1]
         _one_row(d, max_disp, clean, valid, marks, links, prep, y, y0, m, n, eps, min_pts,
-                 rowcap, f8, i8, f4, vals, core, flags, spans, agg, idx, pix_x, pix_k, mu_buf,
+                 slot, f8, i8, f4, vals, core, flags, spans, agg, idx, pix_x, pix_k, mu_buf,
                  cnt_buf, row_np, row_nm)
+        if row_np[ry] < 0:
+            return
+        slot[0] += row_np[ry]
+        slot[1] += row_nm[ry]
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
 def _rows_serial(d, max_disp, clean, valid, marks, links, prep, y0, y1, m, n, eps, min_pts,
-                 rowcap, pix_x, pix_k, mu_buf, cnt_buf, row_np, row_nm, S=1):
+                 rowcap, pix_x, pix_k, mu_buf, cnt_buf, row_np, row_nm, row_pb, row_mb, S=1):
     _rows_strided(d, max_disp, clean, valid, marks, links, prep, y0, y1, 0, 1, m, n, eps,
-                  min_pts, rowcap, pix_x, pix_k, mu_buf, cnt_buf, row_np, row_nm)
+                  min_pts, rowcap, pix_x, pix_k, mu_buf, cnt_buf, row_np, row_nm, row_pb,
+                  row_mb)
 
 
 @njit(cache=True, nogil=True, error_model="numpy", parallel=True)
 def _rows_parallel(d, max_disp, clean, valid, marks, links, prep, y0, y1, m, n, eps,
-                   min_pts, rowcap, pix_x, pix_k, mu_buf, cnt_buf, row_np, row_nm, S):
+                   min_pts, rowcap, pix_x, pix_k, mu_buf, cnt_buf, row_np, row_nm, row_pb,
+                   row_mb, S):
     # Edge windows cluster between scenes' rows unevenly (an object in the middle of
     # the image), so rows are dealt out interleaved: thread t of S gets rows
     # t, t + S, ... (one prange iteration each, with its own scratch)
     for t in prange(S):
         _rows_strided(d, max_disp, clean, valid, marks, links, prep, y0, y1, t, S, m, n,
-                      eps, min_pts, rowcap, pix_x, pix_k, mu_buf, cnt_buf, row_np, row_nm)
+                      eps, min_pts, rowcap, pix_x, pix_k, mu_buf, cnt_buf, row_np, row_nm,
+                      row_pb, row_mb)
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
@@ -738,40 +765,41 @@ def _compact_alloc(row_np, row_nm):
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def _compact_rows(t, S, y0, W, rowcap, pix_x, pix_k, mu_buf, cnt_buf, row_np, row_nm,
-                  pstart, mstart, index, offsets, mu, cnt):
+def _compact_rows(t, S, y0, W, pix_x, pix_k, mu_buf, cnt_buf, row_np, row_nm, row_pb,
+                  row_mb, pstart, mstart, index, offsets, mu, cnt):
     """Copy rows ``t, t + S, ...`` of the block buffers into the flat arrays."""
     for ry in range(t, row_np.shape[0], S):
         p = pstart[ry]
         q = mstart[ry]
         yw = (y0 + ry) * W
-        px = pix_x[ry]
-        pk = pix_k[ry]
+        pb = row_pb[ry]
         for i in range(row_np[ry]):
-            index[p + i] = yw + px[i]
+            index[p + i] = yw + pix_x[pb + i]
             offsets[p + i] = q
-            q += pk[i]
+            q += pix_k[pb + i]
         q = mstart[ry]
-        base = ry * rowcap
+        base = row_mb[ry]
         k = row_nm[ry]
         mu[q:q + k] = mu_buf[base:base + k]
         cnt[q:q + k] = cnt_buf[base:base + k]
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def _compact_serial(y0, W, rowcap, pix_x, pix_k, mu_buf, cnt_buf, row_np, row_nm, S=1):
+def _compact_serial(y0, W, pix_x, pix_k, mu_buf, cnt_buf, row_np, row_nm, row_pb, row_mb,
+                    S=1):
     pstart, mstart, index, offsets, mu, cnt = _compact_alloc(row_np, row_nm)
-    _compact_rows(0, 1, y0, W, rowcap, pix_x, pix_k, mu_buf, cnt_buf, row_np, row_nm,
+    _compact_rows(0, 1, y0, W, pix_x, pix_k, mu_buf, cnt_buf, row_np, row_nm, row_pb, row_mb,
                   pstart, mstart, index, offsets, mu, cnt)
     return index, offsets, mu, cnt
 
 
 @njit(cache=True, nogil=True, error_model="numpy", parallel=True)
-def _compact_parallel(y0, W, rowcap, pix_x, pix_k, mu_buf, cnt_buf, row_np, row_nm, S):
+def _compact_parallel(y0, W, pix_x, pix_k, mu_buf, cnt_buf, row_np, row_nm, row_pb, row_mb,
+                      S):
     pstart, mstart, index, offsets, mu, cnt = _compact_alloc(row_np, row_nm)
     for t in prange(S):
-        _compact_rows(t, S, y0, W, rowcap, pix_x, pix_k, mu_buf, cnt_buf, row_np, row_nm,
-                      pstart, mstart, index, offsets, mu, cnt)
+        _compact_rows(t, S, y0, W, pix_x, pix_k, mu_buf, cnt_buf, row_np, row_nm, row_pb,
+                      row_mb, pstart, mstart, index, offsets, mu, cnt)
     return index, offsets, mu, cnt
 
 
@@ -826,9 +854,10 @@ def dbscan_modes(d: np.ndarray, max_disp: float, m: int, n: int, eps: float,
     drive, compact = ((_rows_serial, _compact_serial) if serial
                       else (_rows_parallel, _compact_parallel))
     S = 1 if serial else max(1, numba.get_num_threads())
-    # Each row owns `rowcap` mode slots: a few modes per pixel on average is far more
-    # than real maps need; a row that could overflow flags itself and its block is
-    # redone with room for every pixel to have `cap` modes.
+    # Each row brings `rowcap` mode slots to its thread's region: a few modes per pixel
+    # on average is far more than real maps need; a row that could overflow the region
+    # flags itself and its block is redone with room for every pixel to have `cap`
+    # modes.
     small = W * min(cap, _ROW_MODES) + cap
     parts = []
     y0 = 0
@@ -836,17 +865,22 @@ def dbscan_modes(d: np.ndarray, max_disp: float, m: int, n: int, eps: float,
         for rowcap in (small, W * cap + cap):
             R = max(1, min(H - y0, _BLOCK_SLOTS // rowcap))
             y1 = y0 + R
-            pix_x = _scratch("pix_x", R * W, np.int32).reshape(R, W)
-            pix_k = _scratch("pix_k", R * W, np.int32).reshape(R, W)
-            mu_buf = _scratch("mu", R * rowcap, np.float32)
-            cnt_buf = _scratch("cnt", R * rowcap, np.uint16)
+            rows = (R + S - 1) // S * S  # the threads' regions, a whole number of rows each
+            pix_x = _scratch("pix_x", rows * W, np.int32)
+            pix_k = _scratch("pix_k", rows * W, np.int32)
+            mu_buf = _scratch("mu", rows * rowcap, np.float32)
+            cnt_buf = _scratch("cnt", rows * rowcap, np.uint16)
             row_np = np.zeros(R, np.int64)
             row_nm = np.zeros(R, np.int64)
+            row_pb = np.empty(R, np.int64)
+            row_mb = np.empty(R, np.int64)
             drive(d, md, clean, valid, marks, links, prep, y0, y1, m, n, float(eps),
-                  int(min_pts), rowcap, pix_x, pix_k, mu_buf, cnt_buf, row_np, row_nm, S)
+                  int(min_pts), rowcap, pix_x, pix_k, mu_buf, cnt_buf, row_np, row_nm, row_pb,
+                  row_mb, S)
             if row_np.min() >= 0:
                 break
-        parts.append(compact(y0, W, rowcap, pix_x, pix_k, mu_buf, cnt_buf, row_np, row_nm, S))
+        parts.append(compact(y0, W, pix_x, pix_k, mu_buf, cnt_buf, row_np, row_nm, row_pb,
+                             row_mb, S))
         y0 = y1
     if not parts:  # H == 0
         index, offsets = np.zeros(0, np.int64), np.zeros(1, np.int64)
