@@ -62,7 +62,6 @@ logger = logging.getLogger("gtcompile.build")
 DATASETS = ("sceneflow", "kitti2015", "kitti2012", "middlebury", "eth3d", "list", "glob")
 #: Share of otherwise-valid pixels dropped by ``max_disp`` above which a build warns.
 MAX_DISP_WARN_SHARE = 0.01
-_HASH_CHUNK = 1 << 20
 
 
 # ---------------------------------------------------------------------------- helpers
@@ -131,19 +130,11 @@ def default_workers() -> int:
 
 
 def file_sha256(path) -> str:
-    """Hex sha256 of a file's bytes (a local path, or a URL: the object is read)."""
-    if _is_url(path):
-        from gtcompile._fs import source_sha256
+    """Hex sha256 of a file's bytes (a local path, streamed; or a URL: the object is
+    read)."""
+    from gtcompile._fs import source_sha256
 
-        return source_sha256(path)
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        while True:
-            chunk = f.read(_HASH_CHUNK)
-            if not chunk:
-                break
-            h.update(chunk)
-    return h.hexdigest()
+    return source_sha256(path)
 
 
 def detect_dataset(root) -> str:

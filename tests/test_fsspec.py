@@ -31,17 +31,6 @@ def _url(name: str = "s") -> str:
     return f"memory://gtc-test-{uuid.uuid4().hex[:10]}/{name}.zarr"
 
 
-@pytest.fixture
-def mem():
-    """The memory file system; every test's objects are removed afterwards."""
-    fs = fsspec.filesystem("memory")
-    before = set(fs.store)
-    yield fs
-    for k in set(fs.store) - before:
-        fs.store.pop(k, None)
-    fs.pseudo_dirs[:] = [d for d in fs.pseudo_dirs if not d.startswith("/gtc-test-")]
-
-
 def _tables(n=5, seed=0, size=(20, 40)):
     return {f"a/{i:03d}.pfm": gtcompile.window_modes(fake_disparity(size, seed + i))
             for i in range(n)}

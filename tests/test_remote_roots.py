@@ -31,17 +31,6 @@ pytestmark = pytest.mark.timeout(120)
 
 
 # ----------------------------------------------------------------------- helpers
-@pytest.fixture
-def mem():
-    """The memory file system; every test's objects are removed afterwards."""
-    fs = fsspec.filesystem("memory")
-    before = set(fs.store)
-    yield fs
-    for k in set(fs.store) - before:
-        fs.store.pop(k, None)
-    fs.pseudo_dirs[:] = [d for d in fs.pseudo_dirs if not d.startswith("/gtc-roots-")]
-
-
 def _upload(fs, local: Path, name: str | None = None) -> str:
     """Copy every file under ``local`` to a fresh memory:// prefix; return its URL."""
     url = f"memory://gtc-roots-{uuid.uuid4().hex[:10]}/{name or local.name}"

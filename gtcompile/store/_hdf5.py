@@ -75,6 +75,16 @@ def _read_json_dataset(dset) -> dict:
     return json.loads(np.asarray(dset[()]).tobytes())
 
 
+def _close_owner(reader) -> None:
+    """Close the sidecar file a part reader opened (if any), once."""
+    owner, reader._owner = reader._owner, None
+    if owner is not None:
+        try:
+            owner.close()
+        except Exception:
+            pass
+
+
 class Hdf5PartReader:
     """Byte ranges of one part's ``data`` dataset."""
 
@@ -95,12 +105,7 @@ class Hdf5PartReader:
         return read_ranges(ranges, self.chunk, self.length, self._span)
 
     def close(self) -> None:
-        owner, self._owner = self._owner, None
-        if owner is not None:
-            try:
-                owner.close()
-            except Exception:
-                pass
+        _close_owner(self)
 
 
 class Hdf5FramePartReader(ZarrPartReader):
@@ -154,12 +159,7 @@ class Hdf5FramePartReader(ZarrPartReader):
 
     def close(self) -> None:
         super().close()
-        owner, self._owner = self._owner, None
-        if owner is not None:
-            try:
-                owner.close()
-            except Exception:
-                pass
+        _close_owner(self)
 
 
 class Hdf5Backend:
