@@ -251,6 +251,10 @@ def test_row_slot_overflow_retry_gives_the_same_table(motorcycle, monkeypatch):
     for w, t in want.items():
         assert gtcompile.window_modes(motorcycle, window=w) == t
         assert gtcompile.window_modes(motorcycle, window=w, num_threads=1) == t
+    for chunk in (1, 3):  # threads take chunks of rows; an overflow stops them all
+        monkeypatch.setattr(_dbscan, "_CHUNK_ROWS", chunk)
+        for w, t in want.items():
+            assert gtcompile.window_modes(motorcycle, window=w) == t
 
 
 def test_blocks_of_rows_give_the_same_table(motorcycle, monkeypatch):
@@ -260,8 +264,9 @@ def test_blocks_of_rows_give_the_same_table(motorcycle, monkeypatch):
     cases = [((1, 9), 1), ((3, 9), 1), ((1, 9), 3), ((3, 5), 2)]
     want = {c: gtcompile.window_modes(crop, window=c[0], min_pts=c[1]) for c in cases}
     W = crop.shape[1]
-    for rows in (1, 7):  # rows per block of the first try (4 mode slots per pixel)
+    for rows, chunk in ((1, 8), (7, 2), (7, 8)):  # rows per block of the first try
         monkeypatch.setattr(_dbscan, "_BLOCK_SLOTS", rows * (4 * W + 9))
+        monkeypatch.setattr(_dbscan, "_CHUNK_ROWS", chunk)  # rows a thread takes at once
         for (window, min_pts), t in want.items():
             for num_threads in (None, 1):
                 got = gtcompile.window_modes(crop, window=window, min_pts=min_pts,

@@ -6,9 +6,12 @@ Three layers (stumpy style):
   ``sklearn.cluster.DBSCAN(eps, min_samples=min_pts)`` labels them in row-major
   window order, and write the centre's modes.
 * ``_rows_serial`` / ``_rows_parallel`` — drivers over a block of rows (``prange``
-  in the parallel one); each row writes into its own slots of the block buffers.
+  over threads in the parallel one, which take chunks of rows from an atomic
+  counter); each thread has its own scratch, each chunk appends its rows' results
+  to its own region of the block buffers; ``_compact_serial`` /
+  ``_compact_parallel`` copy them into the flat arrays.
 * ``dbscan_modes`` — Python wrapper: blocks rows so the buffers stay small,
-  compacts and concatenates into the ModeTable flat layout.
+  concatenates the blocks into the ModeTable flat layout.
 
 Fast path: a window whose valid values span at most ``eps`` (``max - min <= eps``)
 is a single cluster whatever ``min_pts`` is (every value is within ``eps`` of every
@@ -17,6 +20,17 @@ centre forms mode 1 alone with ``N = 1``): its target is the plain uni-modal
 Laplacian and nothing is written. The window min/max come from per-column
 reductions over the window rows followed by a sliding reduction along the row, so
 only the ~10% of windows that straddle a depth edge pay for sorting.
+
+``min_pts = 1`` (the paper's setting) needs no sorting at all: a window is one
+cluster when its values are connected by steps <= eps (the *step test*), and
+otherwise its clusters are the interval merge of its *segments* (runs of values
+with steps <= eps). 1-row windows do it in one pass per row: clean the row into a
+per-thread buffer, flag its steps (vectorised), merge the centres whose window
+holds a bad step into *edge spans*, and read each span window's segments from
+per-run prefix/suffix tables (``_span_modes``). Cluster sums then add segment
+sums, not the sorted values one by one; both are exact in float64 unless a cluster
+mixes values below ~2e-6 with larger ones (then the float32 mean may differ from
+sklearn's by an ulp, within the tests' ``rtol=2e-7``).
 
 Distances are compared in float64 (``float64(a) - float64(b) <= eps``), which is
 exact for float32 inputs: the same decision sklearn's float64 neighbour search
@@ -28,7 +42,9 @@ import threading
 
 import numpy as np
 import numba
-from numba import njit, prange
+from numba import njit, prange, types
+from numba.core import cgutils
+from numba.extending import intrinsic
 
 __all__ = ["dbscan_modes"]
 
@@ -37,7 +53,25 @@ _BLOCK_SLOTS = 1 << 23
 # Mode slots per pixel a row gets before it must retry with room for all (see
 # dbscan_modes); tests lower it to exercise the retry.
 _ROW_MODES = 4
+# Rows per chunk of the row pass: threads take chunks from a shared counter.
+_CHUNK_ROWS = 8
 _pool = threading.local()
+
+
+@intrinsic
+def _fetch_add(typingctx, arr, i, v):
+    """Atomically add ``v`` to ``arr[i]`` (int64) and return the old value."""
+    if not (isinstance(arr, types.Array) and arr.dtype == types.int64):
+        return None
+    sig = types.int64(arr, types.intp, types.int64)
+
+    def codegen(context, builder, signature, args):
+        aryty = signature.args[0]
+        ary = context.make_array(aryty)(context, builder, args[0])
+        ptr = cgutils.get_item_pointer(context, builder, aryty, ary, [args[1]])
+        return builder.atomic_rmw("add", ptr, args[2], "seq_cst")
+
+    return sig, codegen
 
 
 @njit(cache=True, nogil=True, error_model="numpy", inline="always")
@@ -667,26 +701,25 @@ def _one_row(d, max_disp, clean, valid, marks, links, prep, y, y0blk, m, n, eps,
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def _rows_strided(d, max_disp, clean, valid, marks, links, prep, y0, y1, t, S, m, n, eps,
-                  min_pts, rowcap, pix_x, pix_k, mu_buf, cnt_buf, row_np, row_nm, row_pb,
-                  row_mb):
-    """Rows ``y0 + t, y0 + t + S, ...`` below ``y1``, with one set of scratch (a few
-    hundred bytes, and a few row buffers of W values that stay in L1).
+def _rows_worker(d, max_disp, clean, valid, marks, links, prep, y0, y1, m, n, eps, min_pts,
+                 rowcap, pix_x, pix_k, mu_buf, cnt_buf, row_np, row_nm, row_pb, row_mb,
+                 chunk, counter):
+    """One thread's share of a block of rows, with one set of scratch (a few hundred
+    bytes, and a few row buffers of W values that stay in L1).
 
-    The thread appends its rows' kept pixels and modes to its own region of the
-    block buffers (``rowcap`` mode slots per row of the thread, shared by its rows),
-    so what it writes is contiguous; ``row_pb``/``row_mb`` say where each row's part
-    starts. A row that could overflow the region sets ``row_np = -1`` and the thread
-    stops: the caller redoes the block with more room."""
+    The thread takes chunks of ``chunk`` rows from the shared ``counter`` until none
+    is left, so a thread that the OS holds back (another process on its core) leaves
+    its share to the others. Chunk ``k`` appends its rows' kept pixels and modes to its
+    own region of the block buffers (``rowcap`` mode slots per row of the chunk,
+    shared by its rows), so what it writes is contiguous; ``row_pb``/``row_mb`` say
+    where each row's part starts. A row that could overflow the region sets
+    ``row_np = -1`` and ends the pass for every thread: the caller redoes the block
+    with more room."""
     W = d.shape[1]
     cap = m * n
     R = y1 - y0
-    q = (R + S - 1) // S  # rows per thread, at most
-    nr = (R - t + S - 1) // S  # rows of this thread
+    nchunks = (R + chunk - 1) // chunk
     slot = np.empty(3, np.int64)  # next pixel slot, next mode slot, end of mode slots
-    slot[0] = t * q * W
-    slot[1] = t * q * rowcap
-    slot[2] = slot[1] + nr * rowcap
     f8 = np.empty((4, cap), np.float64)
     i8 = np.empty((4, cap), np.int64)
     f4 = np.empty((2, W), np.float32)
@@ -697,38 +730,49 @@ def _rows_strided(d, max_disp, clean, valid, marks, links, prep, y0, y1, t, S, m
     w1 = W if m == 1 else 0  # run tables of the 1-row slow path
     agg = np.empty((6, w1), np.float64)
     idx = np.empty((5, w1), np.int64)
-    for y in range(y0 + t, y1, S):
-        ry = y - y0
-        row_pb[ry] = slot[0]
-        row_mb[ry] = slot[1]
-        _one_row(d, max_disp, clean, valid, marks, links, prep, y, y0, m, n, eps, min_pts,
-                 slot, f8, i8, f4, vals, core, flags, spans, agg, idx, pix_x, pix_k, mu_buf,
-                 cnt_buf, row_np, row_nm)
-        if row_np[ry] < 0:
+    while True:
+        k = _fetch_add(counter, 0, 1)
+        if k >= nchunks:
             return
-        slot[0] += row_np[ry]
-        slot[1] += row_nm[ry]
+        r0 = k * chunk
+        r1 = min(R, r0 + chunk)
+        slot[0] = r0 * W
+        slot[1] = r0 * rowcap
+        slot[2] = r1 * rowcap
+        for ry in range(r0, r1):
+            row_pb[ry] = slot[0]
+            row_mb[ry] = slot[1]
+            _one_row(d, max_disp, clean, valid, marks, links, prep, y0 + ry, y0, m, n, eps,
+                     min_pts, slot, f8, i8, f4, vals, core, flags, spans, agg, idx, pix_x,
+                     pix_k, mu_buf, cnt_buf, row_np, row_nm)
+            if row_np[ry] < 0:
+                _fetch_add(counter, 0, nchunks)  # no more chunks for anyone
+                return
+            slot[0] += row_np[ry]
+            slot[1] += row_nm[ry]
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
 def _rows_serial(d, max_disp, clean, valid, marks, links, prep, y0, y1, m, n, eps, min_pts,
-                 rowcap, pix_x, pix_k, mu_buf, cnt_buf, row_np, row_nm, row_pb, row_mb, S=1):
-    _rows_strided(d, max_disp, clean, valid, marks, links, prep, y0, y1, 0, 1, m, n, eps,
-                  min_pts, rowcap, pix_x, pix_k, mu_buf, cnt_buf, row_np, row_nm, row_pb,
-                  row_mb)
+                 rowcap, pix_x, pix_k, mu_buf, cnt_buf, row_np, row_nm, row_pb, row_mb,
+                 chunk, S=1):
+    counter = np.zeros(1, np.int64)
+    _rows_worker(d, max_disp, clean, valid, marks, links, prep, y0, y1, m, n, eps, min_pts,
+                 rowcap, pix_x, pix_k, mu_buf, cnt_buf, row_np, row_nm, row_pb, row_mb,
+                 y1 - y0, counter)
 
 
 @njit(cache=True, nogil=True, error_model="numpy", parallel=True)
 def _rows_parallel(d, max_disp, clean, valid, marks, links, prep, y0, y1, m, n, eps,
                    min_pts, rowcap, pix_x, pix_k, mu_buf, cnt_buf, row_np, row_nm, row_pb,
-                   row_mb, S):
-    # Edge windows cluster between scenes' rows unevenly (an object in the middle of
-    # the image), so rows are dealt out interleaved: thread t of S gets rows
-    # t, t + S, ... (one prange iteration each, with its own scratch)
+                   row_mb, chunk, S):
+    # one worker per thread; they share the chunks of rows dynamically (edge windows
+    # cluster unevenly between rows, and another process may hold a core back)
+    counter = np.zeros(1, np.int64)
     for t in prange(S):
-        _rows_strided(d, max_disp, clean, valid, marks, links, prep, y0, y1, t, S, m, n,
-                      eps, min_pts, rowcap, pix_x, pix_k, mu_buf, cnt_buf, row_np, row_nm,
-                      row_pb, row_mb)
+        _rows_worker(d, max_disp, clean, valid, marks, links, prep, y0, y1, m, n, eps,
+                     min_pts, rowcap, pix_x, pix_k, mu_buf, cnt_buf, row_np, row_nm, row_pb,
+                     row_mb, chunk, counter)
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
@@ -854,7 +898,7 @@ def dbscan_modes(d: np.ndarray, max_disp: float, m: int, n: int, eps: float,
     drive, compact = ((_rows_serial, _compact_serial) if serial
                       else (_rows_parallel, _compact_parallel))
     S = 1 if serial else max(1, numba.get_num_threads())
-    # Each row brings `rowcap` mode slots to its thread's region: a few modes per pixel
+    # Each row brings `rowcap` mode slots to its chunk's region: a few modes per pixel
     # on average is far more than real maps need; a row that could overflow the region
     # flags itself and its block is redone with room for every pixel to have `cap`
     # modes.
@@ -865,18 +909,17 @@ def dbscan_modes(d: np.ndarray, max_disp: float, m: int, n: int, eps: float,
         for rowcap in (small, W * cap + cap):
             R = max(1, min(H - y0, _BLOCK_SLOTS // rowcap))
             y1 = y0 + R
-            rows = (R + S - 1) // S * S  # the threads' regions, a whole number of rows each
-            pix_x = _scratch("pix_x", rows * W, np.int32)
-            pix_k = _scratch("pix_k", rows * W, np.int32)
-            mu_buf = _scratch("mu", rows * rowcap, np.float32)
-            cnt_buf = _scratch("cnt", rows * rowcap, np.uint16)
+            pix_x = _scratch("pix_x", R * W, np.int32)
+            pix_k = _scratch("pix_k", R * W, np.int32)
+            mu_buf = _scratch("mu", R * rowcap, np.float32)
+            cnt_buf = _scratch("cnt", R * rowcap, np.uint16)
             row_np = np.zeros(R, np.int64)
             row_nm = np.zeros(R, np.int64)
             row_pb = np.empty(R, np.int64)
             row_mb = np.empty(R, np.int64)
             drive(d, md, clean, valid, marks, links, prep, y0, y1, m, n, float(eps),
                   int(min_pts), rowcap, pix_x, pix_k, mu_buf, cnt_buf, row_np, row_nm, row_pb,
-                  row_mb, S)
+                  row_mb, _CHUNK_ROWS, S)
             if row_np.min() >= 0:
                 break
         parts.append(compact(y0, W, pix_x, pix_k, mu_buf, cnt_buf, row_np, row_nm, row_pb,
