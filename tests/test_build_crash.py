@@ -71,7 +71,9 @@ def _kill_when(p, store, *, after: float | None = None, more_than: int | None = 
     if p.poll() is not None:
         return False
     if before_kill is not None:
-        before_kill()
+        os.kill(p.pid, signal.SIGSTOP)  # frozen, it cannot finish (and let go of the lock)
+        if p.poll() is None:            # while before_kill() runs
+            before_kill()
     os.kill(p.pid, signal.SIGKILL)  # kill -9 the build itself; its workers are orphaned
     p.wait()
     return True
