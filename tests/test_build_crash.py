@@ -98,8 +98,11 @@ def test_kill9_repeatedly_then_resume(tmp_path, fmt, workers):
     refused = []
 
     def second_build():  # a build into a store that a live build is writing
+        # (one with work to do whatever the live build has committed: an up-to-date
+        # store needs no lock; an --overwrite with other parameters would wipe it)
         with pytest.raises(StoreLockedError):
-            build(tree.root, store, dataset="sceneflow", workers=1)
+            build(tree.root, store, dataset="sceneflow", workers=1, window=(1, 5),
+                  overwrite=True)
         refused.append(True)
 
     plan = [{"after": 0.3}, {"after": 0.7}, {"more_than": 0, "before_kill": second_build},
