@@ -663,6 +663,21 @@ class BuildSummary:
     def ok(self) -> bool:
         return not self.failed
 
+    def add_built(self, res, changed_keys) -> None:
+        """Count one clustered sample (a :class:`SampleResult`, from either executor)."""
+        self.compute_seconds += res.seconds
+        self.pixels += res.pixels
+        self.valid_pixels += res.valid
+        self.over_max += res.over_max
+        for i in range(4):
+            self.k_hist[i] += res.hist[i]
+        if res.valid == 0:
+            self.empty.append(res.key)
+        if res.key in changed_keys:
+            self.rebuilt += 1
+        else:
+            self.built += 1
+
     def to_dict(self) -> dict[str, Any]:
         d = {
             "store": self.store, "format": self.format, "dataset": self.dataset,
@@ -1028,18 +1043,7 @@ def build(root, store, *, dataset: str | None = None, window=(1, 9), eps: float 
                         bg.submit(writer.put_encoded, res.encoded)
                     else:
                         bg.submit(writer.put, res.key, res.table, res.provenance)
-                    summary.compute_seconds += res.seconds
-                    summary.pixels += res.pixels
-                    summary.valid_pixels += res.valid
-                    summary.over_max += res.over_max
-                    for i in range(4):
-                        summary.k_hist[i] += res.hist[i]
-                    if res.valid == 0:
-                        summary.empty.append(res.key)
-                    if res.key in changed_keys:
-                        summary.rebuilt += 1
-                    else:
-                        summary.built += 1
+                    summary.add_built(res, changed_keys)
                 since_flush += 1
                 now = time.monotonic()
                 if since_flush >= flush_every or now - last_flush >= flush_interval:

@@ -511,18 +511,7 @@ def _run(session, writer, plan, todo, to_prune, params, summary, options, *, kee
                 summary.refreshed += 1
                 pending += 1
             else:
-                summary.compute_seconds += r.seconds
-                summary.pixels += r.pixels
-                summary.valid_pixels += r.valid
-                summary.over_max += r.over_max
-                for j in range(4):
-                    summary.k_hist[j] += r.hist[j]
-                if r.valid == 0:
-                    summary.empty.append(r.key)
-                if r.key in changed_keys:
-                    summary.rebuilt += 1
-                else:
-                    summary.built += 1
+                summary.add_built(r, changed_keys)
         now = time.monotonic()
         if pending and (pending >= flush_every or now - last_flush >= flush_interval):
             writer.flush()

@@ -472,26 +472,11 @@ class RemoteZarrBackend(ZarrBackend):
     def part_exists(self, name: str, entry: dict | None = None) -> bool:
         return self.fs.isfile(f"{self._part(name)}/zarr.json")
 
-    def _part_json(self, name: str) -> dict:
-        path = f"{self._part(name)}/zarr.json"
-        try:
-            doc = json.loads(self.fs.cat_file(path))
-        except FileNotFoundError:
-            raise PartMissing(path) from None
-        except ValueError as e:
-            raise CorruptData(f"{path} is not valid JSON ({e})") from None
-        if not isinstance(doc, dict):
-            raise CorruptData(f"{path} is not a JSON object")
-        self._array_docs[name] = {k: v for k, v in doc.items() if k != "attributes"}
-        return doc
+    def _part_json_path(self, name: str) -> str:
+        return f"{self._part(name)}/zarr.json"
 
-    def part_meta(self, name: str, entry: dict) -> dict:
-        doc = self._part_json(name)
-        try:
-            return doc["attributes"]["gtcompile_part"]
-        except (KeyError, TypeError):
-            raise CorruptData(f"{self._part(name)}/zarr.json has no "
-                              f"attributes.gtcompile_part") from None
+    def _read_bytes(self, path: str) -> bytes:
+        return self.fs.cat_file(path)
 
     def part_reader(self, name: str, entry: dict) -> RemotePartReader:
         doc = self._array_docs.get(name) or self._part_json(name)

@@ -386,10 +386,17 @@ class ZarrBackend:
     def part_exists(self, name: str, entry: dict | None = None) -> bool:
         return (self.parts_dir / name / "zarr.json").is_file()
 
+    def _part_json_path(self, name: str) -> str:
+        return str(self.parts_dir / name / "zarr.json")
+
+    def _read_bytes(self, path: str) -> bytes:
+        """A whole file of the store (a remote backend reads it from its file system)."""
+        return Path(path).read_bytes()
+
     def _part_json(self, name: str) -> dict:
-        path = self.parts_dir / name / "zarr.json"
+        path = self._part_json_path(name)
         try:
-            doc = json.loads(path.read_bytes())
+            doc = json.loads(self._read_bytes(path))
         except FileNotFoundError:
             raise PartMissing(str(path)) from None
         except ValueError as e:
@@ -406,7 +413,7 @@ class ZarrBackend:
         try:
             return doc["attributes"]["gtcompile_part"]
         except (KeyError, TypeError):
-            raise CorruptData(f"{self.parts_dir / name}/zarr.json has no "
+            raise CorruptData(f"{self._part_json_path(name)} has no "
                               f"attributes.gtcompile_part") from None
 
     def part_reader(self, name: str, entry: dict) -> ZarrPartReader:
