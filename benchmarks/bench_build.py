@@ -7,7 +7,7 @@ Run ``python benchmarks/bench_build.py [--n 500] [--quick]``. In one run it meas
 * store size in bytes per pixel, against a naive dense cache (float16
   ``K_max x 2 x H x W`` per image in a compressed ``.npz``);
 * crop reads (288x576 crop tables, median ms) from both backends against loading
-  the dense cache of one image;
+  the dense cache of one image, in alternating rounds (the machine's load moves);
 * the CLI: 240 maps built by a ``gtcompile build`` subprocess (wall time, start-up
   included), then the no-op rebuild of the complete store;
 
@@ -98,36 +98,43 @@ def full_build(root, pattern, store, workers) -> tuple[float, float, object]:
     return s.built / dt, (time.process_time() - c0) / max(s.built, 1) * 1e3, s
 
 
-def dense_cache(paths, where, count: int = 5) -> tuple[float, float, float]:
-    """(bytes per pixel, median load ms, K_max) of the naive per-image dense cache."""
+def dense_cache(paths, where, count: int = 5) -> tuple[float, list, int]:
+    """(bytes per pixel, files, K_max) of the naive per-image dense cache of the first
+    ``count`` maps."""
     import gtcompile
     from gtcompile.io import read_disparity
 
-    sizes, loads, kmax = [], [], 0
+    sizes, files, kmax = [], [], 0
     for i, p in enumerate(paths[:count]):
         t = gtcompile.window_modes(read_disparity(p))
         dense = t.to_dense()
-        k = t.kmax
-        kmax = max(kmax, k)
+        kmax = max(kmax, t.kmax)
         arr = np.stack([dense["mu"], dense["weight"]], axis=0).astype(np.float16)
         arr = np.moveaxis(arr, 3, 0)  # (K, 2, H, W)
         f = os.path.join(where, f"dense{i}.npz")
         np.savez_compressed(f, targets=arr)
         sizes.append(os.path.getsize(f) / (H * W))
-        for _ in range(3):
-            t0 = time.perf_counter()
-            with np.load(f) as z:
-                a = z["targets"]
-                a.sum()  # touch it
-            loads.append((time.perf_counter() - t0) * 1000)
-    return float(np.mean(sizes)), statistics.median(loads), kmax
+        files.append(f)
+    return float(np.mean(sizes)), files, kmax
 
 
-def crop_reads(store, keys, reps: int = 200) -> tuple[float, float]:
-    """(median wall ms, median CPU ms) of one random crop's table."""
+def dense_loads(files) -> list[float]:
+    """Wall ms of loading each dense cache file once (``z["targets"]`` reads and
+    inflates the whole member into an array; nothing more is timed)."""
+    out = []
+    for f in files:
+        t0 = time.perf_counter()
+        with np.load(f) as z:
+            a = z["targets"]
+        out.append((time.perf_counter() - t0) * 1000)
+        assert a.ndim == 4
+    return out
+
+
+def crop_reads(store, keys, reps: int, rng) -> tuple[list, list]:
+    """Wall and CPU ms of ``reps`` random crops' tables (random keys and offsets)."""
     from gtcompile.store import open_store
 
-    rng = np.random.default_rng(0)
     s = open_store(store, mode="r")
     times, cpus = [], []
     try:
@@ -143,7 +150,26 @@ def crop_reads(store, keys, reps: int = 200) -> tuple[float, float]:
             assert t.shape == CROP
     finally:
         s.close()
-    return statistics.median(times), statistics.median(cpus)
+    return times, cpus
+
+
+def crops_vs_dense(stores: dict, keys, files, rounds: int = 6, reps: int = 40):
+    """Crop reads of every store and dense-cache loads in alternating rounds (so that
+    the machine's load, which moves, falls on both): ``({fmt: (median wall ms, median
+    CPU ms)}, median dense load ms)``."""
+    rng = np.random.default_rng(0)
+    wall = {fmt: [] for fmt in stores}
+    cpu = {fmt: [] for fmt in stores}
+    dense: list = []
+    dense_loads(files)  # page cache
+    for _ in range(rounds):
+        dense += dense_loads(files)
+        for fmt, store in stores.items():
+            w, c = crop_reads(store, keys, reps, rng)
+            wall[fmt] += w
+            cpu[fmt] += c
+    return ({fmt: (statistics.median(wall[fmt]), statistics.median(cpu[fmt])) for fmt in stores},
+            statistics.median(dense))
 
 
 def cli(args, **kw):
@@ -202,13 +228,15 @@ def main(argv=None) -> int:
                     f"({bare_cpu / cpu:.0%} of bare's CPU efficiency), "
                     f"{s.bytes_on_disk / s.pixels:.3f} bytes/px")
         best = max(r[0] for r in results.values())
-        dense_bpp, dense_ms, kmax = dense_cache(paths, work)
+        dense_bpp, files, kmax = dense_cache(paths, work)
+        keys = sorted(os.path.basename(p) for p in paths[:n])
+        timed, dense_ms = crops_vs_dense({fmt: results[(fmt, counts[0])][2]
+                                          for fmt in ("zarr", "hdf5")}, keys, files)
         log(f"dense cache (float16 K_max x 2 x H x W, npz): {dense_bpp:.3f} bytes/px, "
             f"load {dense_ms:.1f} ms median (K_max={kmax})")
-        keys = sorted(os.path.basename(p) for p in paths[:n])
         crops = {}
         for fmt in ("zarr", "hdf5"):
-            crops[fmt], ccpu = crop_reads(results[(fmt, counts[0])][2], keys)
+            crops[fmt], ccpu = timed[fmt]
             log(f"crop read {CROP[0]}x{CROP[1]} {fmt:<4}: {crops[fmt]:.2f} ms median "
                 f"({ccpu:.2f} ms CPU; {dense_ms / crops[fmt]:.0f}x faster than the dense load)")
         # CLI: n_cli maps in a subprocess, start-up included, then the no-op rebuild
