@@ -232,16 +232,29 @@ def decode_table(fetch: Fetch, base: int, meta: SampleMeta, params: TableParams,
     already checked by the caller). The result equals ``full_table.crop(*crop)``
     with the same ground truth; inconsistent bytes raise :class:`CorruptData`.
     """
-    from gtcompile.store._kernels import DECODE_ERRORS, _decode_rows, _join
+    from gtcompile.store._kernels import DECODE_ERRORS, _decode_rows
 
     H, W = meta.H, meta.W
     y0, y1, x0, x1 = _clip_crop(crop, H, W)
     layout, vbytes, rp, rq = _rows_and_cols(fetch, base, meta, y0, y1)
     a, b, qa, qb = int(rp[0]), int(rp[-1]), int(rq[0]), int(rq[-1])
-    col, kk, cnt, dn = _gather(fetch, base, layout, [
-        ("col", a, b), ("k", a, b), ("count", a + qa, b + qb), ("mun", qa, qb)])
-    index, offsets, mu, count, code = _decode_rows(_join(col), _join(kk), _join(cnt),
-                                                   _join(dn), rp - a, rq - qa, x0, x1, W)
+    # the rows' byte planes of the four fields, back to back in one buffer
+    ranges, starts, pos = [], [], 0
+    for field, lo, hi in (("col", a, b), ("k", a, b), ("count", a + qa, b + qb),
+                          ("mun", qa, qb)):
+        off, size, n = layout[field]
+        if not 0 <= lo <= hi <= n:
+            raise CorruptData(f"{field} range {lo}:{hi} outside 0:{n}")
+        starts.append(pos)
+        ranges += [(base + off + j * n + lo, base + off + j * n + hi) for j in range(size)]
+        pos += size * (hi - lo)
+    pieces = fetch(ranges)
+    if any(p.shape[0] != e - s for p, (s, e) in zip(pieces, ranges)):
+        raise CorruptData(f"short read of the crop rows' fields ({len(ranges)} ranges)")
+    buf = np.concatenate(pieces) if pieces else np.zeros(0, np.uint8)
+    index, offsets, mu, count, code = _decode_rows(
+        buf, starts[0], meta.cs, starts[1], meta.ks, starts[2], meta.ns, starts[3],
+        rp - a, rq - qa, x0, x1, W)
     if code:
         raise CorruptData(DECODE_ERRORS.get(code, f"decode error {code}"))
     valid = _unpack_valid(vbytes, y1 - y0, (W + 7) // 8, x0, x1)

@@ -1,6 +1,6 @@
 """Numba kernels of the sample codec's read path (one pass over the crop's rows).
 
-``_join`` reassembles byte planes into values. ``_decode_rows`` undoes the per-row
+``_decode_rows`` reads values from their byte planes, undoes the per-row
 deltas of the columns and of the mean bit patterns, puts a NaN placeholder for each
 pixel's mode 1 (its mean is the ground truth, which the store does not repeat; the
 wrapper fills it when given the disparity) before its modes 2.., and keeps the kept pixels whose column lies in ``[x0, x1)``, checking the
@@ -27,33 +27,37 @@ DECODE_ERRORS = {
 _NAN_BITS = np.uint32(0x7FC00000)
 
 
-@njit(cache=True, nogil=True)
-def _join(planes):
-    """Little-endian values (uint32) of a byte-plane-split array ``(itemsize, n)``,
-    ``itemsize <= 4``."""
-    n = planes.shape[1]
-    out = np.zeros(n, np.uint32)
-    for b in range(planes.shape[0]):
-        sh = np.uint32(8 * b)
-        for i in range(n):
-            out[i] |= np.uint32(planes[b, i]) << sh
-    return out
+@njit(cache=True, nogil=True, inline="always")
+def _rd(buf, off, n, i, size):
+    """Value ``i`` (uint32) of a byte-plane-split field of ``n`` values of ``size``
+    (1, 2 or 4) bytes that starts at ``buf[off]``: the inverse of :func:`_put`."""
+    p = off + i
+    if size == 1:
+        return np.uint32(buf[p])
+    if size == 2:
+        return np.uint32(buf[p]) | (np.uint32(buf[p + n]) << np.uint32(8))
+    return (np.uint32(buf[p]) | (np.uint32(buf[p + n]) << np.uint32(8))
+            | (np.uint32(buf[p + 2 * n]) << np.uint32(16))
+            | (np.uint32(buf[p + 3 * n]) << np.uint32(24)))
 
 
 @njit(cache=True, nogil=True)
-def _decode_rows(col, kk, cnt, dn, rpl, rql, x0, x1, W):
-    """Decode rows ``0..nr-1`` of a crop.
+def _decode_rows(buf, o_col, cs, o_k, ks, o_cnt, ns, o_mun, rpl, rql, x0, x1, W):
+    """Decode rows ``0..nr-1`` of a crop, straight from the bytes of their fields.
 
-    ``col``/``kk`` ``(n,)`` uint32 values of the rows' kept pixels, ``cnt``
-    ``(m,)`` of their mode entries, ``dn`` ``(m - n,)`` of their modes 2..;
-    ``rpl``/``rql`` ``(nr + 1,)`` local row pointers into the kept pixels / modes 2...
-    Returns ``(index, offsets, mu_bits, count, code)`` of the kept pixels with
+    ``buf`` (uint8) holds, from byte ``o_col``/``o_k``/``o_cnt``/``o_mun``, the byte
+    planes of the rows' ``n`` kept pixels' columns (``cs`` bytes each) and mode
+    counts (``ks``), their ``m`` mode entries' cluster sizes (``ns``) and their
+    ``m - n`` modes 2.. (4 bytes); ``rpl``/``rql`` ``(nr + 1,)`` are local row
+    pointers into the kept pixels / modes 2.. (so ``n = rpl[nr]``). Returns
+    ``(index, offsets, mu_bits, count, code)`` of the kept pixels with
     ``x0 <= x < x1`` (index local to the crop, ``code`` 0 when consistent). Mode 1's
     mean is not stored (it is the pixel's ground truth): its bits are a quiet NaN.
     """
-    n = col.shape[0]
-    m = cnt.shape[0]
-    nrest = dn.shape[0]
+    nr = rpl.shape[0] - 1
+    n = rpl[nr]
+    nrest = rql[nr]
+    m = n + nrest
     index = np.empty(n, np.int64)
     offsets = np.empty(n + 1, np.int64)
     mu = np.empty(m, np.uint32)
@@ -65,7 +69,6 @@ def _decode_rows(col, kk, cnt, dn, rpl, rql, x0, x1, W):
     mpos = 0
     rpos = 0
     code = 0
-    nr = rpl.shape[0] - 1
     for r in range(nr):
         if rpos != rql[r]:
             code = 1
@@ -74,7 +77,7 @@ def _decode_rows(col, kk, cnt, dn, rpl, rql, x0, x1, W):
         vn = np.uint32(0)
         first_rest = True
         for i in range(rpl[r], rpl[r + 1]):
-            dx = np.int64(col[i])
+            dx = np.int64(_rd(buf, o_col, n, i, cs))
             if i == rpl[r]:
                 x = dx
             else:
@@ -85,7 +88,7 @@ def _decode_rows(col, kk, cnt, dn, rpl, rql, x0, x1, W):
             if x >= W:
                 code = 3
                 break
-            k = np.int64(kk[i])
+            k = np.int64(_rd(buf, o_k, n, i, ks))
             if k < 1 or mpos + k > m or rpos + k - 1 > nrest:
                 code = 4
                 break
@@ -93,11 +96,11 @@ def _decode_rows(col, kk, cnt, dn, rpl, rql, x0, x1, W):
             if sel:
                 index[p] = r * cw + (x - x0)
                 mu[q] = _NAN_BITS
-                count[q] = np.uint16(cnt[mpos])
+                count[q] = np.uint16(_rd(buf, o_cnt, m, mpos, ns))
                 q += 1
             mpos += 1
             for _j in range(k - 1):
-                d = dn[rpos]
+                d = _rd(buf, o_mun, nrest, rpos, 4)
                 if first_rest:
                     vn = d
                     first_rest = False
@@ -106,7 +109,7 @@ def _decode_rows(col, kk, cnt, dn, rpl, rql, x0, x1, W):
                 rpos += 1
                 if sel:
                     mu[q] = vn
-                    count[q] = np.uint16(cnt[mpos])
+                    count[q] = np.uint16(_rd(buf, o_cnt, m, mpos, ns))
                     q += 1
                 mpos += 1
             if sel:
