@@ -138,7 +138,8 @@ def crop_reads(store, keys, reps: int, rng) -> tuple[list, list]:
     s = open_store(store, mode="r")
     times, cpus = [], []
     try:
-        s.read(keys[0], crop=(0, CROP[0], 0, CROP[1]))  # open handles
+        for k in keys[:5]:  # open handles, warm the allocator after other work
+            s.read(k, crop=(0, CROP[0], 0, CROP[1]))
         for _ in range(reps):
             k = keys[int(rng.integers(len(keys)))]
             y0 = int(rng.integers(0, H - CROP[0] + 1))
