@@ -30,30 +30,14 @@ import sys
 import tempfile
 import time
 
-H, W = 540, 960
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from bench_build import H, W, make_maps  # noqa: E402  (the same cached maps)
+
 TARGET = 0.8
 
 
 def log(msg: str) -> None:
     print(msg, flush=True)
-
-
-def make_maps(cache: str, n: int) -> list[str]:
-    from gtcompile.io import write_pfm
-    from gtcompile.synthetic import sceneflow_like
-
-    d = os.path.join(cache, f"maps-{H}x{W}")
-    os.makedirs(d, exist_ok=True)
-    paths, made, t0 = [], 0, time.perf_counter()
-    for i in range(n):
-        p = os.path.join(d, f"{i:05d}.pfm")
-        if not os.path.exists(p):
-            write_pfm(p, sceneflow_like(H, W, seed=i))
-            made += 1
-        paths.append(p)
-    if made:
-        log(f"wrote {made} maps to {d} in {time.perf_counter() - t0:.1f} s")
-    return paths
 
 
 def glob_root(paths, where) -> str:

@@ -879,6 +879,17 @@ class _BackgroundWriter:
             self._raise()
 
 
+def build_params(window, eps, min_pts, max_disp, semantics) -> TableParams:
+    """The :class:`TableParams` of a build's options (``window`` may be ``"MxN"``);
+    bad values raise :class:`BuildError` (both executors)."""
+    from gtcompile.cluster import parse_window
+    try:
+        return TableParams(window=parse_window(window), eps=eps, min_pts=min_pts,
+                           max_disp=max_disp, semantics=semantics)
+    except ValueError as e:
+        raise BuildError(str(e)) from None
+
+
 def build(root, store, *, dataset: str | None = None, window=(1, 9), eps: float = 3.0,
           min_pts: int = 1, max_disp: float | None = 192.0, semantics: str = "dbscan",
           split: str = "all", views: Sequence[str] = ("left",), kitti_gt: str = "occ",
@@ -975,12 +986,7 @@ def build(root, store, *, dataset: str | None = None, window=(1, 9), eps: float 
             raise BuildError(f"{name} is an option of executor='dask' (the local executor "
                              f"got {name}={value!r})")
     t_start = time.perf_counter()
-    from gtcompile.cluster import parse_window
-    try:
-        params = TableParams(window=parse_window(window), eps=eps, min_pts=min_pts,
-                             max_disp=max_disp, semantics=semantics)
-    except ValueError as e:
-        raise BuildError(str(e)) from None
+    params = build_params(window, eps, min_pts, max_disp, semantics)
     if workers is not None and int(workers) < 1:
         raise BuildError(f"workers must be >= 1, got {workers!r}")
     workers = default_workers() if workers is None else int(workers)

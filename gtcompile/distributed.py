@@ -388,17 +388,11 @@ def build_dask(root, store, *, scheduler=None, batch_size: int | None = None,
     """
     import importlib
 
-    from gtcompile.cluster import parse_window
-
     # the module (``gtcompile.build`` as an attribute of the package is the function)
     gb = importlib.import_module("gtcompile.build")
 
     t_start = time.perf_counter()
-    try:
-        params = TableParams(window=parse_window(window), eps=eps, min_pts=min_pts,
-                             max_disp=max_disp, semantics=semantics)
-    except ValueError as e:
-        raise BuildError(str(e)) from None
+    params = gb.build_params(window, eps, min_pts, max_disp, semantics)
     if batch_size is not None and int(batch_size) < 1:
         raise BuildError(f"batch_size must be >= 1, got {batch_size!r}")
     if workers is not None and int(workers) < 1:
