@@ -84,7 +84,7 @@ def test_kill9_repeatedly_then_resume(tmp_path, fmt, workers):
     from gtcompile.build import build
     from gtcompile.errors import StoreLockedError
 
-    tree = make_sceneflow(tmp_path / "sf", n=64, size=(160, 288), views=("left",),
+    tree = make_sceneflow(tmp_path / "sf", n=128, size=(256, 480), views=("left",),
                           with_images=False)
     n = len(tree.keys())
     suffix = ".zarr" if fmt == "zarr" else ".h5"
@@ -105,14 +105,15 @@ def test_kill9_repeatedly_then_resume(tmp_path, fmt, workers):
                   overwrite=True)
         refused.append(True)
 
-    plan = [{"after": 0.3}, {"after": 0.7}, {"more_than": 0, "before_kill": second_build},
+    # ("more_than": None = more than the store held when that build started)
+    plan = [{"after": 0.3}, {"after": 0.6}, {"more_than": None, "before_kill": second_build},
             {"more_than": None}]
     procs, kills, seen, grew, history = [], 0, 0, 0, []
     t_start = time.monotonic()
     try:
         for when in plan:
             if "more_than" in when and when["more_than"] is None:
-                when = {"more_than": seen}
+                when = dict(when, more_than=seen)
             p = subprocess.Popen(_cmd(tree.root, store, workers), start_new_session=True,
                                  stderr=subprocess.PIPE)
             procs.append(p)
