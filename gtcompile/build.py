@@ -879,6 +879,19 @@ class _BackgroundWriter:
             self._raise()
 
 
+def save_and_release(writer) -> None:
+    """After an error: commit what was built before it, then let go of the lock (both
+    executors; their own errors are swallowed, the first error is the one to report)."""
+    try:
+        writer.flush()
+    except Exception:  # noqa: BLE001
+        pass
+    try:
+        writer.close(compact=False)
+    except Exception:  # noqa: BLE001
+        pass
+
+
 def build_params(window, eps, min_pts, max_disp, semantics) -> TableParams:
     """The :class:`TableParams` of a build's options (``window`` may be ``"MxN"``);
     bad values raise :class:`BuildError` (both executors)."""
@@ -1069,14 +1082,7 @@ def build(root, store, *, dataset: str | None = None, window=(1, 9), eps: float 
             writer.close(compact="auto")
         except BaseException:
             bg.stop(raise_error=False)  # what was queued before the error still runs
-            try:  # commit what was built before the error, then let go of the lock
-                writer.flush()
-            except Exception:  # noqa: BLE001 - the first error is the one to report
-                pass
-            try:
-                writer.close(compact=False)
-            except Exception:  # noqa: BLE001
-                pass
+            save_and_release(writer)
             raise
     except OSError as e:
         raise _store_oserror(e, plan.store) from None

@@ -574,14 +574,9 @@ def _run(session, writer, plan, todo, to_prune, params, summary, options, *, kee
         writer.close(compact="auto")
     except BaseException:
         _cancel(session.client if session is not None else None, futures)
-        try:  # commit what was built before the error, then let go of the lock
-            writer.flush()
-        except Exception:  # noqa: BLE001 - the first error is the one to report
-            pass
-        try:
-            writer.close(compact=False)
-        except Exception:  # noqa: BLE001
-            pass
+        from gtcompile.build import save_and_release
+
+        save_and_release(writer)
         raise
     if progress is not None:
         progress(ProgressEvent(done=done, total=len(todo), pixels=summary.pixels,
