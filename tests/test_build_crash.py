@@ -12,6 +12,7 @@ import time
 import numpy as np
 import pytest
 
+from gtcompile.errors import StoreError
 from gtcompile.store import open_store
 
 from fake_trees import make_sceneflow
@@ -125,6 +126,10 @@ def test_kill9_repeatedly_then_resume(tmp_path, fmt, workers):
                 continue
             try:
                 got, prov = _tables(store)
+            except StoreError as e:
+                if "no store there yet" not in str(e):
+                    raise AssertionError(f"store unreadable after kill {kills}: {e!r}") from e
+                continue  # killed while creating it, before its first commit
             except Exception as e:  # noqa: BLE001 - say when it broke
                 raise AssertionError(f"store unreadable after kill {kills}: {e!r}") from e
             for k, t in got.items():  # every committed sample is complete and right
