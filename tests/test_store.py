@@ -23,7 +23,8 @@ from hypothesis import HealthCheck, given, settings, strategies as st
 from gtcompile import ModeTable, TableParams
 from gtcompile.errors import StoreCorruptError, StoreError, StoreFormatError, StoreLockedError
 from gtcompile.store import PartInfo, chunk_codec, open_store, sample_checksum, write_part
-from gtcompile.store._codec import decode_table, encode_table
+from gtcompile.store._codec import BAND_ROWS, decode_table, encode_table
+from gtcompile.table import FORMAT_VERSION
 
 from stored import as_stored, lacks_mode1, same_table
 
@@ -127,9 +128,10 @@ def test_codec_roundtrip_and_crops(seed, H, W, kept, kmax, cmax):
         assert decode_table(mem_fetch(seg), 0, meta, PARAMS, c, disparity=gt) == t.crop(*c), c
 
 
-def _oracle_segment(table):
-    """The segment layout of docs/format.md, field by field with plain numpy (the
-    oracle of the numba encoder)."""
+def _oracle_segment(table, bh=BAND_ROWS):
+    """The segment layout of docs/format.md (format 3: row bands, then the two low
+    byte planes of the means), field by field with plain numpy (the oracle of the
+    numba encoder): ``(segment, (cs, ks, ns), band_off, band_rest)``."""
     H, W = table.shape
     P, M = table.num_kept, table.num_mode_entries
     index, offsets = table.index, table.offsets
@@ -153,14 +155,27 @@ def _oracle_segment(table):
     ns = width(int(table.count.max()) if M else 0)
     rp = np.array([np.count_nonzero(index < y * W) for y in range(H + 1)], np.int64)
     mp = offsets[rp]
+    rq = mp - rp
     bits = table.mu.view(np.uint32).astype(np.int64)
     first = np.zeros(M, bool)
     first[offsets[:-1]] = True
-    seg = np.concatenate([
-        np.packbits(table.valid, axis=1).reshape(-1), planes(rp, 4), planes(mp, 4),
-        planes(row_delta(index % max(W, 1), rp), cs), planes(k, ks),
-        planes(table.count, ns), planes(row_delta(bits[~first], mp - rp), 4)])
-    return seg.astype(np.uint8), (cs, ks, ns)
+    dmu = row_delta(bits[~first], rq)
+    dcol = row_delta(index % max(W, 1), rp)
+    vbits = np.packbits(table.valid, axis=1).reshape(H, (W + 7) // 8)
+    pieces, band_off, band_rest = [], [0], [0]
+    for r0 in range(0, H, bh):
+        r1 = min(H, r0 + bh)
+        a, b, ma, mb, qa, qb = rp[r0], rp[r1], mp[r0], mp[r1], rq[r0], rq[r1]
+        band = np.concatenate([
+            vbits[r0:r1].reshape(-1), planes(rp[r0:r1 + 1] - a, 4),
+            planes(mp[r0:r1 + 1] - ma, 4), planes(dcol[a:b], cs), planes(k[a:b], ks),
+            planes(table.count[ma:mb], ns), planes(dmu[qa:qb] >> 16, 2)]).astype(np.uint8)
+        pieces.append(band)
+        band_off.append(band_off[-1] + band.shape[0])
+        band_rest.append(int(qb))
+    pieces.append(planes(dmu & 0xFFFF, 2))
+    seg = np.concatenate(pieces).astype(np.uint8) if pieces else np.zeros(0, np.uint8)
+    return seg, (cs, ks, ns), band_off, band_rest
 
 
 def test_numba_encoder_matches_numpy_oracle():
@@ -170,25 +185,30 @@ def test_numba_encoder_matches_numpy_oracle():
                             kept=float(rng.random()), kmax=int(rng.choice([1, 3, 300])),
                             cmax=int(rng.choice([1, 300, 65535]))) for _ in range(40)]
     for t in tables:
-        seg, meta = encode_table(t)
-        want, widths = _oracle_segment(t)
-        assert (meta.cs, meta.ks, meta.ns) == widths
-        assert seg.shape == want.shape and np.array_equal(seg, want), t.shape
+        for bh in (BAND_ROWS, 1, 7):
+            seg, meta = encode_table(t, bh)
+            want, widths, band_off, band_rest = _oracle_segment(t, bh)
+            assert (meta.cs, meta.ks, meta.ns) == widths
+            assert seg.shape == want.shape and np.array_equal(seg, want), (t.shape, bh)
+            assert meta.band_off.tolist() == band_off and meta.band_rest.tolist() == band_rest
 
 
 def test_codec_reads_only_the_crop_rows():
+    """A crop fetches the bands holding its rows and their part of the low mean
+    planes: O(crop rows + one band), not O(image)."""
     rng = np.random.default_rng(1)
-    t = random_table(rng, 100, 50, kept=0.5)
+    t = random_table(rng, 10 * BAND_ROWS, 50, kept=0.5)
     seg, meta = encode_table(t)
-    asked = []
+    for crop, share in (((200, 210, 0, 50), 0.1), ((250, 260, 10, 20), 0.2)):
+        asked = []
 
-    def fetch(ranges):
-        asked.extend(ranges)
-        return [seg[s:e] for s, e in ranges]
+        def fetch(ranges):
+            asked.extend(ranges)
+            return [seg[s:e] for s, e in ranges]
 
-    decode_table(fetch, 0, meta, PARAMS, (40, 50, 0, 50))
-    total = sum(e - s for s, e in asked)
-    assert total < meta.nbytes * 0.2, (total, meta.nbytes)
+        assert decode_table(fetch, 0, meta, PARAMS, crop) == as_stored(t.crop(*crop))
+        total = sum(e - s for s, e in asked)
+        assert total < meta.nbytes * share * 1.2, (crop, total, meta.nbytes)
 
 
 def test_sample_checksum_is_sensitive_and_stable():
@@ -395,21 +415,24 @@ def _rewrite_manifest(path: Path, fmt: str, edit) -> None:
 
 
 def test_newer_major_refused_newer_minor_read(spath, fmt):
+    major = int(FORMAT_VERSION.split(".")[0])
+    minor7, older, newer = f"{major}.7", f"{major - 1}.0", f"{major + 1}.0"
     t = random_table(np.random.default_rng(9), 5, 6)
     with open_store(spath, "a", params=PARAMS) as w:
         w.put("a", t, {})
-    _rewrite_manifest(spath, fmt, lambda m: m.update(format_version="2.7", new_field=[1]))
+    _rewrite_manifest(spath, fmt, lambda m: m.update(format_version=minor7, new_field=[1]))
     with open_store(spath) as s:
-        assert same_table(s["a"], t) and s.format_version == "2.7"
-    with pytest.raises(StoreFormatError, match="2.7; this gtcompile writes 2.0"):
+        assert same_table(s["a"], t) and s.format_version == minor7
+    with pytest.raises(StoreFormatError, match=f"{minor7}; this gtcompile writes {FORMAT_VERSION}"):
         open_store(spath, "a")
-    _rewrite_manifest(spath, fmt, lambda m: m.update(format_version="1.0"))
-    with pytest.raises(StoreFormatError, match=r"has format 1\.0, older than this gtcompile "
-                                               r"reads \(2\.x\); rebuild it"):
+    _rewrite_manifest(spath, fmt, lambda m: m.update(format_version=older))
+    with pytest.raises(StoreFormatError, match=rf"has format {older}, older than this gtcompile "
+                                               rf"reads \({major}\.x\); rebuild it"):
         open_store(spath)
-    _rewrite_manifest(spath, fmt, lambda m: m.update(format_version="3.0"))
+    _rewrite_manifest(spath, fmt, lambda m: m.update(format_version=newer))
     with pytest.raises(StoreFormatError,
-                       match=r"has format 3\.0; this gtcompile reads 2\.x; upgrade gtcompile"):
+                       match=rf"has format {newer}; this gtcompile reads {major}\.x; upgrade "
+                             rf"gtcompile"):
         open_store(spath)
     with pytest.raises(StoreFormatError, match="upgrade gtcompile"):
         open_store(spath, "a", params=PARAMS, overwrite=True)
@@ -759,7 +782,7 @@ def test_info(spath, fmt):
         w.record_failure("b", "bad")
     with open_store(spath) as s:
         info = s.info()
-    assert info["backend"] == fmt and info["format_version"] == "2.0"
+    assert info["backend"] == fmt and info["format_version"] == FORMAT_VERSION == "3.0"
     assert info["params"] == PARAMS.to_dict() and info["samples"] == 1 and info["failures"] == 1
     assert info["bytes_on_disk"] > 0 and info["created"] <= info["updated"]
     import gtcompile

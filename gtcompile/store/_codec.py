@@ -4,28 +4,38 @@ Both backends store a part as one chunked, compressed byte array holding the
 segments of its samples one after the other; this module turns a table into its
 segment and decodes any row/column crop of a segment while asking the backend only
 for the byte ranges the crop needs. The layout is specified in ``docs/format.md``
-(section "Sample segment"); in short, with ``Wb = ceil(W / 8)``, ``P`` kept pixels
-and ``M`` mode entries, a segment is these fields back to back:
+(section "Sample segment"); in short, the image rows are cut into *bands* of
+``bh`` rows (16), and a segment is its bands one after the other followed by the two
+low byte planes of all stored means::
+
+    band 0 | band 1 | ... | band B-1 | mean byte 0 of every mode 2.. | mean byte 1 ...
+
+and each band, with ``nb`` rows, ``Pb`` kept pixels and ``Mb`` mode entries, holds
+these fields back to back (``Wb = ceil(W / 8)``):
 
 ========  =========  =======  =====================================================
 field     values     bytes    content
 ========  =========  =======  =====================================================
-valid     ``H*Wb``   1        ``np.packbits(valid, axis=1)`` (row ``y`` at ``y*Wb``)
-rows      ``H+1``    4        ``rp[y]``: kept pixels in rows ``< y``
-mrows     ``H+1``    4        ``mp[y]``: mode entries of kept pixels in rows ``< y``
-col       ``P``      cs       column ``x``; after the first kept pixel of a row, the
+valid     ``nb*Wb``  1        ``np.packbits(valid, axis=1)`` of the band's rows
+rows      ``nb+1``   4        kept pixels of the band in its rows ``< r``
+mrows     ``nb+1``   4        mode entries of those pixels
+col       ``Pb``     cs       column ``x``; after the first kept pixel of a row, the
                               step from the previous kept pixel of that row
-k         ``P``      ks       modes per kept pixel
-count     ``M``      ns       cluster size of each mode
-mun       ``M-P``    4        float32 bits of modes 2.. (pixel order), row-wise delta
-                              (mod 2**32)
+k         ``Pb``     ks       modes per kept pixel
+count     ``Mb``     ns       cluster size of each mode
+mhi       ``Mb-Pb``  2        bytes 2 and 3 of the row-wise delta (mod 2**32) of the
+                              float32 bits of modes 2..
 ========  =========  =======  =====================================================
 
 Every multi-byte field is stored *byte-plane split* (all low bytes, then all next
-bytes, ...; little endian), which is what makes the deltas compress, and each plane
-is addressable by value index, so rows ``y0:y1`` of any field are one byte range per
-plane. ``cs`` is 2 (4 when ``W > 65536``); ``ks``/``ns`` are the smallest of 1/2/4 that
-hold the sample's largest ``k``/``count``.
+bytes, ...; little endian), which is what makes the deltas compress. The low two
+bytes of the mean deltas are noise-like: kept apart, at the end of the segment in
+mode order, they compress on their own (or, where compression gains nothing, are
+stored in frames that decode at memory speed) instead of slowing the decoding of
+the structured bands. A crop of rows ``y0:y1`` reads one byte range of bands and
+one range of each low plane. The band directory (each band's byte offset and the
+modes 2.. before it) is part metadata (the ``bands`` column), so no extra chunk is
+read to find them.
 
 Mode 1's mean is not stored: in both semantics it is the pixel's own ground-truth
 disparity, which every consumer of a table has (the loss needs it for the plain
@@ -42,9 +52,13 @@ import numpy as np
 
 from gtcompile.table import ModeTable, TableParams
 
-__all__ = ["SampleMeta", "CorruptData", "encode_table", "decode_table", "decode_num_modes",
-           "sample_checksum", "segment_checksum", "segment_layout", "fill_mode1"]
+__all__ = ["SampleMeta", "CorruptData", "BAND_ROWS", "encode_table", "decode_table",
+           "decode_num_modes", "sample_checksum", "segment_checksum", "band_directory",
+           "fill_mode1"]
 
+#: Rows per band of the segments this version writes (a crop decodes the bands its
+#: rows touch; smaller bands cost compression and directory size).
+BAND_ROWS = 64
 
 Fetch = Callable[[Sequence[tuple[int, int]]], list]
 
@@ -57,7 +71,10 @@ class SampleMeta(NamedTuple):
     """What a reader needs, besides the bytes, to decode one sample's segment.
 
     ``H, W`` image size in pixels; ``P`` kept pixels; ``M`` mode entries; ``cs, ks, ns``
-    byte widths of the col / k / count fields; ``nbytes`` segment length.
+    byte widths of the col / k / count fields; ``nbytes`` segment length; ``bh`` rows
+    per band; ``band_off`` (int64, ``B + 1``) byte offset of each band in the segment
+    (the last one: where the low mean planes start); ``band_rest`` (int64, ``B + 1``)
+    modes 2.. stored before each band (the last one: all of them, ``M - P``).
     """
 
     H: int
@@ -68,37 +85,39 @@ class SampleMeta(NamedTuple):
     ks: int
     ns: int
     nbytes: int
+    bh: int
+    band_off: np.ndarray
+    band_rest: np.ndarray
 
 
-def segment_layout(H: int, W: int, P: int, M: int, cs: int, ks: int, ns: int):
-    """``({field: (offset, itemsize, n_values)}, total_bytes)`` of a segment."""
-    Wb = (W + 7) // 8
-    fields = (("valid", 1, H * Wb), ("rows", 4, H + 1), ("mrows", 4, H + 1), ("col", cs, P),
-              ("k", ks, P), ("count", ns, M), ("mun", 4, M - P))
-    out, off = {}, 0
-    for name, size, n in fields:
-        out[name] = (off, size, n)
-        off += size * n
-    return out, off
+def band_directory(meta: SampleMeta) -> None:
+    """Raise ``ValueError`` unless ``meta``'s band directory fits its sizes."""
+    H, bh, off, rest = meta.H, meta.bh, meta.band_off, meta.band_rest
+    if bh < 1:
+        raise ValueError(f"band height {bh} < 1")
+    B = -(-H // bh)
+    R = meta.M - meta.P
+    if off.ndim != 1 or rest.ndim != 1 or off.shape != (B + 1,) or rest.shape != (B + 1,):
+        raise ValueError(f"band directory has {off.size - 1} bands, {H} rows of {bh} "
+                         f"need {B}")
+    if (off[0] != 0 or rest[0] != 0 or rest[-1] != R or np.any(np.diff(off) < 0)
+            or np.any(np.diff(rest) < 0) or int(off[-1]) + 2 * R != meta.nbytes
+            or R < 0):
+        raise ValueError("band directory does not add up to the segment's sizes")
 
 
 def _width(maxval: int) -> int:
     return 1 if maxval <= 0xFF else 2 if maxval <= 0xFFFF else 4
 
 
-def _row_undelta(d: np.ndarray, ptr: np.ndarray) -> np.ndarray:
-    """Inverse of :func:`_row_delta` (before masking) for rows ``ptr`` (local, from 0)."""
-    cs = np.cumsum(d, dtype=np.uint64)
-    if cs.shape[0] == 0:
-        return cs
-    base = np.concatenate((np.zeros(1, np.uint64), cs))[ptr[:-1]]
-    return cs - np.repeat(base, np.diff(ptr))
-
-
-def segment_checksum(segment) -> str:
+def segment_checksum(segment, meta: SampleMeta) -> str:
     """Checksum of a sample's segment (what :meth:`Store.verify` compares): BLAKE2b,
-    128 bit, hex, over ``b"gtcompile-segment-v2"`` and the segment's bytes."""
-    h = hashlib.blake2b(b"gtcompile-segment-v2", digest_size=16)
+    128 bit, hex, over ``b"gtcompile-segment-v3"``, the band directory (``bh``, then
+    ``band_off`` and ``band_rest`` as little-endian int64) and the segment's bytes."""
+    h = hashlib.blake2b(b"gtcompile-segment-v3", digest_size=16)
+    h.update(np.asarray([meta.bh], "<i8").tobytes())
+    h.update(np.asarray(meta.band_off, "<i8").tobytes())
+    h.update(np.asarray(meta.band_rest, "<i8").tobytes())
     h.update(memoryview(np.ascontiguousarray(segment, np.uint8)))
     return h.hexdigest()
 
@@ -110,68 +129,35 @@ def sample_checksum(table: ModeTable) -> str:
     ground truth, not stored, so not covered. Independent of the params, the
     disparity, the backend and the chunking.
     """
-    return segment_checksum(encode_table(table)[0])
+    return segment_checksum(*encode_table(table))
 
 
-def encode_table(table: ModeTable) -> tuple[np.ndarray, SampleMeta]:
+def encode_table(table: ModeTable, band_rows: int = BAND_ROWS
+                 ) -> tuple[np.ndarray, SampleMeta]:
     """Encode ``table`` into its segment (uint8 ``(nbytes,)``) and decoding metadata.
 
-    One pass of a numba kernel (:func:`gtcompile.store._kernels._encode_fields`) over
-    the kept pixels; ``tests/test_store.py`` holds the vectorised numpy oracle.
+    One pass of a numba kernel (:func:`gtcompile.store._kernels._encode_bands`) over
+    the kept pixels; ``tests/test_store.py`` holds the numpy oracle.
     """
-    from gtcompile.store._kernels import _encode_fields
+    from gtcompile.store._kernels import _encode_bands
 
     H, W = table.shape
     P, M = table.num_kept, table.num_mode_entries
     if P >= 2 ** 32 or M >= 2 ** 32:
         raise ValueError(f"table too large to store: {P} kept pixels, {M} modes (max 2**32-1)")
+    if int(band_rows) < 1:
+        raise ValueError(f"band_rows must be >= 1, got {band_rows!r}")
     offsets = table.offsets
     cs = 2 if W <= 0x10000 else 4
     ks = _width(int(np.max(offsets[1:] - offsets[:-1])) if P else 0)
     ns = _width(int(table.count.max()) if M else 0)
-    layout, total = segment_layout(H, W, P, M, cs, ks, ns)
-    seg = np.empty(total, np.uint8)
-    Wb = (W + 7) // 8
-    seg[:H * Wb] = np.packbits(table.valid, axis=1).reshape(-1)
-    ok = _encode_fields(table.index, offsets, table.mu.view(np.uint32), table.count, H, W,
-                        cs, ks, ns, seg, layout["rows"][0], layout["mrows"][0],
-                        layout["col"][0], layout["k"][0], layout["count"][0],
-                        layout["mun"][0])
+    vbits = np.packbits(table.valid, axis=1).reshape(H, (W + 7) // 8)
+    seg, off, rest, ok = _encode_bands(vbits, table.index, offsets, table.mu.view(np.uint32),
+                                       table.count, H, W, int(band_rows), cs, ks, ns)
     if not ok:
         raise ValueError("table index is not ascending within the image (not a valid table)")
-    return seg, SampleMeta(H, W, P, M, cs, ks, ns, total)
-
-
-def _gather(fetch: Fetch, base: int, layout: dict, requests) -> list[np.ndarray]:
-    """Fetch ``[(field, a, b)]`` value ranges in one backend call.
-
-    Returns one ``(itemsize, b - a)`` uint8 array of byte planes per request.
-    """
-    ranges, shape = [], []
-    for field, a, b in requests:
-        off, size, n = layout[field]
-        if not 0 <= a <= b <= n:
-            raise CorruptData(f"{field} range {a}:{b} outside 0:{n}")
-        for j in range(size):
-            start = base + off + j * n
-            ranges.append((start + a, start + b))
-        shape.append((b - a, size))
-    got = fetch(ranges)
-    out, i = [], 0
-    for nval, size in shape:
-        planes = got[i:i + size]
-        i += size
-        for p in planes:
-            if p.shape[0] != nval:
-                raise CorruptData(f"short read: expected {nval} bytes, got {p.shape[0]}")
-        out.append(planes[0].reshape(1, nval) if size == 1 else np.stack(planes))
-    return out
-
-
-def _values(planes: np.ndarray) -> np.ndarray:
-    """Little-endian values (int64) of a ``(itemsize, n)`` plane array."""
-    size = planes.shape[0]
-    return np.ascontiguousarray(planes.T).view(f"<u{size}").reshape(-1).astype(np.int64)
+    return seg, SampleMeta(H, W, P, M, cs, ks, ns, int(seg.shape[0]), int(band_rows), off,
+                           rest)
 
 
 def _clip_crop(crop, H: int, W: int):
@@ -188,31 +174,6 @@ def _clip_crop(crop, H: int, W: int):
     return y0, y1, x0, x1
 
 
-def _rows_and_cols(fetch: Fetch, base: int, meta: SampleMeta, y0: int, y1: int):
-    H, W, P, M = meta.H, meta.W, meta.P, meta.M
-    layout, total = segment_layout(H, W, P, M, meta.cs, meta.ks, meta.ns)
-    if total != meta.nbytes:
-        raise CorruptData(f"segment is {meta.nbytes} bytes but its sizes need {total}")
-    Wb = (W + 7) // 8
-    vbytes, rp, mp = _gather(fetch, base, layout, [("valid", y0 * Wb, y1 * Wb),
-                                                  ("rows", y0, y1 + 1), ("mrows", y0, y1 + 1)])
-    rp, mp = _values(rp), _values(mp)
-    rq = mp - rp
-    if (np.any(np.diff(rp) < 0) or np.any(np.diff(rq) < 0) or rp[-1] > P or rq[-1] > M - P
-            or rq[0] < 0):
-        raise CorruptData("row pointers are not ascending or run past the data")
-    return layout, vbytes.reshape(-1), rp, rq
-
-
-def _unpack_valid(vbytes: np.ndarray, nr: int, Wb: int, x0: int, x1: int) -> np.ndarray:
-    """Bool ``(nr, x1 - x0)``: columns ``x0:x1`` of ``nr`` rows packed by ``np.packbits``."""
-    rows = vbytes.reshape(nr, Wb)
-    b0, b1 = x0 // 8, (x1 + 7) // 8
-    bits = np.unpackbits(rows[:, b0:b1], axis=1)
-    s = x0 - 8 * b0
-    return np.ascontiguousarray(bits[:, s:s + (x1 - x0)]).view(np.bool_)
-
-
 def fill_mode1(table: ModeTable, disparity: np.ndarray) -> None:
     """Set ``table``'s mode-1 means (in place) to ``disparity`` (float32-cast, the
     table's shape) at its kept pixels: the ground truth that the store does not keep."""
@@ -221,43 +182,64 @@ def fill_mode1(table: ModeTable, disparity: np.ndarray) -> None:
         table.mu[table.offsets[:-1]] = d.astype(np.float32, copy=False)
 
 
+def _check_directory(meta: SampleMeta) -> None:
+    """The band directory's lengths, which the kernels index by (its values were
+    checked by :func:`band_directory` where the metadata was read, and the kernels
+    check every band's size against them)."""
+    B = -(-meta.H // meta.bh) if meta.bh > 0 else -1
+    if meta.band_off.shape != (B + 1,) or meta.band_rest.shape != (B + 1,):
+        raise CorruptData(f"band directory has {meta.band_off.shape[0] - 1} bands, "
+                          f"{meta.H} rows of {meta.bh} need {B}")
+
+
+def _bands_of(meta: SampleMeta, y0: int, y1: int) -> tuple[int, int]:
+    """The bands ``b0:b1`` holding rows ``y0:y1`` (none for no rows)."""
+    if y1 <= y0:
+        return 0, 0
+    return y0 // meta.bh, -(-y1 // meta.bh)
+
+
+def _fetch_bands(fetch: Fetch, base: int, meta: SampleMeta, b0: int, b1: int,
+                 means: bool = True):
+    """Segment bytes of bands ``b0:b1`` (and, with ``means``, their modes' two low mean
+    planes) in one backend call."""
+    off, rest = meta.band_off, meta.band_rest
+    ranges = [(base + int(off[b0]), base + int(off[b1]))]
+    if means:
+        lo, R = base + int(off[-1]), meta.M - meta.P
+        ra, rb = int(rest[b0]), int(rest[b1])
+        ranges += [(lo + ra, lo + rb), (lo + R + ra, lo + R + rb)]
+    got = fetch(ranges)
+    for g, (s, e) in zip(got, ranges):
+        if g.shape[0] != e - s:
+            raise CorruptData(f"short read: expected {e - s} bytes, got {g.shape[0]}")
+    return got
+
+
 def decode_table(fetch: Fetch, base: int, meta: SampleMeta, params: TableParams,
                  crop=None, *, check: bool = False, disparity=None) -> ModeTable:
     """Decode the ``crop`` (``(y0, y1, x0, x1)`` clipped like :meth:`ModeTable.crop`;
     ``None`` = all) of the segment at byte ``base`` of a part.
 
     ``fetch(ranges)`` returns one uint8 array per ``(start, stop)`` byte range of the
-    part. Two calls are made: row pointers + valid rows, then the crop rows' fields.
-    Mode-1 means are NaN, or taken from ``disparity`` (the whole map, ``(H, W)``,
-    already checked by the caller). The result equals ``full_table.crop(*crop)``
-    with the same ground truth; inconsistent bytes raise :class:`CorruptData`.
+    part (views that need only live through this call). One call is made: the bands
+    of the crop rows and their ranges of the two low mean planes. Mode-1 means are
+    NaN, or taken from ``disparity`` (the whole map, ``(H, W)``, already checked by
+    the caller). The result equals ``full_table.crop(*crop)`` with the same ground
+    truth; inconsistent bytes raise :class:`CorruptData`.
     """
-    from gtcompile.store._kernels import DECODE_ERRORS, _decode_rows
+    from gtcompile.store._kernels import DECODE_ERRORS, _decode_bands
 
     H, W = meta.H, meta.W
     y0, y1, x0, x1 = _clip_crop(crop, H, W)
-    layout, vbytes, rp, rq = _rows_and_cols(fetch, base, meta, y0, y1)
-    a, b, qa, qb = int(rp[0]), int(rp[-1]), int(rq[0]), int(rq[-1])
-    # the rows' byte planes of the four fields, back to back in one buffer
-    ranges, starts, pos = [], [], 0
-    for field, lo, hi in (("col", a, b), ("k", a, b), ("count", a + qa, b + qb),
-                          ("mun", qa, qb)):
-        off, size, n = layout[field]
-        if not 0 <= lo <= hi <= n:
-            raise CorruptData(f"{field} range {lo}:{hi} outside 0:{n}")
-        starts.append(pos)
-        ranges += [(base + off + j * n + lo, base + off + j * n + hi) for j in range(size)]
-        pos += size * (hi - lo)
-    pieces = fetch(ranges)
-    if any(p.shape[0] != e - s for p, (s, e) in zip(pieces, ranges)):
-        raise CorruptData(f"short read of the crop rows' fields ({len(ranges)} ranges)")
-    buf = np.concatenate(pieces) if pieces else np.zeros(0, np.uint8)
-    index, offsets, mu, count, code = _decode_rows(
-        buf, starts[0], meta.cs, starts[1], meta.ks, starts[2], meta.ns, starts[3],
-        rp - a, rq - qa, x0, x1, W)
+    _check_directory(meta)
+    b0, b1 = _bands_of(meta, y0, y1)
+    st, lo0, lo1 = _fetch_bands(fetch, base, meta, b0, b1)
+    valid, index, offsets, mu, count, code = _decode_bands(
+        st, lo0, lo1, meta.band_off, meta.band_rest, b0, b1, H, W, meta.bh, meta.cs,
+        meta.ks, meta.ns, y0, y1, x0, x1)
     if code:
         raise CorruptData(DECODE_ERRORS.get(code, f"decode error {code}"))
-    valid = _unpack_valid(vbytes, y1 - y0, (W + 7) // 8, x0, x1)
     table = ModeTable(valid, index, offsets, mu.view(np.float32), count, params, check=check)
     if disparity is not None:
         fill_mode1(table, disparity[y0:y1, x0:x1])
@@ -266,16 +248,14 @@ def decode_table(fetch: Fetch, base: int, meta: SampleMeta, params: TableParams,
 
 def decode_num_modes(fetch: Fetch, base: int, meta: SampleMeta) -> np.ndarray:
     """``(H, W)`` uint8 modes per pixel (as :meth:`ModeTable.num_modes`), reading only
-    the valid mask, the row pointers, the columns and ``k``."""
-    H, W = meta.H, meta.W
-    layout, vbytes, rp, _rq = _rows_and_cols(fetch, base, meta, 0, H)
-    a, b = int(rp[0]), int(rp[-1])
-    col, kk = _gather(fetch, base, layout, [("col", a, b), ("k", a, b)])
-    x = _row_undelta(_values(col).astype(np.uint64), rp - a).astype(np.int64)
-    if x.shape[0] and int(x.max()) >= W:
-        raise CorruptData(f"column index beyond the image width {W}")
-    rows = np.repeat(np.arange(H, dtype=np.int64), np.diff(rp))
-    Wb = (W + 7) // 8
-    out = np.unpackbits(vbytes.reshape(H, Wb), axis=1, count=W)
-    out.reshape(-1)[rows * W + x] = np.minimum(_values(kk), 255).astype(np.uint8)
+    the bands (not the low mean planes)."""
+    from gtcompile.store._kernels import DECODE_ERRORS, _num_modes_bands
+
+    _check_directory(meta)
+    B = meta.band_off.shape[0] - 1
+    (st,) = _fetch_bands(fetch, base, meta, 0, B, means=False)
+    out, code = _num_modes_bands(st, meta.band_off, meta.H, meta.W, meta.bh, meta.cs,
+                                 meta.ks, meta.ns)
+    if code:
+        raise CorruptData(DECODE_ERRORS.get(code, f"decode error {code}"))
     return out

@@ -101,7 +101,7 @@ class Hdf5PartReader:
         except OSError as e:  # filter (gzip/fletcher32) failures
             raise CorruptData(f"{self.where}: chunks {c0}:{c1} cannot be read ({e})") from None
 
-    def read(self, ranges):
+    def read(self, ranges, scratch=None):  # (new arrays; h5py allocates them anyway)
         return read_ranges(ranges, self.chunk, self.length, self._span)
 
     def close(self) -> None:
@@ -139,7 +139,6 @@ class Hdf5FramePartReader(ZarrPartReader):
         self._fd = os.dup(group.file.id.get_vfd_handle())
         self._index = index
         self._zarr = None
-        self._zstd = None
         self._owner = owner
 
     def _open(self) -> int:

@@ -1,27 +1,27 @@
-"""Numba kernels of the sample codec's read path (one pass over the crop's rows).
+"""Numba kernels of the sample codec (format 3: row bands, see ``docs/format.md`` §5).
 
-``_decode_rows`` reads values from their byte planes, undoes the per-row
-deltas of the columns and of the mean bit patterns, puts a NaN placeholder for each
-pixel's mode 1 (its mean is the ground truth, which the store does not repeat; the
-wrapper fills it when given the disparity) before its modes 2.., and keeps the kept pixels whose column lies in ``[x0, x1)``, checking the
-stream for consistency as it goes (a non-zero return code names what is wrong).
-The Python wrapper is :func:`gtcompile.store._codec.decode_table`. Serial on
-purpose: readers run in DataLoader workers.
+``_encode_bands`` writes a table's segment in one pass after computing its row
+pointers; ``_decode_bands`` decodes the rows and columns of a crop straight from the
+bytes of the bands it touches and of the low byte planes of its means, checking the
+stream for consistency as it goes (a non-zero return code names what is wrong);
+``_num_modes_bands`` reads only the valid bits, columns and mode counts. The Python
+wrappers are in :mod:`gtcompile.store._codec`. Serial on purpose: readers run in
+DataLoader workers.
 """
 from __future__ import annotations
 
 import numpy as np
 from numba import njit
 
-#: Messages of the error codes ``_decode_rows`` returns.
+#: Messages of the error codes the decoders return.
 DECODE_ERRORS = {
-    1: "the modes 2.. of a row do not start where its row pointer says",
+    1: "a band's sizes do not match the band directory",
     2: "kept-pixel columns are not strictly ascending within a row",
     3: "a kept-pixel column lies beyond the image width",
-    4: "modes per pixel run past the stored mode entries",
+    4: "modes per pixel run past the row's stored mode entries",
     5: "modes per pixel do not add up to the row pointers",
+    6: "row pointers are not ascending or run past the band's data",
 }
-
 
 #: Bit pattern of the float32 quiet NaN that stands for a mode-1 mean not stored.
 _NAN_BITS = np.uint32(0x7FC00000)
@@ -29,162 +29,398 @@ _NAN_BITS = np.uint32(0x7FC00000)
 
 @njit(cache=True, nogil=True, inline="always")
 def _rd(buf, off, n, i, size):
-    """Value ``i`` (uint32) of a byte-plane-split field of ``n`` values of ``size``
+    """Value ``i`` (as int64) of a byte-plane-split field of ``n`` values of ``size``
     (1, 2 or 4) bytes that starts at ``buf[off]``: the inverse of :func:`_put`."""
     p = off + i
     if size == 1:
-        return np.uint32(buf[p])
+        return np.int64(buf[p])
     if size == 2:
-        return np.uint32(buf[p]) | (np.uint32(buf[p + n]) << np.uint32(8))
-    return (np.uint32(buf[p]) | (np.uint32(buf[p + n]) << np.uint32(8))
-            | (np.uint32(buf[p + 2 * n]) << np.uint32(16))
-            | (np.uint32(buf[p + 3 * n]) << np.uint32(24)))
-
-
-@njit(cache=True, nogil=True)
-def _decode_rows(buf, o_col, cs, o_k, ks, o_cnt, ns, o_mun, rpl, rql, x0, x1, W):
-    """Decode rows ``0..nr-1`` of a crop, straight from the bytes of their fields.
-
-    ``buf`` (uint8) holds, from byte ``o_col``/``o_k``/``o_cnt``/``o_mun``, the byte
-    planes of the rows' ``n`` kept pixels' columns (``cs`` bytes each) and mode
-    counts (``ks``), their ``m`` mode entries' cluster sizes (``ns``) and their
-    ``m - n`` modes 2.. (4 bytes); ``rpl``/``rql`` ``(nr + 1,)`` are local row
-    pointers into the kept pixels / modes 2.. (so ``n = rpl[nr]``). Returns
-    ``(index, offsets, mu_bits, count, code)`` of the kept pixels with
-    ``x0 <= x < x1`` (index local to the crop, ``code`` 0 when consistent). Mode 1's
-    mean is not stored (it is the pixel's ground truth): its bits are a quiet NaN.
-    """
-    nr = rpl.shape[0] - 1
-    n = rpl[nr]
-    nrest = rql[nr]
-    m = n + nrest
-    index = np.empty(n, np.int64)
-    offsets = np.empty(n + 1, np.int64)
-    mu = np.empty(m, np.uint32)
-    count = np.empty(m, np.uint16)
-    offsets[0] = 0
-    cw = x1 - x0
-    p = 0
-    q = 0
-    mpos = 0
-    rpos = 0
-    code = 0
-    for r in range(nr):
-        if rpos != rql[r]:
-            code = 1
-            break
-        x = np.int64(0)
-        vn = np.uint32(0)
-        first_rest = True
-        for i in range(rpl[r], rpl[r + 1]):
-            dx = np.int64(_rd(buf, o_col, n, i, cs))
-            if i == rpl[r]:
-                x = dx
-            else:
-                if dx < 1:
-                    code = 2
-                    break
-                x += dx
-            if x >= W:
-                code = 3
-                break
-            k = np.int64(_rd(buf, o_k, n, i, ks))
-            if k < 1 or mpos + k > m or rpos + k - 1 > nrest:
-                code = 4
-                break
-            sel = x >= x0 and x < x1
-            if sel:
-                index[p] = r * cw + (x - x0)
-                mu[q] = _NAN_BITS
-                count[q] = np.uint16(_rd(buf, o_cnt, m, mpos, ns))
-                q += 1
-            mpos += 1
-            for _j in range(k - 1):
-                d = _rd(buf, o_mun, nrest, rpos, 4)
-                if first_rest:
-                    vn = d
-                    first_rest = False
-                else:
-                    vn = vn + d
-                rpos += 1
-                if sel:
-                    mu[q] = vn
-                    count[q] = np.uint16(_rd(buf, o_cnt, m, mpos, ns))
-                    q += 1
-                mpos += 1
-            if sel:
-                p += 1
-                offsets[p] = q
-        if code:
-            break
-        if rpos != rql[r + 1]:
-            code = 5
-            break
-    if code == 0 and (mpos != m or rpos != nrest):
-        code = 5
-    return index[:p].copy(), offsets[:p + 1].copy(), mu[:q].copy(), count[:q].copy(), code
+        return np.int64(buf[p]) | (np.int64(buf[p + n]) << 8)
+    return (np.int64(buf[p]) | (np.int64(buf[p + n]) << 8)
+            | (np.int64(buf[p + 2 * n]) << 16) | (np.int64(buf[p + 3 * n]) << 24))
 
 
 @njit(cache=True, nogil=True, inline="always")
 def _put(out, off, n, i, v, size):
-    """Byte-plane store: byte ``j`` (little endian) of value ``v`` at ``off + j*n + i``,
-    ``j < size`` (``size`` 1, 2 or 4)."""
+    """Byte-plane store: byte ``j`` (little endian) of value ``v`` (int64, >= 0, below
+    ``2**(8*size)``) at ``off + j*n + i``, ``j < size`` (``size`` 1, 2 or 4)."""
     p = off + i
-    out[p] = np.uint8(v & np.uint64(0xFF))
+    out[p] = np.uint8(v & 0xFF)
     if size > 1:
-        out[p + n] = np.uint8((v >> np.uint64(8)) & np.uint64(0xFF))
+        out[p + n] = np.uint8((v >> 8) & 0xFF)
         if size > 2:
-            out[p + 2 * n] = np.uint8((v >> np.uint64(16)) & np.uint64(0xFF))
-            out[p + 3 * n] = np.uint8((v >> np.uint64(24)) & np.uint64(0xFF))
+            out[p + 2 * n] = np.uint8((v >> 16) & 0xFF)
+            out[p + 3 * n] = np.uint8((v >> 24) & 0xFF)
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _band_size(nb, Wb, cs, ks, ns, Pb, Mb):
+    """Bytes of a band of ``nb`` rows holding ``Pb`` kept pixels and ``Mb`` modes."""
+    return nb * Wb + 8 * (nb + 1) + (cs + ks) * Pb + ns * Mb + 2 * (Mb - Pb)
 
 
 @njit(cache=True, nogil=True)
-def _encode_fields(index, offsets, bits, count, H, W, cs, ks, ns, out, o_rows, o_mrows,
-                   o_col, o_k, o_count, o_mun):
-    """Write the ``rows`` .. ``mun`` fields of a segment into ``out`` (uint8), one pass.
-
-    ``index``/``offsets`` int64, ``bits`` uint32 (the means' bit patterns), ``count``
-    uint16 of a table of shape ``(H, W)``; ``o_*`` are the fields' byte offsets in
-    ``out``. Mode 1's mean (the pixel's own ground truth) is not written. Layout and deltas as in ``docs/format.md`` (section "Sample segment");
-    :func:`gtcompile.store._codec.encode_table` is the wrapper.
-    """
+def _encode_bands(vbits, index, offsets, bits, count, H, W, bh, cs, ks, ns):
+    """The segment of a table (``vbits`` = ``np.packbits(valid, axis=1)``; ``index``,
+    ``offsets`` int64, ``bits`` uint32 means, ``count`` uint16) in bands of ``bh``
+    rows: ``(segment, band_off, band_rest, ok)``; ``ok`` is False when ``index`` is not
+    strictly ascending within ``[0, H*W)``. Layout: ``docs/format.md`` §5."""
     P = index.shape[0]
     M = bits.shape[0]
     R = M - P
-    H1 = H + 1
-    i = 0   # kept pixel
-    r = 0   # mode 2.. entry
+    Wb = (W + 7) // 8
+    B = (H + bh - 1) // bh
+    rp = np.empty(H + 1, np.int64)
+    mp = np.empty(H + 1, np.int64)
+    i = 0
+    ok = True
     for y in range(H):
-        _put(out, o_rows, H1, y, np.uint64(i), 4)
-        _put(out, o_mrows, H1, y, np.uint64(offsets[i]), 4)
+        rp[y] = i
+        mp[y] = offsets[i]
         end = (y + 1) * W
-        first = True
-        first_rest = True
-        px = np.int64(0)
-        pn = np.uint32(0)
+        prev = np.int64(-1)
         while i < P and index[i] < end:
-            x = index[i] - y * W
-            a = offsets[i]
-            b = offsets[i + 1]
-            if first:
-                _put(out, o_col, P, i, np.uint64(x), cs)
-                first = False
-            else:
-                _put(out, o_col, P, i, np.uint64(x - px), cs)
-            px = x
-            _put(out, o_k, P, i, np.uint64(b - a), ks)
-            for q in range(a, b):
-                _put(out, o_count, M, q, np.uint64(count[q]), ns)
-            for q in range(a + 1, b):
-                w = bits[q]
-                if first_rest:
-                    _put(out, o_mun, R, r, np.uint64(w), 4)
-                    first_rest = False
-                else:
-                    _put(out, o_mun, R, r, np.uint64(np.uint32(w - pn)), 4)
-                pn = w
-                r += 1
+            if index[i] <= prev or index[i] < y * W:
+                ok = False
+            prev = index[i]
             i += 1
-    _put(out, o_rows, H1, H, np.uint64(i), 4)
-    _put(out, o_mrows, H1, H, np.uint64(offsets[i]), 4)
-    return i == P and r == R
+    rp[H] = i
+    mp[H] = offsets[i]
+    band_off = np.empty(B + 1, np.int64)
+    band_rest = np.empty(B + 1, np.int64)
+    pos = 0
+    for b in range(B):
+        r0 = b * bh
+        r1 = min(H, r0 + bh)
+        band_off[b] = pos
+        band_rest[b] = mp[r0] - rp[r0]
+        pos += _band_size(r1 - r0, Wb, cs, ks, ns, rp[r1] - rp[r0], mp[r1] - mp[r0])
+    band_off[B] = pos
+    band_rest[B] = R
+    if i != P or not ok:
+        return np.zeros(0, np.uint8), band_off, band_rest, False
+    lo = pos  # the two low byte planes of the means follow the bands
+    seg = np.empty(pos + 2 * R, np.uint8)
+    for b in range(B):
+        r0 = b * bh
+        r1 = min(H, r0 + bh)
+        nb = r1 - r0
+        p0 = rp[r0]
+        m0 = mp[r0]
+        q0 = m0 - p0
+        Pb = rp[r1] - p0
+        Mb = mp[r1] - m0
+        Rb = Mb - Pb
+        o = band_off[b]
+        for r in range(nb):
+            for j in range(Wb):
+                seg[o + r * Wb + j] = vbits[r0 + r, j]
+        n1 = nb + 1
+        o_rows = o + nb * Wb
+        o_mrows = o_rows + 4 * n1
+        o_col = o_mrows + 4 * n1
+        o_k = o_col + cs * Pb
+        o_cnt = o_k + ks * Pb
+        o_hi = o_cnt + ns * Mb
+        for r in range(nb):
+            y = r0 + r
+            _put(seg, o_rows, n1, r, rp[y] - p0, 4)
+            _put(seg, o_mrows, n1, r, mp[y] - m0, 4)
+            px = np.int64(0)
+            pn = np.uint32(0)
+            first_rest = True
+            for i in range(rp[y], rp[y + 1]):
+                x = index[i] - y * W
+                _put(seg, o_col, Pb, i - p0, x if i == rp[y] else x - px, cs)
+                px = x
+                a = offsets[i]
+                e = offsets[i + 1]
+                _put(seg, o_k, Pb, i - p0, e - a, ks)
+                for q in range(a, e):
+                    _put(seg, o_cnt, Mb, q - m0, np.int64(count[q]), ns)
+                for q in range(a + 1, e):
+                    w = bits[q]
+                    d = w if first_rest else np.uint32(w - pn)
+                    first_rest = False
+                    pn = w
+                    g = q - i - 1  # this mode's index among all modes 2..
+                    seg[lo + g] = np.uint8(d & np.uint32(0xFF))
+                    seg[lo + R + g] = np.uint8((d >> np.uint32(8)) & np.uint32(0xFF))
+                    seg[o_hi + g - q0] = np.uint8((d >> np.uint32(16)) & np.uint32(0xFF))
+                    seg[o_hi + Rb + g - q0] = np.uint8(d >> np.uint32(24))
+        _put(seg, o_rows, n1, nb, Pb, 4)
+        _put(seg, o_mrows, n1, nb, Mb, 4)
+    return seg, band_off, band_rest, True
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _unpack_row(st, vo, x0, x1, valid, rr):
+    """``valid[rr, :] = `` bits ``x0:x1`` of the packed row at ``st[vo]`` (MSB first)."""
+    c = 0
+    x = x0
+    while x < x1 and x & 7:
+        valid[rr, c] = (st[vo + (x >> 3)] >> (7 - (x & 7))) & 1
+        x += 1
+        c += 1
+    while x + 8 <= x1:
+        v = st[vo + (x >> 3)]
+        if v == 0xFF:
+            for j in range(8):
+                valid[rr, c + j] = True
+        elif v == 0:
+            for j in range(8):
+                valid[rr, c + j] = False
+        else:
+            for j in range(8):
+                valid[rr, c + j] = (v >> (7 - j)) & 1
+        x += 8
+        c += 8
+    while x < x1:
+        valid[rr, c] = (st[vo + (x >> 3)] >> (7 - (x & 7))) & 1
+        x += 1
+        c += 1
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _band_rows(st, lo0, lo1, o, ob, nb, W, Wb, cs, ks, ns, Pb, Mb, r_a, r_b, yb, y0, x0,
+               x1, g0, valid, index, offsets, mu, count, p, q):
+    """Decode rows ``r_a:r_b`` of one band (``o``: its first byte in ``st``; ``ob``:
+    ``o`` + valid bytes; ``g0``: its first mode 2.. in ``lo0``/``lo1``; ``yb``: its
+    first image row) into the outputs from kept pixel ``p`` / mode ``q`` on.
+    Returns ``(p, q, code)``."""
+    n1 = nb + 1
+    Rb = Mb - Pb
+    o_mrows = ob + 4 * n1
+    o_col = o_mrows + 4 * n1
+    o_k = o_col + cs * Pb
+    o_cnt = o_k + ks * Pb
+    o_hi = o_cnt + ns * Mb
+    cw = x1 - x0
+    i = _rd(st, ob, n1, r_a, 4)
+    mpos = _rd(st, o_mrows, n1, r_a, 4)
+    if mpos < i:
+        return p, q, 6
+    for r in range(r_a, r_b):
+        rr = yb + r - y0  # row in the crop
+        _unpack_row(st, o + r * Wb, x0, x1, valid, rr)
+        ie = _rd(st, ob, n1, r + 1, 4)
+        me = _rd(st, o_mrows, n1, r + 1, 4)
+        if ie < i or ie > Pb or me > Mb or me - mpos < ie - i or me - ie > Rb:
+            return p, q, 6
+        rpos = mpos - i          # local mode 2.. entry
+        rend = me - ie
+        x = np.int64(0)
+        vn = np.uint32(0)
+        first_rest = True
+        j = i
+        # pixels left of the crop: their columns, mode counts and the mean chain
+        while j < ie:
+            dx = _rd(st, o_col, Pb, j, cs)
+            if j == i:
+                x = dx
+            else:
+                if dx < 1:
+                    return p, q, 2
+                x += dx
+            if x >= W:
+                return p, q, 3
+            if x >= x0:
+                break
+            k = _rd(st, o_k, Pb, j, ks)
+            if k < 1 or rpos + k - 1 > rend:
+                return p, q, 4
+            mpos += k
+            for _t in range(k - 1):
+                g = g0 + rpos
+                d = (np.uint32(lo0[g]) | (np.uint32(lo1[g]) << np.uint32(8))
+                     | (np.uint32(st[o_hi + rpos]) << np.uint32(16))
+                     | (np.uint32(st[o_hi + Rb + rpos]) << np.uint32(24)))
+                vn = d if first_rest else vn + d
+                first_rest = False
+                rpos += 1
+            j += 1
+        # pixels inside: decoded; x is the column of pixel j (if j < ie)
+        while j < ie:
+            if x >= x1:  # the rest of the row lies right of the crop
+                break
+            k = _rd(st, o_k, Pb, j, ks)
+            if k < 1 or rpos + k - 1 > rend:
+                return p, q, 4
+            index[p] = rr * cw + (x - x0)
+            mu[q] = _NAN_BITS
+            count[q] = np.uint16(_rd(st, o_cnt, Mb, mpos, ns))
+            q += 1
+            mpos += 1
+            for _t in range(k - 1):
+                g = g0 + rpos
+                d = (np.uint32(lo0[g]) | (np.uint32(lo1[g]) << np.uint32(8))
+                     | (np.uint32(st[o_hi + rpos]) << np.uint32(16))
+                     | (np.uint32(st[o_hi + Rb + rpos]) << np.uint32(24)))
+                vn = d if first_rest else vn + d
+                first_rest = False
+                rpos += 1
+                mu[q] = vn
+                count[q] = np.uint16(_rd(st, o_cnt, Mb, mpos, ns))
+                q += 1
+                mpos += 1
+            p += 1
+            offsets[p] = q
+            j += 1
+            if j < ie:
+                dx = _rd(st, o_col, Pb, j, cs)
+                if dx < 1:
+                    return p, q, 2
+                x += dx
+                if x >= W:
+                    return p, q, 3
+        if rpos > rend or mpos > me:
+            return p, q, 5
+        mpos = me
+        i = ie
+    return p, q, 0
+
+
+@njit(cache=True, nogil=True)
+def _decode_bands(st, lo0, lo1, band_off, band_rest, b0, b1, H, W, bh, cs, ks, ns,
+                  y0, y1, x0, x1):
+    """Decode crop ``(y0, y1, x0, x1)`` (inside the image) of a segment from ``st``
+    (segment bytes ``band_off[b0]:band_off[b1]``, the bands holding rows ``y0:y1``)
+    and ``lo0``/``lo1`` (the two low byte planes of the means, modes 2..
+    ``band_rest[b0]:band_rest[b1]``). Returns ``(valid, index, offsets, mu_bits,
+    count, code)``: valid ``(y1-y0, x1-x0)`` bool, the crop's kept pixels (index
+    local to the crop), mode-1 means as quiet NaN; ``code`` 0 when consistent."""
+    Wb = (W + 7) // 8
+    nr = y1 - y0
+    cw = x1 - x0
+    base = band_off[b0]
+    n = 0
+    m = 0
+    code = 0
+    for b in range(b0, b1):
+        r0 = b * bh
+        nb = min(H, r0 + bh) - r0
+        ob = band_off[b] - base + nb * Wb
+        if ob + 8 * (nb + 1) > st.shape[0]:
+            code = 1
+            break
+        Pb = _rd(st, ob, nb + 1, nb, 4)
+        Mb = _rd(st, ob + 4 * (nb + 1), nb + 1, nb, 4)
+        if (Mb < Pb or Mb - Pb != band_rest[b + 1] - band_rest[b]
+                or _band_size(nb, Wb, cs, ks, ns, Pb, Mb) != band_off[b + 1] - band_off[b]):
+            code = 1
+            break
+        n += Pb
+        m += Mb
+    # One allocation for all outputs (views of it): per read, a few large arrays
+    # freed and allocated again make glibc return and re-fault their pages (about a
+    # fifth of a crop's time on a VM); one block of the same size is reused.
+    o_mu = 16 * n + 8
+    o_cnt = o_mu + 4 * m
+    o_val = o_cnt + 2 * m
+    blk = np.empty(o_val + nr * cw, np.uint8)
+    index = blk[0:8 * n].view(np.int64)
+    offsets = blk[8 * n:o_mu].view(np.int64)
+    mu = blk[o_mu:o_cnt].view(np.uint32)
+    count = blk[o_cnt:o_val].view(np.uint16)
+    valid = blk[o_val:].view(np.bool_).reshape((nr, cw))
+    offsets[0] = 0
+    p = 0
+    q = 0
+    if code == 0:
+        for b in range(b0, b1):
+            r0 = b * bh
+            nb = min(H, r0 + bh) - r0
+            o = band_off[b] - base
+            ob = o + nb * Wb
+            Pb = _rd(st, ob, nb + 1, nb, 4)
+            Mb = _rd(st, ob + 4 * (nb + 1), nb + 1, nb, 4)
+            r_a = max(y0, r0) - r0
+            r_b = min(y1, r0 + nb) - r0
+            g0 = band_rest[b] - band_rest[b0]
+            if cs == 2 and ks == 1 and ns == 1:  # the usual widths: constants folded
+                p, q, code = _band_rows(st, lo0, lo1, o, ob, nb, W, Wb, 2, 1, 1, Pb, Mb, r_a,
+                                        r_b, r0, y0, x0, x1, g0, valid, index, offsets,
+                                        mu, count, p, q)
+            else:
+                p, q, code = _band_rows(st, lo0, lo1, o, ob, nb, W, Wb, cs, ks, ns, Pb, Mb,
+                                        r_a, r_b, r0, y0, x0, x1, g0, valid, index,
+                                        offsets, mu, count, p, q)
+            if code:
+                break
+    if code:
+        p = 0
+        q = 0
+    return valid, index[:p], offsets[:p + 1], mu[:q], count[:q], code
+
+
+@njit(cache=True, nogil=True)
+def _num_modes_bands(st, band_off, H, W, bh, cs, ks, ns):
+    """``((H, W) uint8 modes per pixel, code)`` of a whole segment's bands ``st``:
+    0 invalid, 1 plain, ``k`` (clipped at 255) kept."""
+    Wb = (W + 7) // 8
+    out = np.zeros((H, W), np.uint8)
+    B = band_off.shape[0] - 1
+    for b in range(B):
+        r0 = b * bh
+        nb = min(H, r0 + bh) - r0
+        o = band_off[b]
+        ob = o + nb * Wb
+        n1 = nb + 1
+        if ob + 8 * n1 > st.shape[0]:
+            return out, 1
+        Pb = _rd(st, ob, n1, nb, 4)
+        Mb = _rd(st, ob + 4 * n1, n1, nb, 4)
+        if Mb < Pb or _band_size(nb, Wb, cs, ks, ns, Pb, Mb) != band_off[b + 1] - o:
+            return out, 1
+        o_col = ob + 8 * n1
+        o_k = o_col + cs * Pb
+        for r in range(nb):
+            y = r0 + r
+            for x in range(W):
+                out[y, x] = (st[o + r * Wb + (x >> 3)] >> (7 - (x & 7))) & 1
+            i = _rd(st, ob, n1, r, 4)
+            ie = _rd(st, ob, n1, r + 1, 4)
+            if ie < i or ie > Pb:
+                return out, 6
+            x = np.int64(0)
+            for j in range(i, ie):
+                dx = _rd(st, o_col, Pb, j, cs)
+                if j == i:
+                    x = dx
+                elif dx < 1:
+                    return out, 2
+                else:
+                    x += dx
+                if x >= W:
+                    return out, 3
+                out[y, x] = np.uint8(min(_rd(st, o_k, Pb, j, ks), 255))
+    return out, 0
+
+
+@njit(cache=True, nogil=True)
+def _bad_frame(raw, offs, expected):
+    """Index of the first zstd frame in ``raw`` (uint8; frame ``f`` starts at
+    ``offs[f] - offs[0]``) whose Frame_Content_Size is not ``expected``, or -1; the
+    size it declares (-1: none, or not a zstd frame). What a reader checks before it
+    decodes frames into a buffer of the expected size."""
+    n = raw.shape[0]
+    for f in range(offs.shape[0]):
+        p = np.int64(offs[f] - offs[0])
+        v = np.int64(-1)
+        if (0 <= p and p + 6 <= n and raw[p] == 0x28 and raw[p + 1] == 0xB5
+                and raw[p + 2] == 0x2F and raw[p + 3] == 0xFD):
+            fhd = raw[p + 4]
+            fcs_flag = fhd >> 6
+            single = (fhd >> 5) & 1
+            did = fhd & 3
+            q = p + 5 + (0 if single else 1) + (0, 1, 2, 4)[did]
+            size = (1 if single else 0) if fcs_flag == 0 else (0, 2, 4, 8)[fcs_flag]
+            if size and q + size <= n:
+                v = 0
+                for j in range(size):
+                    v |= np.int64(raw[q + j]) << (8 * j)
+                if size == 2:
+                    v += 256
+        if v != expected:
+            return f, v
+    return -1, -1

@@ -9,12 +9,13 @@ from __future__ import annotations
 import bisect
 import datetime as _dt
 import json
+import threading
 from typing import Callable, NamedTuple, Sequence
 
 import numpy as np
 
 from gtcompile.errors import StoreCorruptError, StoreFormatError
-from gtcompile.store._codec import SampleMeta, encode_table, segment_checksum
+from gtcompile.store._codec import SampleMeta, band_directory, encode_table, segment_checksum
 from gtcompile.store._keys import validate_key
 from gtcompile.table import FORMAT_VERSION, ModeTable, TableParams
 
@@ -32,19 +33,58 @@ WRITE_CHUNK_BYTES = 32768
 #: zstd level of both backends (a fast level: the noise-like low mantissa bytes gain
 #: nothing from slower ones).
 ZSTD_LEVEL = 1
+#: A chunk whose zstd frame at :data:`ZSTD_LEVEL` is larger than this share of the
+#: chunk is written as a frame of :data:`FAST_LEVEL` instead: literals stored as they
+#: are (negative levels skip Huffman coding), which decodes at memory speed rather
+#: than at ~0.5-1 GB/s, for the ~10% that coding saved (the two noise-like low bytes
+#: of the means, about 2/3 of a store; ~4% more bytes on disk, a third less time per
+#: crop). Any zstd decoder reads both.
+RAW_SHARE = 0.85
+FAST_LEVEL = -1
+
+
+_LOCAL = threading.local()
+
+
+def zstd_compressor(level: int):
+    """This thread's ``zstandard`` compressor for ``level`` (frames with content size and
+    checksum, as the Zarr ``zstd`` codec writes them). Contexts are reused: creating one
+    per chunk (what numcodecs does) costs more than compressing a 32 KiB chunk."""
+    cache = getattr(_LOCAL, "cctx", None)
+    if cache is None:
+        cache = _LOCAL.cctx = {}
+    c = cache.get(level)
+    if c is None:
+        import zstandard
+
+        c = cache[level] = zstandard.ZstdCompressor(level=level, write_checksum=True,
+                                                    write_content_size=True)
+    return c
+
+
+def zstd_decompressor():
+    """This thread's ``zstandard`` decompressor (a reused context, see
+    :func:`zstd_compressor`)."""
+    d = getattr(_LOCAL, "dctx", None)
+    if d is None:
+        import zstandard
+
+        d = _LOCAL.dctx = zstandard.ZstdDecompressor()
+    return d
 
 
 class ChunkCodec:
     """How a backend compresses one chunk of a part (picklable, cheap to send).
 
-    ``kind`` ``"zstd"``, the only one: a zstd frame with its content checksum, what
-    the Zarr v3 ``zstd`` codec writes (the HDF5 backend stores the same frames);
+    ``kind`` ``"zstd"``, the only one: a zstd frame with its content size and checksum,
+    what the Zarr v3 ``zstd`` codec writes (the HDF5 backend stores the same frames);
     ``chunk`` uncompressed bytes per chunk. Every sample's segment
     starts on a chunk boundary, so its chunks can be compressed on their own (in a
     worker, before the part exists) and copied between parts without re-encoding.
+    Thread-safe (each thread compresses with its own context).
     """
 
-    __slots__ = ("kind", "level", "chunk", "_z")
+    __slots__ = ("kind", "level", "chunk")
 
     def __init__(self, kind: str, level: int, chunk: int = WRITE_CHUNK_BYTES):
         if kind != "zstd":
@@ -52,7 +92,6 @@ class ChunkCodec:
         if int(chunk) < 1:
             raise ValueError(f"chunk must be >= 1 bytes, got {chunk!r}")
         self.kind, self.level, self.chunk = kind, int(level), int(chunk)
-        self._z = None
 
     @property
     def tag(self) -> str:
@@ -70,23 +109,25 @@ class ChunkCodec:
 
     def encode(self, segment: np.ndarray) -> tuple:
         """Compressed chunks of ``segment`` (uint8), the last one zero-padded to a full
-        chunk (so that the next segment starts on a chunk boundary)."""
+        chunk (so that the next segment starts on a chunk boundary); see
+        :data:`RAW_SHARE` for chunks that compress by only a few per cent."""
         c = self.chunk
         n = segment.shape[0]
         full = n // c
-        out = []
-        if self._z is None:
-            from numcodecs import Zstd
+        enc = zstd_compressor(self.level).compress
+        fast = zstd_compressor(FAST_LEVEL).compress
+        limit = RAW_SHARE * c
 
-            self._z = Zstd(level=self.level, checksum=True)
-        enc = self._z.encode
+        def one(data) -> bytes:
+            f = enc(data)
+            return f if len(f) <= limit else fast(data)
+
         mv = memoryview(np.ascontiguousarray(segment, np.uint8))
-        for i in range(full):
-            out.append(bytes(enc(mv[i * c:(i + 1) * c])))
+        out = [one(mv[i * c:(i + 1) * c]) for i in range(full)]
         if n > full * c:
             last = np.zeros(c, np.uint8)
             last[:n - full * c] = segment[full * c:]
-            out.append(bytes(enc(last)))
+            out.append(one(memoryview(last)))
         return tuple(out)
 
 PART_FORMAT = "gtcompile-mode-part"
@@ -167,7 +208,7 @@ def encode_sample(key, table, provenance, params: TableParams, *,
                          f"but the store holds tables built with {params.to_dict()}")
     provenance = check_provenance(key, provenance)
     segment, meta = encode_table(table)
-    checksum = segment_checksum(segment)
+    checksum = segment_checksum(segment, meta)
     if codec is None:
         return EncodedSample(key, segment, meta, checksum, provenance)
     return EncodedSample(key, None, meta, checksum, provenance, codec.encode(segment),
@@ -205,6 +246,8 @@ def assemble_part(name: str, part_id: str, params: TableParams,
             "n_kept": [s.meta.P for s in samples],
             "n_modes": [s.meta.M for s in samples],
             "widths": [[s.meta.cs, s.meta.ks, s.meta.ns] for s in samples],
+            "bands": [[s.meta.bh, s.meta.band_off.tolist(), s.meta.band_rest.tolist()]
+                      for s in samples],
             "checksum": [s.checksum for s in samples],
             "provenance": [s.provenance for s in samples],
         },
@@ -212,29 +255,41 @@ def assemble_part(name: str, part_id: str, params: TableParams,
     return chunks, meta
 
 
-_COLUMNS = ("key", "offset", "nbytes", "shape", "n_kept", "n_modes", "widths", "checksum",
-            "provenance")
+_COLUMNS = ("key", "offset", "nbytes", "shape", "n_kept", "n_modes", "widths", "bands",
+            "checksum", "provenance")
 
 
 class _SampleColumns:
     """``samples[slot] -> SampleMeta``, built on demand from the JSON columns."""
 
-    __slots__ = ("_cols",)
+    __slots__ = ("_cols", "_cache")
 
     def __init__(self, cols):
         self._cols = cols
+        self._cache: dict = {}
 
     def __len__(self) -> int:
         return len(self._cols["key"])
 
     def __getitem__(self, slot: int) -> SampleMeta:
+        got = self._cache.get(slot)
+        if got is not None:
+            return got
         c = self._cols
         try:
             (H, W), (cs, ks, ns) = c["shape"][slot], c["widths"][slot]
-            return SampleMeta(int(H), int(W), int(c["n_kept"][slot]), int(c["n_modes"][slot]),
-                              int(cs), int(ks), int(ns), int(c["nbytes"][slot]))
-        except (TypeError, ValueError) as e:
+            bh, off, rest = c["bands"][slot]
+            got = SampleMeta(int(H), int(W), int(c["n_kept"][slot]), int(c["n_modes"][slot]),
+                             int(cs), int(ks), int(ns), int(c["nbytes"][slot]), int(bh),
+                             np.asarray(off, dtype=np.int64), np.asarray(rest, dtype=np.int64))
+        except (TypeError, ValueError, IndexError) as e:
             raise StoreCorruptError(f"part metadata of slot {slot} is malformed ({e})") from None
+        try:
+            band_directory(got)
+        except ValueError as e:
+            raise StoreCorruptError(f"part metadata of slot {slot} is malformed ({e})") from None
+        self._cache[slot] = got
+        return got
 
 
 class PartMeta:
@@ -279,12 +334,16 @@ class PartMeta:
 
 
 def read_ranges(ranges: Sequence[tuple[int, int]], chunk: int, length: int,
-                read_span: Callable[[int, int], np.ndarray]) -> list:
+                read_span: Callable, scratch: Callable[[int], np.ndarray] | None = None
+                ) -> list:
     """Serve byte ranges of a chunked array by reading whole chunk spans.
 
     The chunks the ranges touch are merged into maximal runs of consecutive chunks;
     ``read_span(c0, c1)`` must return bytes ``[c0*chunk, min(c1*chunk, length))``.
-    Each chunk is thus read at most once per call.
+    Each chunk is thus read at most once per call. With ``scratch(n)`` (a reusable
+    buffer of at least ``n`` bytes), the spans are decoded into it with
+    ``read_span(c0, c1, out)`` and the results are views of it, valid until the
+    buffer's next use.
     """
     want = []
     for s, e in ranges:
@@ -298,7 +357,15 @@ def read_ranges(ranges: Sequence[tuple[int, int]], chunk: int, length: int,
             spans[-1][1] = max(spans[-1][1], c1)
         else:
             spans.append([c0, c1])
-    bufs = [read_span(c0, c1) for c0, c1 in spans]
+    if scratch is None:
+        bufs = [read_span(c0, c1) for c0, c1 in spans]
+    else:
+        buf = scratch(sum(c1 - c0 for c0, c1 in spans) * chunk)
+        bufs, pos = [], 0
+        for c0, c1 in spans:
+            n = (c1 - c0) * chunk
+            bufs.append(read_span(c0, c1, buf[pos:pos + n]))
+            pos += n
     starts = [c0 for c0, _ in spans]
     out = []
     empty = np.zeros(0, np.uint8)

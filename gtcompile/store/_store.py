@@ -226,6 +226,7 @@ class Store:
         self._pid = os.getpid()
         self._metas: dict[str, PartMeta] = {}
         self._readers: collections.OrderedDict = collections.OrderedDict()
+        self._scratch_buf: np.ndarray | None = None
         try:
             self._set_state(backend.load_state() if state is None else state)
         except BaseException:
@@ -254,6 +255,15 @@ class Store:
             return
         self._reset_handles()
         self._set_state(self._backend.load_state())
+
+    def _scratch(self, n: int) -> np.ndarray:
+        """``n`` bytes of the buffer reads decompress into (reused: one large allocation
+        per store instead of one, and its page faults, per read; the decoders copy
+        what they keep, and a store is used by one thread)."""
+        buf = self._scratch_buf
+        if buf is None or buf.shape[0] < n:
+            buf = self._scratch_buf = np.empty(max(n, 1 << 20), np.uint8)
+        return buf[:n]
 
     def _check_open(self) -> None:
         if self._closed:
@@ -387,7 +397,8 @@ class Store:
                 raise ValueError(f"disparity for {key!r} must be the whole map of shape "
                                  f"{(sm.H, sm.W)}, got {disparity.shape}")
             try:
-                table = decode_table(reader.read, meta.offset[slot], sm, self._params, box,
+                table = decode_table(lambda r: reader.read(r, self._scratch),
+                                     meta.offset[slot], sm, self._params, box,
                                      check=crop is None)
             except ValueError as e:
                 raise CorruptData(f"decoded table breaks an invariant ({e})") from None
@@ -410,7 +421,8 @@ class Store:
         at 255), reading neither the means nor the counts."""
         def fn(meta, slot, reader):
             try:
-                return decode_num_modes(reader.read, meta.offset[slot], meta.samples[slot])
+                return decode_num_modes(lambda r: reader.read(r, self._scratch),
+                                        meta.offset[slot], meta.samples[slot])
             except (ValueError, IndexError) as e:
                 raise CorruptData(str(e)) from None
         return self._run(key, fn)
@@ -476,8 +488,8 @@ class Store:
         def fn(meta, slot, reader):
             sm = meta.samples[slot]
             off = meta.offset[slot]
-            seg = reader.read([(off, off + sm.nbytes)])[0]
-            got = segment_checksum(seg)
+            seg = reader.read([(off, off + sm.nbytes)], self._scratch)[0]
+            got = segment_checksum(seg, sm)
             if got != meta.checksum[slot]:
                 raise CorruptData(f"checksum mismatch: stored {meta.checksum[slot]}, the "
                                   f"data give {got}")
@@ -505,6 +517,7 @@ class Store:
         self._closed = True
         self._reset_handles()
         self._metas.clear()
+        self._scratch_buf = None
         self._backend.close()
 
     def __enter__(self):

@@ -127,7 +127,6 @@ class ZarrPartReader:
         self._fd: int | None = None
         self._index: np.ndarray | None = None
         self._zarr = None
-        self._zstd = None
 
     # -- file access (a remote reader overrides these three) ---------------------
     def _open(self) -> int:
@@ -168,29 +167,39 @@ class ZarrPartReader:
         return self._index
 
     def _decode_into(self, i: int, raw, out: np.ndarray, n: int = 1) -> None:
-        """Decode the ``n`` frames in ``raw`` (chunks ``i:i+n``) into ``out``."""
-        if self._zstd is None:
-            from numcodecs import Zstd
+        """Decode the ``n`` frames in ``raw`` (chunks ``i:i+n``, back to back) into
+        ``out`` (``n`` chunks)."""
+        from gtcompile.store._parts import zstd_decompressor
 
-            self._zstd = Zstd()
         what = f"chunk {i}" if n == 1 else f"chunks {i}:{i + n}"
         try:
-            data = self._zstd.decode(raw)
-        except Exception as e:  # numcodecs raises RuntimeError on bad frames
+            with zstd_decompressor().stream_reader(raw, read_across_frames=True) as r:
+                got = r.readinto(memoryview(out))
+        except Exception as e:  # zstandard.ZstdError on bad frames and checksums
             raise CorruptData(f"{what} of {self.shard_path} does not decompress "
                               f"({e})") from None
-        if len(data) != n * self.chunk:  # (decode(out=) would not tell a short frame)
-            raise CorruptData(f"{what} of {self.shard_path} decompress to "
-                              f"{len(data)} bytes, expected {n * self.chunk}")
-        out[:] = np.frombuffer(data, np.uint8)
+        if got != out.shape[0]:
+            raise CorruptData(f"{what} of {self.shard_path} decompress to {got} bytes, "
+                              f"expected {out.shape[0]}")
 
-    def _span_fast(self, c0: int, c1: int) -> np.ndarray:
-        """Chunks ``c0:c1`` decompressed: one ``pread`` of their stored bytes when they lie
-        back to back in the shard (as gtcompile writes them), each chunk decoded straight
-        into the output."""
+    def _check_frames(self, c0: int, raw, offs: np.ndarray) -> None:
+        """Every frame must say it holds exactly one chunk (decoding into a buffer of
+        the expected size would not tell a short one)."""
+        from gtcompile.store._kernels import _bad_frame
+
+        j, size = _bad_frame(np.frombuffer(raw, np.uint8), offs, self.chunk)
+        if j >= 0:
+            raise CorruptData(f"chunk {c0 + j} of {self.shard_path} does not decompress "
+                              f"to {self.chunk} bytes (its frame says {size})")
+
+    def _span_fast(self, c0: int, c1: int, out: np.ndarray | None = None) -> np.ndarray:
+        """Chunks ``c0:c1`` decompressed (into ``out`` when given): one ``pread`` of their
+        stored bytes when they lie back to back in the shard (as gtcompile writes them)
+        and one zstd call over the frames."""
         index = self._load_index()
         ch = self.chunk
-        out = np.empty((c1 - c0) * ch, np.uint8)
+        if out is None:
+            out = np.empty((c1 - c0) * ch, np.uint8)
         ent = index[c0:c1]
         offs, sizes = ent[:, 0], ent[:, 1]
         present = offs != _MAX_U64
@@ -202,6 +211,7 @@ class ZarrPartReader:
             raw = self._pread(total, start)
             if len(raw) != total:
                 raise CorruptData(f"{self.shard_path} is shorter than its index says")
+            self._check_frames(c0, raw, offs)
             self._decode_into(c0, raw, out, c1 - c0)
         else:
             for j in range(c1 - c0):
@@ -213,11 +223,12 @@ class ZarrPartReader:
                 raw = self._pread(nb, int(offs[j]))
                 if len(raw) != nb:
                     raise CorruptData(f"{self.shard_path} is shorter than its index says")
+                self._check_frames(c0 + j, raw, offs[j:j + 1])
                 self._decode_into(c0 + j, raw, view)
         return out[:min(c1 * ch, self.length) - c0 * ch]
 
     # -- generic path (zarr-python) -------------------------------------------
-    def _span_zarr(self, c0: int, c1: int) -> np.ndarray:
+    def _span_zarr(self, c0: int, c1: int, out=None) -> np.ndarray:
         if self._zarr is None:
             import zarr
 
@@ -232,9 +243,11 @@ class ZarrPartReader:
         except Exception as e:
             raise CorruptData(f"{self.path}: {e}") from None
 
-    def read(self, ranges):
+    def read(self, ranges, scratch=None):
+        """One uint8 array per ``(start, stop)`` byte range of the part array: new
+        arrays, or with ``scratch`` (see :func:`read_ranges`) views of its buffer."""
         span = self._span_fast if self.fast else self._span_zarr
-        return read_ranges(ranges, self.chunk, self.length, span)
+        return read_ranges(ranges, self.chunk, self.length, span, scratch)
 
     def close(self) -> None:
         fd, self._fd = self._fd, None
