@@ -128,6 +128,104 @@ def test_codec_roundtrip_and_crops(seed, H, W, kept, kmax, cmax):
         assert decode_table(mem_fetch(seg), 0, meta, PARAMS, c, disparity=gt) == t.crop(*c), c
 
 
+@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(seed=st.integers(0, 2 ** 32 - 1), flips=st.integers(1, 6),
+       bh=st.sampled_from([1, 3, BAND_ROWS]))
+def test_decoder_survives_corrupt_segments(seed, flips, bh):
+    """The numba decoders index without bounds checks, so every offset they follow
+    must be checked: random byte damage to a segment (or its band directory) gives
+    CorruptData or some table, never a crash or a read past the buffers."""
+    from gtcompile.store._codec import CorruptData, SampleMeta, decode_num_modes
+
+    rng = np.random.default_rng(seed)
+    t = random_table(rng, int(rng.integers(1, 40)), int(rng.integers(1, 30)), kept=0.6,
+                     kmax=int(rng.choice([2, 5])))
+    seg, meta = encode_table(t, bh)
+    bad = seg.copy()
+    for _ in range(flips):
+        if bad.shape[0]:
+            bad[int(rng.integers(bad.shape[0]))] ^= np.uint8(1 << int(rng.integers(8)))
+    metas = [meta]
+    if meta.band_off.shape[0] > 2:  # a damaged directory (the part metadata)
+        off = meta.band_off.copy()
+        off[int(rng.integers(1, off.shape[0] - 1))] += int(rng.integers(-50, 50))
+        metas.append(meta._replace(band_off=off))
+        rest = meta.band_rest.copy()
+        rest[int(rng.integers(1, rest.shape[0] - 1))] += int(rng.integers(-20, 20))
+        metas.append(meta._replace(band_rest=rest))
+    for m in metas:
+        for crop in (None, random_crop(rng, *t.shape)):
+            try:
+                got = decode_table(mem_fetch(bad), 0, m, PARAMS, crop)
+            except (CorruptData, ValueError):
+                continue
+            assert isinstance(got, ModeTable)
+        try:
+            decode_num_modes(mem_fetch(bad), 0, m)
+        except (CorruptData, ValueError):
+            pass
+
+
+_BOUNDS_SCRIPT = textwrap.dedent("""
+    import numpy as np
+    from gtcompile import ModeTable, TableParams
+    from gtcompile.store._codec import (CorruptData, decode_num_modes, decode_table,
+                                        encode_table)
+    fetch = lambda seg: (lambda ranges: [seg[a:b] for a, b in ranges])
+    rng = np.random.default_rng(0)
+    params = TableParams()
+    done = 0
+    for case in range(150):
+        H, W = int(rng.integers(1, 50)), int(rng.integers(1, 60))
+        valid = rng.random((H, W)) < 0.9
+        cand = np.flatnonzero(valid)
+        index = np.sort(rng.choice(cand, int(0.5 * cand.shape[0]), replace=False))
+        k = rng.integers(1, 5, index.shape[0])
+        offsets = np.concatenate(([0], np.cumsum(k)))
+        mu = rng.uniform(0, 100, int(offsets[-1])).astype(np.float32)
+        count = rng.integers(1, 10, mu.shape[0]).astype(np.uint16)
+        t = ModeTable(valid, index, offsets, mu, count, params)
+        seg, meta = encode_table(t, int(rng.choice([1, 4, 64])))
+        for trial in range(6):
+            bad = seg.copy()
+            for _ in range(int(rng.integers(1, 5))):
+                if bad.shape[0]:
+                    bad[int(rng.integers(bad.shape[0]))] ^= np.uint8(1 << int(rng.integers(8)))
+            m = meta
+            if trial % 3 == 1 and meta.band_off.shape[0] > 2:
+                off = meta.band_off.copy()
+                off[int(rng.integers(1, off.shape[0]))] += int(rng.integers(-40, 40))
+                m = meta._replace(band_off=off)
+            if trial % 3 == 2 and meta.band_rest.shape[0] > 2:
+                rest = meta.band_rest.copy()
+                rest[int(rng.integers(1, rest.shape[0]))] += int(rng.integers(-20, 20))
+                m = meta._replace(band_rest=rest)
+            y0 = int(rng.integers(0, H)); x0 = int(rng.integers(0, W))
+            for crop in (None, (y0, int(rng.integers(y0, H + 1)), x0, int(rng.integers(x0, W + 1)))):
+                try:
+                    decode_table(fetch(bad), 0, m, t.params, crop)
+                except (CorruptData, ValueError):
+                    pass
+                done += 1
+            try:
+                decode_num_modes(fetch(bad), 0, m)
+            except (CorruptData, ValueError):
+                pass
+    print("decoded", done)
+""")
+
+
+def test_decoders_stay_in_bounds_on_corrupt_segments(tmp_path):
+    """The same damage as above with the kernels compiled *with* bounds checks (a fresh
+    numba cache, NUMBA_BOUNDSCHECK=1): an index past any buffer raises IndexError
+    there, where the production build would read stray memory."""
+    env = dict(os.environ, NUMBA_BOUNDSCHECK="1", NUMBA_CACHE_DIR=str(tmp_path / "nb"))
+    r = subprocess.run([sys.executable, "-c", _BOUNDS_SCRIPT], env=env, capture_output=True,
+                       text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert "decoded" in r.stdout
+
+
 def _oracle_segment(table, bh=BAND_ROWS):
     """The segment layout of docs/format.md (format 3: row bands, then the two low
     byte planes of the means), field by field with plain numpy (the oracle of the

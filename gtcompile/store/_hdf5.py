@@ -138,6 +138,7 @@ class Hdf5FramePartReader(ZarrPartReader):
         # have replaced since): the dataset offset belongs to that file
         self._fd = os.dup(group.file.id.get_vfd_handle())
         self._index = index
+        self._run_lists = None
         self._zarr = None
         self._owner = owner
 

@@ -300,7 +300,8 @@ def _decode_bands(st, lo0, lo1, band_off, band_rest, b0, b1, H, W, bh, cs, ks, n
         r0 = b * bh
         nb = min(H, r0 + bh) - r0
         ob = band_off[b] - base + nb * Wb
-        if ob + 8 * (nb + 1) > st.shape[0]:
+        if (band_off[b] < base or band_off[b + 1] < band_off[b]
+                or band_off[b + 1] - base > st.shape[0] or ob + 8 * (nb + 1) > st.shape[0]):
             code = 1
             break
         Pb = _rd(st, ob, nb + 1, nb, 4)
@@ -366,7 +367,8 @@ def _num_modes_bands(st, band_off, H, W, bh, cs, ks, ns):
         o = band_off[b]
         ob = o + nb * Wb
         n1 = nb + 1
-        if ob + 8 * n1 > st.shape[0]:
+        if (o < 0 or band_off[b + 1] < o or band_off[b + 1] > st.shape[0]
+                or ob + 8 * n1 > st.shape[0]):
             return out, 1
         Pb = _rd(st, ob, n1, nb, 4)
         Mb = _rd(st, ob + 4 * n1, n1, nb, 4)

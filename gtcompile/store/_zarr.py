@@ -39,6 +39,7 @@ __all__ = ["ZarrBackend"]
 
 STORE_FORMAT = "gtcompile-mode-store"
 _MAX_U64 = np.uint64(2 ** 64 - 1)
+_MAX_INT = 2 ** 64 - 1
 _TMP = re.compile(r"^\..+\.tmp-\d+-[0-9a-f]+$")  # _fsutil.tmp_name()
 
 
@@ -126,6 +127,7 @@ class ZarrPartReader:
         self.shard_path = path / ("c" + sep + "0" if sep == "/" else "c.0")
         self._fd: int | None = None
         self._index: np.ndarray | None = None
+        self._run_lists: tuple | None = None
         self._zarr = None
 
     # -- file access (a remote reader overrides these three) ---------------------
@@ -192,38 +194,49 @@ class ZarrPartReader:
             raise CorruptData(f"chunk {c0 + j} of {self.shard_path} does not decompress "
                               f"to {self.chunk} bytes (its frame says {size})")
 
+    def _runs(self) -> tuple[list, list, list]:
+        """The shard index as Python lists (offsets, sizes, and ``breaks[c]`` = number
+        of chunks before ``c`` that are absent or not followed back to back by the
+        next), so that a span's one-read check costs no numpy calls."""
+        runs = self._run_lists
+        if runs is None:
+            index = self._load_index()
+            offs, sizes = index[:, 0], index[:, 1]
+            bad = offs == _MAX_U64
+            bad[:-1] |= offs[1:] != offs[:-1] + sizes[:-1]
+            breaks = np.concatenate(([0], np.cumsum(bad)))
+            runs = self._run_lists = (offs.tolist(), sizes.tolist(), breaks.tolist())
+        return runs
+
     def _span_fast(self, c0: int, c1: int, out: np.ndarray | None = None) -> np.ndarray:
         """Chunks ``c0:c1`` decompressed (into ``out`` when given): one ``pread`` of their
         stored bytes when they lie back to back in the shard (as gtcompile writes them)
         and one zstd call over the frames."""
-        index = self._load_index()
+        offs, sizes, breaks = self._runs()
         ch = self.chunk
         if out is None:
             out = np.empty((c1 - c0) * ch, np.uint8)
-        ent = index[c0:c1]
-        offs, sizes = ent[:, 0], ent[:, 1]
-        present = offs != _MAX_U64
-        contiguous = bool(present.all()) and (c1 - c0 == 1 or bool(
-            np.all(offs[1:] == offs[:-1] + sizes[:-1])))
-        if contiguous:  # one read, one decode call: zstd decodes concatenated frames
-            start = int(offs[0])
-            total = int(offs[-1] + sizes[-1]) - start
+        last = c1 - 1
+        if breaks[last] == breaks[c0] and offs[last] != _MAX_INT:
+            # one read, one decode call: zstd decodes concatenated frames
+            start = offs[c0]
+            total = offs[last] + sizes[last] - start
             raw = self._pread(total, start)
             if len(raw) != total:
                 raise CorruptData(f"{self.shard_path} is shorter than its index says")
-            self._check_frames(c0, raw, offs)
+            self._check_frames(c0, raw, self._index[c0:c1, 0])
             self._decode_into(c0, raw, out, c1 - c0)
         else:
             for j in range(c1 - c0):
                 view = out[j * ch:(j + 1) * ch]
-                if not present[j]:
+                if offs[c0 + j] == _MAX_INT:
                     view[:] = 0
                     continue
-                nb = int(sizes[j])
-                raw = self._pread(nb, int(offs[j]))
+                nb = sizes[c0 + j]
+                raw = self._pread(nb, offs[c0 + j])
                 if len(raw) != nb:
                     raise CorruptData(f"{self.shard_path} is shorter than its index says")
-                self._check_frames(c0 + j, raw, offs[j:j + 1])
+                self._check_frames(c0 + j, raw, self._index[c0 + j:c0 + j + 1, 0])
                 self._decode_into(c0 + j, raw, view)
         return out[:min(c1 * ch, self.length) - c0 * ch]
 
