@@ -48,18 +48,15 @@ def tables(n: int):
 
 
 def field_shares(tabs) -> dict:
-    from numcodecs import Zstd
+    from gtcompile.store._codec import encode_table, field_bytes
+    from gtcompile.store._parts import ChunkCodec, ZSTD_LEVEL
 
-    from gtcompile.store._codec import encode_table, segment_layout
-    from gtcompile.store._parts import ZSTD_LEVEL
-
-    z = Zstd(level=ZSTD_LEVEL)
+    codec = ChunkCodec("zstd", ZSTD_LEVEL)
     tot: dict = {}
     for t in tabs:
         seg, m = encode_table(t)
-        layout, _ = segment_layout(m.H, m.W, m.P, m.M, m.cs, m.ks, m.ns)
-        for f, (off, size, n) in layout.items():
-            tot[f] = tot.get(f, 0) + len(z.encode(seg[off:off + size * n].tobytes()))
+        for f, data in field_bytes(seg, m).items():
+            tot[f] = tot.get(f, 0) + sum(len(c) for c in codec.encode(data))
     npx = sum(t.valid.size for t in tabs)
     return {f: v / npx for f, v in tot.items()}
 

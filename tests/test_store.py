@@ -291,6 +291,22 @@ def test_numba_encoder_matches_numpy_oracle():
             assert meta.band_off.tolist() == band_off and meta.band_rest.tolist() == band_rest
 
 
+def test_field_bytes_partition_the_segment():
+    from gtcompile.store._codec import field_bytes
+
+    rng = np.random.default_rng(4)
+    for H, W, bh in ((0, 5, BAND_ROWS), (37, 53, 7), (130, 20, BAND_ROWS)):
+        t = random_table(rng, H, W, kept=0.5)
+        seg, meta = encode_table(t, bh)
+        f = field_bytes(seg, meta)
+        R = meta.M - meta.P
+        assert sum(v.shape[0] for v in f.values()) == meta.nbytes
+        assert (f["col"].shape[0], f["k"].shape[0], f["count"].shape[0]) == (
+            meta.cs * meta.P, meta.ks * meta.P, meta.ns * meta.M)
+        assert f["mhi"].shape[0] == f["lo"].shape[0] == 2 * R
+        assert np.array_equal(f["valid"], np.packbits(t.valid, axis=1).reshape(-1))
+
+
 def test_codec_reads_only_the_crop_rows():
     """A crop fetches the bands holding its rows and their part of the low mean
     planes: O(crop rows + one band), not O(image)."""

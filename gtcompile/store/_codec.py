@@ -54,7 +54,7 @@ from gtcompile.table import ModeTable, TableParams
 
 __all__ = ["SampleMeta", "CorruptData", "BAND_ROWS", "encode_table", "decode_table",
            "decode_num_modes", "sample_checksum", "segment_checksum", "band_directory",
-           "fill_mode1"]
+           "field_bytes", "fill_mode1"]
 
 #: Rows per band of the segments this version writes (a crop decodes the bands its
 #: rows touch; smaller bands cost compression and directory size).
@@ -158,6 +158,30 @@ def encode_table(table: ModeTable, band_rows: int = BAND_ROWS
         raise ValueError("table index is not ascending within the image (not a valid table)")
     return seg, SampleMeta(H, W, P, M, cs, ks, ns, int(seg.shape[0]), int(band_rows), off,
                            rest)
+
+
+def field_bytes(segment: np.ndarray, meta: SampleMeta) -> dict:
+    """``{field: uint8 bytes}`` of a segment, each field's bytes of all bands together
+    (``valid, rows, mrows, col, k, count, mhi``) plus ``lo`` (the two low mean planes):
+    what ``benchmarks/bench_store.py`` compresses field by field to show where the
+    bytes go."""
+    H, W, bh = meta.H, meta.W, meta.bh
+    Wb = (W + 7) // 8
+    sizes = {"valid": [], "rows": [], "mrows": [], "col": [], "k": [], "count": [], "mhi": []}
+    for b in range(meta.band_off.shape[0] - 1):
+        o = int(meta.band_off[b])
+        nb = min(H, (b + 1) * bh) - b * bh
+        ob = o + nb * Wb
+        ptr = segment[ob:ob + 8 * (nb + 1)].reshape(2, 4, nb + 1)
+        Pb, Mb = (int(v) for v in (ptr[:, :, -1].astype(np.int64)
+                                   << (8 * np.arange(4))).sum(axis=1))
+        cuts = np.cumsum([o, nb * Wb, 4 * (nb + 1), 4 * (nb + 1), meta.cs * Pb, meta.ks * Pb,
+                          meta.ns * Mb, 2 * (Mb - Pb)])
+        for name, a, e in zip(sizes, cuts[:-1], cuts[1:]):
+            sizes[name].append(segment[a:e])
+    out = {f: np.concatenate(v) if v else np.zeros(0, np.uint8) for f, v in sizes.items()}
+    out["lo"] = segment[int(meta.band_off[-1]):meta.nbytes]
+    return out
 
 
 def _clip_crop(crop, H: int, W: int):
