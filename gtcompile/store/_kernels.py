@@ -182,6 +182,15 @@ def _unpack_row(st, vo, x0, x1, valid, rr):
 
 
 @njit(cache=True, nogil=True, inline="always")
+def _dmu(lo0, lo1, st, o_hi, Rb, g, r):
+    """The stored delta of a mode 2..: bytes 0-1 from the low planes (entry ``g``),
+    2-3 from the band's ``mhi`` planes at ``st[o_hi]`` (entry ``r`` of ``Rb``)."""
+    return (np.uint32(lo0[g]) | (np.uint32(lo1[g]) << np.uint32(8))
+            | (np.uint32(st[o_hi + r]) << np.uint32(16))
+            | (np.uint32(st[o_hi + Rb + r]) << np.uint32(24)))
+
+
+@njit(cache=True, nogil=True, inline="always")
 def _band_rows(st, lo0, lo1, o, ob, nb, W, Wb, cs, ks, ns, Pb, Mb, r_a, r_b, yb, y0, x0,
                x1, g0, valid, index, offsets, mu, count, p, q):
     """Decode rows ``r_a:r_b`` of one band (``o``: its first byte in ``st``; ``ob``:
@@ -231,10 +240,7 @@ def _band_rows(st, lo0, lo1, o, ob, nb, W, Wb, cs, ks, ns, Pb, Mb, r_a, r_b, yb,
                 return p, q, 4
             mpos += k
             for _t in range(k - 1):
-                g = g0 + rpos
-                d = (np.uint32(lo0[g]) | (np.uint32(lo1[g]) << np.uint32(8))
-                     | (np.uint32(st[o_hi + rpos]) << np.uint32(16))
-                     | (np.uint32(st[o_hi + Rb + rpos]) << np.uint32(24)))
+                d = _dmu(lo0, lo1, st, o_hi, Rb, g0 + rpos, rpos)
                 vn = d if first_rest else vn + d
                 first_rest = False
                 rpos += 1
@@ -252,10 +258,7 @@ def _band_rows(st, lo0, lo1, o, ob, nb, W, Wb, cs, ks, ns, Pb, Mb, r_a, r_b, yb,
             q += 1
             mpos += 1
             for _t in range(k - 1):
-                g = g0 + rpos
-                d = (np.uint32(lo0[g]) | (np.uint32(lo1[g]) << np.uint32(8))
-                     | (np.uint32(st[o_hi + rpos]) << np.uint32(16))
-                     | (np.uint32(st[o_hi + Rb + rpos]) << np.uint32(24)))
+                d = _dmu(lo0, lo1, st, o_hi, Rb, g0 + rpos, rpos)
                 vn = d if first_rest else vn + d
                 first_rest = False
                 rpos += 1
