@@ -227,9 +227,9 @@ def test_decoders_stay_in_bounds_on_corrupt_segments(tmp_path):
 
 
 def _oracle_segment(table, bh=BAND_ROWS):
-    """The segment layout of docs/format.md (format 3: row bands, then the two low
-    byte planes of the means), field by field with plain numpy (the oracle of the
-    numba encoder): ``(segment, (cs, ks, ns), band_off, band_rest)``."""
+    """The segment layout of docs/format.md (format 3: row bands, then the low two
+    bytes of the stored means as pairs), field by field with plain numpy (the oracle
+    of the numba encoder): ``(segment, (cs, ks, ns), band_off, band_rest)``."""
     H, W = table.shape
     P, M = table.num_kept, table.num_mode_entries
     index, offsets = table.index, table.offsets
@@ -242,11 +242,12 @@ def _oracle_segment(table, bh=BAND_ROWS):
         a = np.ascontiguousarray(values, dtype=f"<u{size}")
         return a.view(np.uint8).reshape(-1, size).T.reshape(-1)
 
-    def row_delta(v, ptr):  # first value of each row raw, then differences mod 2**32
+    def row_delta(v, ptr, op=np.subtract):  # first value of each row raw, then steps
         out = np.array(v, dtype=np.int64)
         for r in range(len(ptr) - 1):
             lo, hi = ptr[r], ptr[r + 1]
-            out[lo + 1:hi] = np.diff(np.asarray(v[lo:hi], np.int64))
+            w = np.asarray(v[lo:hi], np.int64)
+            out[lo + 1:hi] = op(w[1:], w[:-1])
         return out & 0xFFFFFFFF
 
     cs, ks = (2 if W <= 0x10000 else 4), width(int(k.max()) if P else 0)
@@ -257,7 +258,7 @@ def _oracle_segment(table, bh=BAND_ROWS):
     bits = table.mu.view(np.uint32).astype(np.int64)
     first = np.zeros(M, bool)
     first[offsets[:-1]] = True
-    dmu = row_delta(bits[~first], rq)
+    dmu = row_delta(bits[~first], rq, np.bitwise_xor)
     dcol = row_delta(index % max(W, 1), rp)
     vbits = np.packbits(table.valid, axis=1).reshape(H, (W + 7) // 8)
     pieces, band_off, band_rest = [], [0], [0]
@@ -271,7 +272,7 @@ def _oracle_segment(table, bh=BAND_ROWS):
         pieces.append(band)
         band_off.append(band_off[-1] + band.shape[0])
         band_rest.append(int(qb))
-    pieces.append(planes(dmu & 0xFFFF, 2))
+    pieces.append(np.ascontiguousarray(dmu & 0xFFFF, dtype="<u2").view(np.uint8))  # pairs
     seg = np.concatenate(pieces).astype(np.uint8) if pieces else np.zeros(0, np.uint8)
     return seg, (cs, ks, ns), band_off, band_rest
 

@@ -5,10 +5,10 @@ segments of its samples one after the other; this module turns a table into its
 segment and decodes any row/column crop of a segment while asking the backend only
 for the byte ranges the crop needs. The layout is specified in ``docs/format.md``
 (section "Sample segment"); in short, the image rows are cut into *bands* of
-``bh`` rows (16), and a segment is its bands one after the other followed by the two
-low byte planes of all stored means::
+``bh`` rows (64), and a segment is its bands one after the other followed by the low
+two bytes of all stored means::
 
-    band 0 | band 1 | ... | band B-1 | mean byte 0 of every mode 2.. | mean byte 1 ...
+    band 0 | band 1 | ... | band B-1 | bytes 0 and 1 of every mode 2..'s stored mean
 
 and each band, with ``nb`` rows, ``Pb`` kept pixels and ``Mb`` mode entries, holds
 these fields back to back (``Wb = ceil(W / 8)``):
@@ -23,7 +23,7 @@ col       ``Pb``     cs       column ``x``; after the first kept pixel of a row,
                               step from the previous kept pixel of that row
 k         ``Pb``     ks       modes per kept pixel
 count     ``Mb``     ns       cluster size of each mode
-mhi       ``Mb-Pb``  2        bytes 2 and 3 of the row-wise delta (mod 2**32) of the
+mhi       ``Mb-Pb``  2        bytes 2 and 3 of the row-wise XOR delta of the
                               float32 bits of modes 2..
 ========  =========  =======  =====================================================
 
@@ -33,7 +33,7 @@ bytes of the mean deltas are noise-like: kept apart, at the end of the segment i
 mode order, they compress on their own (or, where compression gains nothing, are
 stored in frames that decode at memory speed) instead of slowing the decoding of
 the structured bands. A crop of rows ``y0:y1`` reads one byte range of bands and
-one range of each low plane. The band directory (each band's byte offset and the
+one range of the low bytes (often adjacent: one read). The band directory (each band's byte offset and the
 modes 2.. before it) is part metadata (the ``bands`` column), so no extra chunk is
 read to find them.
 
@@ -91,18 +91,23 @@ class SampleMeta(NamedTuple):
 
 
 def band_directory(meta: SampleMeta) -> None:
-    """Raise ``ValueError`` unless ``meta``'s band directory fits its sizes."""
-    H, bh, off, rest = meta.H, meta.bh, meta.band_off, meta.band_rest
+    """Raise ``ValueError`` unless ``meta``'s band directory fits its sizes (plain
+    Python on the ~10 entries: the first read of every sample pays for it)."""
+    H, bh = meta.H, meta.bh
     if bh < 1:
         raise ValueError(f"band height {bh} < 1")
     B = -(-H // bh)
     R = meta.M - meta.P
-    if off.ndim != 1 or rest.ndim != 1 or off.shape != (B + 1,) or rest.shape != (B + 1,):
-        raise ValueError(f"band directory has {off.size - 1} bands, {H} rows of {bh} "
+    off, rest = meta.band_off, meta.band_rest
+    if getattr(off, "ndim", 1) != 1 or getattr(rest, "ndim", 1) != 1 \
+            or len(off) != B + 1 or len(rest) != B + 1:
+        raise ValueError(f"band directory has {len(off) - 1} bands, {H} rows of {bh} "
                          f"need {B}")
-    if (off[0] != 0 or rest[0] != 0 or rest[-1] != R or np.any(np.diff(off) < 0)
-            or np.any(np.diff(rest) < 0) or int(off[-1]) + 2 * R != meta.nbytes
-            or R < 0):
+    if not isinstance(off, list):
+        off, rest = off.tolist(), rest.tolist()
+    if (off[0] != 0 or rest[0] != 0 or rest[-1] != R or R < 0
+            or any(a > b for a, b in zip(off, off[1:]))
+            or any(a > b for a, b in zip(rest, rest[1:])) or off[-1] + 2 * R != meta.nbytes):
         raise ValueError("band directory does not add up to the segment's sizes")
 
 
@@ -162,7 +167,7 @@ def encode_table(table: ModeTable, band_rows: int = BAND_ROWS
 
 def field_bytes(segment: np.ndarray, meta: SampleMeta) -> dict:
     """``{field: uint8 bytes}`` of a segment, each field's bytes of all bands together
-    (``valid, rows, mrows, col, k, count, mhi``) plus ``lo`` (the two low mean planes):
+    (``valid, rows, mrows, col, k, count, mhi``) plus ``lo`` (the low mean bytes):
     what ``benchmarks/bench_store.py`` compresses field by field to show where the
     bytes go."""
     H, W, bh = meta.H, meta.W, meta.bh
@@ -225,14 +230,13 @@ def _bands_of(meta: SampleMeta, y0: int, y1: int) -> tuple[int, int]:
 
 def _fetch_bands(fetch: Fetch, base: int, meta: SampleMeta, b0: int, b1: int,
                  means: bool = True):
-    """Segment bytes of bands ``b0:b1`` (and, with ``means``, their modes' two low mean
-    planes) in one backend call."""
+    """Segment bytes of bands ``b0:b1`` (and, with ``means``, the low mean pairs of their
+    modes 2..) in one backend call."""
     off, rest = meta.band_off, meta.band_rest
     ranges = [(base + int(off[b0]), base + int(off[b1]))]
     if means:
-        lo, R = base + int(off[-1]), meta.M - meta.P
-        ra, rb = int(rest[b0]), int(rest[b1])
-        ranges += [(lo + ra, lo + rb), (lo + R + ra, lo + R + rb)]
+        lo = base + int(off[-1])
+        ranges.append((lo + 2 * int(rest[b0]), lo + 2 * int(rest[b1])))
     got = fetch(ranges)
     for g, (s, e) in zip(got, ranges):
         if g.shape[0] != e - s:
@@ -247,7 +251,7 @@ def decode_table(fetch: Fetch, base: int, meta: SampleMeta, params: TableParams,
 
     ``fetch(ranges)`` returns one uint8 array per ``(start, stop)`` byte range of the
     part (views that need only live through this call). One call is made: the bands
-    of the crop rows and their ranges of the two low mean planes. Mode-1 means are
+    of the crop rows and the low mean pairs of their modes. Mode-1 means are
     NaN, or taken from ``disparity`` (the whole map, ``(H, W)``, already checked by
     the caller). The result equals ``full_table.crop(*crop)`` with the same ground
     truth; inconsistent bytes raise :class:`CorruptData`.
@@ -258,9 +262,9 @@ def decode_table(fetch: Fetch, base: int, meta: SampleMeta, params: TableParams,
     y0, y1, x0, x1 = _clip_crop(crop, H, W)
     _check_directory(meta)
     b0, b1 = _bands_of(meta, y0, y1)
-    st, lo0, lo1 = _fetch_bands(fetch, base, meta, b0, b1)
+    st, lo = _fetch_bands(fetch, base, meta, b0, b1)
     valid, index, offsets, mu, count, code = _decode_bands(
-        st, lo0, lo1, meta.band_off, meta.band_rest, b0, b1, H, W, meta.bh, meta.cs,
+        st, lo, meta.band_off, meta.band_rest, b0, b1, H, W, meta.bh, meta.cs,
         meta.ks, meta.ns, y0, y1, x0, x1)
     if code:
         raise CorruptData(DECODE_ERRORS.get(code, f"decode error {code}"))

@@ -2,7 +2,7 @@
 
 ``_encode_bands`` writes a table's segment in one pass after computing its row
 pointers; ``_decode_bands`` decodes the rows and columns of a crop straight from the
-bytes of the bands it touches and of the low byte planes of its means, checking the
+bytes of the bands it touches and of the low bytes of its means, checking the
 stream for consistency as it goes (a non-zero return code names what is wrong);
 ``_num_modes_bands`` reads only the valid bits, columns and mode counts. The Python
 wrappers are in :mod:`gtcompile.store._codec`. Serial on purpose: readers run in
@@ -99,7 +99,7 @@ def _encode_bands(vbits, index, offsets, bits, count, H, W, bh, cs, ks, ns):
     band_rest[B] = R
     if i != P or not ok:
         return np.zeros(0, np.uint8), band_off, band_rest, False
-    lo = pos  # the two low byte planes of the means follow the bands
+    lo = pos  # the low two bytes of the means follow the bands, as pairs
     seg = np.empty(pos + 2 * R, np.uint8)
     for b in range(B):
         r0 = b * bh
@@ -140,12 +140,12 @@ def _encode_bands(vbits, index, offsets, bits, count, H, W, bh, cs, ks, ns):
                     _put(seg, o_cnt, Mb, q - m0, np.int64(count[q]), ns)
                 for q in range(a + 1, e):
                     w = bits[q]
-                    d = w if first_rest else np.uint32(w - pn)
+                    d = w if first_rest else w ^ pn
                     first_rest = False
                     pn = w
                     g = q - i - 1  # this mode's index among all modes 2..
-                    seg[lo + g] = np.uint8(d & np.uint32(0xFF))
-                    seg[lo + R + g] = np.uint8((d >> np.uint32(8)) & np.uint32(0xFF))
+                    seg[lo + 2 * g] = np.uint8(d & np.uint32(0xFF))
+                    seg[lo + 2 * g + 1] = np.uint8((d >> np.uint32(8)) & np.uint32(0xFF))
                     seg[o_hi + g - q0] = np.uint8((d >> np.uint32(16)) & np.uint32(0xFF))
                     seg[o_hi + Rb + g - q0] = np.uint8(d >> np.uint32(24))
         _put(seg, o_rows, n1, nb, Pb, 4)
@@ -182,19 +182,19 @@ def _unpack_row(st, vo, x0, x1, valid, rr):
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _dmu(lo0, lo1, st, o_hi, Rb, g, r):
-    """The stored delta of a mode 2..: bytes 0-1 from the low planes (entry ``g``),
+def _dmu(lo, st, o_hi, Rb, g, r):
+    """The stored delta of a mode 2..: bytes 0-1 from the low pairs (entry ``g``),
     2-3 from the band's ``mhi`` planes at ``st[o_hi]`` (entry ``r`` of ``Rb``)."""
-    return (np.uint32(lo0[g]) | (np.uint32(lo1[g]) << np.uint32(8))
+    return (np.uint32(lo[2 * g]) | (np.uint32(lo[2 * g + 1]) << np.uint32(8))
             | (np.uint32(st[o_hi + r]) << np.uint32(16))
             | (np.uint32(st[o_hi + Rb + r]) << np.uint32(24)))
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _band_rows(st, lo0, lo1, o, ob, nb, W, Wb, cs, ks, ns, Pb, Mb, r_a, r_b, yb, y0, x0,
+def _band_rows(st, lo, o, ob, nb, W, Wb, cs, ks, ns, Pb, Mb, r_a, r_b, yb, y0, x0,
                x1, g0, valid, index, offsets, mu, count, p, q):
     """Decode rows ``r_a:r_b`` of one band (``o``: its first byte in ``st``; ``ob``:
-    ``o`` + valid bytes; ``g0``: its first mode 2.. in ``lo0``/``lo1``; ``yb``: its
+    ``o`` + valid bytes; ``g0``: its first mode 2.. in ``lo``; ``yb``: its
     first image row) into the outputs from kept pixel ``p`` / mode ``q`` on.
     Returns ``(p, q, code)``."""
     n1 = nb + 1
@@ -219,8 +219,7 @@ def _band_rows(st, lo0, lo1, o, ob, nb, W, Wb, cs, ks, ns, Pb, Mb, r_a, r_b, yb,
         rpos = mpos - i          # local mode 2.. entry
         rend = me - ie
         x = np.int64(0)
-        vn = np.uint32(0)
-        first_rest = True
+        vn = np.uint32(0)  # (the first stored value of a row is the mean itself)
         j = i
         # pixels left of the crop: their columns, mode counts and the mean chain
         while j < ie:
@@ -240,9 +239,8 @@ def _band_rows(st, lo0, lo1, o, ob, nb, W, Wb, cs, ks, ns, Pb, Mb, r_a, r_b, yb,
                 return p, q, 4
             mpos += k
             for _t in range(k - 1):
-                d = _dmu(lo0, lo1, st, o_hi, Rb, g0 + rpos, rpos)
-                vn = d if first_rest else vn + d
-                first_rest = False
+                d = _dmu(lo, st, o_hi, Rb, g0 + rpos, rpos)
+                vn ^= d
                 rpos += 1
             j += 1
         # pixels inside: decoded; x is the column of pixel j (if j < ie)
@@ -258,9 +256,8 @@ def _band_rows(st, lo0, lo1, o, ob, nb, W, Wb, cs, ks, ns, Pb, Mb, r_a, r_b, yb,
             q += 1
             mpos += 1
             for _t in range(k - 1):
-                d = _dmu(lo0, lo1, st, o_hi, Rb, g0 + rpos, rpos)
-                vn = d if first_rest else vn + d
-                first_rest = False
+                d = _dmu(lo, st, o_hi, Rb, g0 + rpos, rpos)
+                vn ^= d
                 rpos += 1
                 mu[q] = vn
                 count[q] = np.uint16(_rd(st, o_cnt, Mb, mpos, ns))
@@ -284,12 +281,12 @@ def _band_rows(st, lo0, lo1, o, ob, nb, W, Wb, cs, ks, ns, Pb, Mb, r_a, r_b, yb,
 
 
 @njit(cache=True, nogil=True)
-def _decode_bands(st, lo0, lo1, band_off, band_rest, b0, b1, H, W, bh, cs, ks, ns,
+def _decode_bands(st, lo, band_off, band_rest, b0, b1, H, W, bh, cs, ks, ns,
                   y0, y1, x0, x1):
     """Decode crop ``(y0, y1, x0, x1)`` (inside the image) of a segment from ``st``
     (segment bytes ``band_off[b0]:band_off[b1]``, the bands holding rows ``y0:y1``)
-    and ``lo0``/``lo1`` (the two low byte planes of the means, modes 2..
-    ``band_rest[b0]:band_rest[b1]``). Returns ``(valid, index, offsets, mu_bits,
+    and ``lo`` (the low two bytes of the stored means of modes 2..
+    ``band_rest[b0]:band_rest[b1]``, as pairs). Returns ``(valid, index, offsets, mu_bits,
     count, code)``: valid ``(y1-y0, x1-x0)`` bool, the crop's kept pixels (index
     local to the crop), mode-1 means as quiet NaN; ``code`` 0 when consistent."""
     Wb = (W + 7) // 8
@@ -342,11 +339,11 @@ def _decode_bands(st, lo0, lo1, band_off, band_rest, b0, b1, H, W, bh, cs, ks, n
             r_b = min(y1, r0 + nb) - r0
             g0 = band_rest[b] - band_rest[b0]
             if cs == 2 and ks == 1 and ns == 1:  # the usual widths: constants folded
-                p, q, code = _band_rows(st, lo0, lo1, o, ob, nb, W, Wb, 2, 1, 1, Pb, Mb, r_a,
+                p, q, code = _band_rows(st, lo, o, ob, nb, W, Wb, 2, 1, 1, Pb, Mb, r_a,
                                         r_b, r0, y0, x0, x1, g0, valid, index, offsets,
                                         mu, count, p, q)
             else:
-                p, q, code = _band_rows(st, lo0, lo1, o, ob, nb, W, Wb, cs, ks, ns, Pb, Mb,
+                p, q, code = _band_rows(st, lo, o, ob, nb, W, Wb, cs, ks, ns, Pb, Mb,
                                         r_a, r_b, r0, y0, x0, x1, g0, valid, index,
                                         offsets, mu, count, p, q)
             if code:

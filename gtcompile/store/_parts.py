@@ -281,12 +281,11 @@ class _SampleColumns:
             bh, off, rest = c["bands"][slot]
             got = SampleMeta(int(H), int(W), int(c["n_kept"][slot]), int(c["n_modes"][slot]),
                              int(cs), int(ks), int(ns), int(c["nbytes"][slot]), int(bh),
-                             np.asarray(off, dtype=np.int64), np.asarray(rest, dtype=np.int64))
+                             off, rest)
+            band_directory(got)  # on the JSON lists (cheaper than on arrays)
+            got = got._replace(band_off=np.asarray(off, dtype=np.int64),
+                               band_rest=np.asarray(rest, dtype=np.int64))
         except (TypeError, ValueError, IndexError) as e:
-            raise StoreCorruptError(f"part metadata of slot {slot} is malformed ({e})") from None
-        try:
-            band_directory(got)
-        except ValueError as e:
             raise StoreCorruptError(f"part metadata of slot {slot} is malformed ({e})") from None
         self._cache[slot] = got
         return got
