@@ -177,13 +177,13 @@ _BOUNDS_SCRIPT = textwrap.dedent("""
     done = 0
     for case in range(150):
         H, W = int(rng.integers(1, 50)), int(rng.integers(1, 60))
-        valid = rng.random((H, W)) < 0.9
+        valid = rng.random((H, W)) < (1.0 if case % 3 == 0 else 0.9)  # all-valid bands
         cand = np.flatnonzero(valid)
         index = np.sort(rng.choice(cand, int(0.5 * cand.shape[0]), replace=False))
         k = rng.integers(1, 5, index.shape[0])
         offsets = np.concatenate(([0], np.cumsum(k)))
         mu = rng.uniform(0, 100, int(offsets[-1])).astype(np.float32)
-        count = rng.integers(1, 10, mu.shape[0]).astype(np.uint16)
+        count = rng.integers(1, (10, 300)[case % 2], mu.shape[0]).astype(np.uint16)
         t = ModeTable(valid, index, offsets, mu, count, params)
         seg, meta = encode_table(t, int(rng.choice([1, 4, 64])))
         for trial in range(6):
@@ -236,9 +236,13 @@ def _oracle_segment(table, bh=BAND_ROWS):
     k = np.diff(offsets)
 
     def width(v):
-        return 1 if v <= 0xFF else 2 if v <= 0xFFFF else 4
+        return 0 if v <= 15 else 1 if v <= 0xFF else 2 if v <= 0xFFFF else 4
 
     def planes(values, size):
+        if size == 0:  # 4-bit values, two to a byte, low nibble first
+            v = np.asarray(values, np.uint8)
+            v = np.concatenate([v, np.zeros(v.shape[0] % 2, np.uint8)])
+            return (v[0::2] | (v[1::2] << 4)).astype(np.uint8)
         a = np.ascontiguousarray(values, dtype=f"<u{size}")
         return a.view(np.uint8).reshape(-1, size).T.reshape(-1)
 
@@ -265,8 +269,11 @@ def _oracle_segment(table, bh=BAND_ROWS):
     for r0 in range(0, H, bh):
         r1 = min(H, r0 + bh)
         a, b, ma, mb, qa, qb = rp[r0], rp[r1], mp[r0], mp[r1], rq[r0], rq[r1]
+        full = bool(table.valid[r0:r1].all())
         band = np.concatenate([
-            vbits[r0:r1].reshape(-1), planes(rp[r0:r1 + 1] - a, 4),
+            np.array([1 if full else 0], np.uint8),
+            np.zeros(0, np.uint8) if full else vbits[r0:r1].reshape(-1),
+            planes(rp[r0:r1 + 1] - a, 4),
             planes(mp[r0:r1 + 1] - ma, 4), planes(dcol[a:b], cs), planes(k[a:b], ks),
             planes(table.count[ma:mb], ns), planes(dmu[qa:qb] >> 16, 2)]).astype(np.uint8)
         pieces.append(band)
@@ -302,10 +309,14 @@ def test_field_bytes_partition_the_segment():
         f = field_bytes(seg, meta)
         R = meta.M - meta.P
         assert sum(v.shape[0] for v in f.values()) == meta.nbytes
-        assert (f["col"].shape[0], f["k"].shape[0], f["count"].shape[0]) == (
-            meta.cs * meta.P, meta.ks * meta.P, meta.ns * meta.M)
+        assert f["col"].shape[0] == meta.cs * meta.P
+        if meta.ks and meta.ns:  # (4-bit fields round up per band)
+            assert (f["k"].shape[0], f["count"].shape[0]) == (meta.ks * meta.P,
+                                                              meta.ns * meta.M)
         assert f["mhi"].shape[0] == f["lo"].shape[0] == 2 * R
-        assert np.array_equal(f["valid"], np.packbits(t.valid, axis=1).reshape(-1))
+        if not t.valid.all():
+            assert f["valid"].shape[0] > 0
+        assert f["flags"].shape[0] == meta.band_off.shape[0] - 1
 
 
 def test_codec_reads_only_the_crop_rows():

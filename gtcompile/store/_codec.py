@@ -16,6 +16,7 @@ these fields back to back (``Wb = ceil(W / 8)``):
 ========  =========  =======  =====================================================
 field     values     bytes    content
 ========  =========  =======  =====================================================
+flags     1          1        bit 0: every pixel valid, ``valid`` omitted
 valid     ``nb*Wb``  1        ``np.packbits(valid, axis=1)`` of the band's rows
 rows      ``nb+1``   4        kept pixels of the band in its rows ``< r``
 mrows     ``nb+1``   4        mode entries of those pixels
@@ -28,14 +29,15 @@ mhi       ``Mb-Pb``  2        bytes 2 and 3 of the row-wise XOR delta of the
 ========  =========  =======  =====================================================
 
 Every multi-byte field is stored *byte-plane split* (all low bytes, then all next
-bytes, ...; little endian), which is what makes the deltas compress. The low two
-bytes of the mean deltas are noise-like: kept apart, at the end of the segment in
-mode order, they compress on their own (or, where compression gains nothing, are
-stored in frames that decode at memory speed) instead of slowing the decoding of
-the structured bands. A crop of rows ``y0:y1`` reads one byte range of bands and
-one range of the low bytes (often adjacent: one read). The band directory (each band's byte offset and the
-modes 2.. before it) is part metadata (the ``bands`` column), so no extra chunk is
-read to find them.
+bytes, ...; little endian), which is what makes the deltas compress; ``ks``/``ns`` 0
+means 4-bit values, two to a byte. The low two bytes of the mean deltas are
+noise-like: kept apart, at the end of the segment in mode order, they compress on
+their own (or, where compression gains nothing, are stored in frames that decode at
+memory speed) instead of slowing the decoding of the structured bands. A crop of
+rows ``y0:y1`` reads one byte range of bands and one range of the low bytes (often
+adjacent: one read). The band directory (each band's byte offset and the modes 2..
+before it) is part metadata (the ``bands`` column), so no extra chunk is read to
+find them.
 
 Mode 1's mean is not stored: in both semantics it is the pixel's own ground-truth
 disparity, which every consumer of a table has (the loss needs it for the plain
@@ -112,7 +114,8 @@ def band_directory(meta: SampleMeta) -> None:
 
 
 def _width(maxval: int) -> int:
-    return 1 if maxval <= 0xFF else 2 if maxval <= 0xFFFF else 4
+    """Bytes per value of a field whose largest value is ``maxval`` (0: 4 bits)."""
+    return 0 if maxval <= 15 else 1 if maxval <= 0xFF else 2 if maxval <= 0xFFFF else 4
 
 
 def segment_checksum(segment, meta: SampleMeta) -> str:
@@ -157,31 +160,40 @@ def encode_table(table: ModeTable, band_rows: int = BAND_ROWS
     ks = _width(int(np.max(offsets[1:] - offsets[:-1])) if P else 0)
     ns = _width(int(table.count.max()) if M else 0)
     vbits = np.packbits(table.valid, axis=1).reshape(H, (W + 7) // 8)
-    seg, off, rest, ok = _encode_bands(vbits, table.index, offsets, table.mu.view(np.uint32),
-                                       table.count, H, W, int(band_rows), cs, ks, ns)
+    bh = int(band_rows)
+    rows_full = table.valid.all(axis=1) if W else np.ones(H, bool)
+    full = np.logical_and.reduceat(rows_full, np.arange(0, H, bh)) if H else np.zeros(0, bool)
+    seg, off, rest, ok = _encode_bands(vbits, full, table.index, offsets,
+                                       table.mu.view(np.uint32), table.count, H, W, bh,
+                                       cs, ks, ns)
     if not ok:
         raise ValueError("table index is not ascending within the image (not a valid table)")
-    return seg, SampleMeta(H, W, P, M, cs, ks, ns, int(seg.shape[0]), int(band_rows), off,
-                           rest)
+    return seg, SampleMeta(H, W, P, M, cs, ks, ns, int(seg.shape[0]), bh, off, rest)
 
 
 def field_bytes(segment: np.ndarray, meta: SampleMeta) -> dict:
     """``{field: uint8 bytes}`` of a segment, each field's bytes of all bands together
-    (``valid, rows, mrows, col, k, count, mhi``) plus ``lo`` (the low mean bytes):
-    what ``benchmarks/bench_store.py`` compresses field by field to show where the
-    bytes go."""
+    (``flags, valid, rows, mrows, col, k, count, mhi``) plus ``lo`` (the low mean
+    bytes): what ``benchmarks/bench_store.py`` compresses field by field to show where
+    the bytes go."""
     H, W, bh = meta.H, meta.W, meta.bh
     Wb = (W + 7) // 8
-    sizes = {"valid": [], "rows": [], "mrows": [], "col": [], "k": [], "count": [], "mhi": []}
+
+    def nbytes(size, n):
+        return (n + 1) // 2 if size == 0 else size * n
+
+    sizes: dict = {f: [] for f in ("flags", "valid", "rows", "mrows", "col", "k", "count",
+                                   "mhi")}
     for b in range(meta.band_off.shape[0] - 1):
         o = int(meta.band_off[b])
         nb = min(H, (b + 1) * bh) - b * bh
-        ob = o + nb * Wb
+        nv = 0 if segment[o] & 1 else nb * Wb
+        ob = o + 1 + nv
         ptr = segment[ob:ob + 8 * (nb + 1)].reshape(2, 4, nb + 1)
         Pb, Mb = (int(v) for v in (ptr[:, :, -1].astype(np.int64)
                                    << (8 * np.arange(4))).sum(axis=1))
-        cuts = np.cumsum([o, nb * Wb, 4 * (nb + 1), 4 * (nb + 1), meta.cs * Pb, meta.ks * Pb,
-                          meta.ns * Mb, 2 * (Mb - Pb)])
+        cuts = np.cumsum([o, 1, nv, 4 * (nb + 1), 4 * (nb + 1), meta.cs * Pb,
+                          nbytes(meta.ks, Pb), nbytes(meta.ns, Mb), 2 * (Mb - Pb)])
         for name, a, e in zip(sizes, cuts[:-1], cuts[1:]):
             sizes[name].append(segment[a:e])
     out = {f: np.concatenate(v) if v else np.zeros(0, np.uint8) for f, v in sizes.items()}

@@ -30,7 +30,10 @@ _NAN_BITS = np.uint32(0x7FC00000)
 @njit(cache=True, nogil=True, inline="always")
 def _rd(buf, off, n, i, size):
     """Value ``i`` (as int64) of a byte-plane-split field of ``n`` values of ``size``
-    (1, 2 or 4) bytes that starts at ``buf[off]``: the inverse of :func:`_put`."""
+    (1, 2 or 4) bytes, or of 4-bit values two to a byte (``size`` 0, low nibble
+    first), that starts at ``buf[off]``: the inverse of :func:`_put`."""
+    if size == 0:
+        return np.int64((buf[off + (i >> 1)] >> ((i & 1) << 2)) & 15)
     p = off + i
     if size == 1:
         return np.int64(buf[p])
@@ -43,7 +46,14 @@ def _rd(buf, off, n, i, size):
 @njit(cache=True, nogil=True, inline="always")
 def _put(out, off, n, i, v, size):
     """Byte-plane store: byte ``j`` (little endian) of value ``v`` (int64, >= 0, below
-    ``2**(8*size)``) at ``off + j*n + i``, ``j < size`` (``size`` 1, 2 or 4)."""
+    ``2**(8*size)``) at ``off + j*n + i``, ``j < size`` (``size`` 1, 2 or 4); ``size``
+    0: the nibble ``i`` (values stored in order: an even ``i`` sets its byte)."""
+    if size == 0:
+        if i & 1:
+            out[off + (i >> 1)] |= np.uint8(v << 4)
+        else:
+            out[off + (i >> 1)] = np.uint8(v)
+        return
     p = off + i
     out[p] = np.uint8(v & 0xFF)
     if size > 1:
@@ -54,17 +64,26 @@ def _put(out, off, n, i, v, size):
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _band_size(nb, Wb, cs, ks, ns, Pb, Mb):
-    """Bytes of a band of ``nb`` rows holding ``Pb`` kept pixels and ``Mb`` modes."""
-    return nb * Wb + 8 * (nb + 1) + (cs + ks) * Pb + ns * Mb + 2 * (Mb - Pb)
+def _nbytes(size, n):
+    """Bytes of a field of ``n`` values of ``size`` bytes (0: 4 bits)."""
+    return (n + 1) >> 1 if size == 0 else size * n
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _band_size(nb, Wb, full, cs, ks, ns, Pb, Mb):
+    """Bytes of a band of ``nb`` rows holding ``Pb`` kept pixels and ``Mb`` modes
+    (``full``: its valid bits are omitted, all set)."""
+    return (1 + (0 if full else nb * Wb) + 8 * (nb + 1) + cs * Pb + _nbytes(ks, Pb)
+            + _nbytes(ns, Mb) + 2 * (Mb - Pb))
 
 
 @njit(cache=True, nogil=True)
-def _encode_bands(vbits, index, offsets, bits, count, H, W, bh, cs, ks, ns):
-    """The segment of a table (``vbits`` = ``np.packbits(valid, axis=1)``; ``index``,
-    ``offsets`` int64, ``bits`` uint32 means, ``count`` uint16) in bands of ``bh``
-    rows: ``(segment, band_off, band_rest, ok)``; ``ok`` is False when ``index`` is not
-    strictly ascending within ``[0, H*W)``. Layout: ``docs/format.md`` §5."""
+def _encode_bands(vbits, full, index, offsets, bits, count, H, W, bh, cs, ks, ns):
+    """The segment of a table (``vbits`` = ``np.packbits(valid, axis=1)``; ``full[b]``:
+    band ``b`` is all valid; ``index``, ``offsets`` int64, ``bits`` uint32 means,
+    ``count`` uint16) in bands of ``bh`` rows: ``(segment, band_off, band_rest, ok)``;
+    ``ok`` is False when ``index`` is not strictly ascending within ``[0, H*W)``.
+    Layout: ``docs/format.md`` §5."""
     P = index.shape[0]
     M = bits.shape[0]
     R = M - P
@@ -94,7 +113,8 @@ def _encode_bands(vbits, index, offsets, bits, count, H, W, bh, cs, ks, ns):
         r1 = min(H, r0 + bh)
         band_off[b] = pos
         band_rest[b] = mp[r0] - rp[r0]
-        pos += _band_size(r1 - r0, Wb, cs, ks, ns, rp[r1] - rp[r0], mp[r1] - mp[r0])
+        pos += _band_size(r1 - r0, Wb, full[b], cs, ks, ns, rp[r1] - rp[r0],
+                          mp[r1] - mp[r0])
     band_off[B] = pos
     band_rest[B] = R
     if i != P or not ok:
@@ -112,16 +132,19 @@ def _encode_bands(vbits, index, offsets, bits, count, H, W, bh, cs, ks, ns):
         Mb = mp[r1] - m0
         Rb = Mb - Pb
         o = band_off[b]
-        for r in range(nb):
-            for j in range(Wb):
-                seg[o + r * Wb + j] = vbits[r0 + r, j]
+        seg[o] = np.uint8(1 if full[b] else 0)  # flags: bit 0 = valid bits omitted
+        o += 1
+        if not full[b]:
+            for r in range(nb):
+                for j in range(Wb):
+                    seg[o + r * Wb + j] = vbits[r0 + r, j]
         n1 = nb + 1
-        o_rows = o + nb * Wb
+        o_rows = o + (0 if full[b] else nb * Wb)
         o_mrows = o_rows + 4 * n1
         o_col = o_mrows + 4 * n1
         o_k = o_col + cs * Pb
-        o_cnt = o_k + ks * Pb
-        o_hi = o_cnt + ns * Mb
+        o_cnt = o_k + _nbytes(ks, Pb)
+        o_hi = o_cnt + _nbytes(ns, Mb)
         for r in range(nb):
             y = r0 + r
             _put(seg, o_rows, n1, r, rp[y] - p0, 4)
@@ -202,16 +225,21 @@ def _band_rows(st, lo, o, ob, nb, W, Wb, cs, ks, ns, Pb, Mb, r_a, r_b, yb, y0, x
     o_mrows = ob + 4 * n1
     o_col = o_mrows + 4 * n1
     o_k = o_col + cs * Pb
-    o_cnt = o_k + ks * Pb
-    o_hi = o_cnt + ns * Mb
+    o_cnt = o_k + _nbytes(ks, Pb)
+    o_hi = o_cnt + _nbytes(ns, Mb)
     cw = x1 - x0
+    full = st[o] & 1
     i = _rd(st, ob, n1, r_a, 4)
     mpos = _rd(st, o_mrows, n1, r_a, 4)
     if mpos < i:
         return p, q, 6
     for r in range(r_a, r_b):
         rr = yb + r - y0  # row in the crop
-        _unpack_row(st, o + r * Wb, x0, x1, valid, rr)
+        if full:
+            for c in range(cw):
+                valid[rr, c] = True
+        else:
+            _unpack_row(st, o + 1 + r * Wb, x0, x1, valid, rr)
         ie = _rd(st, ob, n1, r + 1, 4)
         me = _rd(st, o_mrows, n1, r + 1, 4)
         if ie < i or ie > Pb or me > Mb or me - mpos < ie - i or me - ie > Rb:
@@ -299,15 +327,21 @@ def _decode_bands(st, lo, band_off, band_rest, b0, b1, H, W, bh, cs, ks, ns,
     for b in range(b0, b1):
         r0 = b * bh
         nb = min(H, r0 + bh) - r0
-        ob = band_off[b] - base + nb * Wb
-        if (band_off[b] < base or band_off[b + 1] < band_off[b]
-                or band_off[b + 1] - base > st.shape[0] or ob + 8 * (nb + 1) > st.shape[0]):
+        o = band_off[b] - base
+        if (band_off[b] < base or band_off[b + 1] <= band_off[b]
+                or band_off[b + 1] - base > st.shape[0]):
+            code = 1
+            break
+        full = st[o] & 1
+        ob = o + 1 + (0 if full else nb * Wb)
+        if ob + 8 * (nb + 1) > st.shape[0]:
             code = 1
             break
         Pb = _rd(st, ob, nb + 1, nb, 4)
         Mb = _rd(st, ob + 4 * (nb + 1), nb + 1, nb, 4)
         if (Mb < Pb or Mb - Pb != band_rest[b + 1] - band_rest[b]
-                or _band_size(nb, Wb, cs, ks, ns, Pb, Mb) != band_off[b + 1] - band_off[b]):
+                or _band_size(nb, Wb, full, cs, ks, ns, Pb, Mb)
+                != band_off[b + 1] - band_off[b]):
             code = 1
             break
         n += Pb
@@ -332,14 +366,14 @@ def _decode_bands(st, lo, band_off, band_rest, b0, b1, H, W, bh, cs, ks, ns,
             r0 = b * bh
             nb = min(H, r0 + bh) - r0
             o = band_off[b] - base
-            ob = o + nb * Wb
+            ob = o + 1 + (0 if st[o] & 1 else nb * Wb)
             Pb = _rd(st, ob, nb + 1, nb, 4)
             Mb = _rd(st, ob + 4 * (nb + 1), nb + 1, nb, 4)
             r_a = max(y0, r0) - r0
             r_b = min(y1, r0 + nb) - r0
             g0 = band_rest[b] - band_rest[b0]
-            if cs == 2 and ks == 1 and ns == 1:  # the usual widths: constants folded
-                p, q, code = _band_rows(st, lo, o, ob, nb, W, Wb, 2, 1, 1, Pb, Mb, r_a,
+            if cs == 2 and ks == 0 and ns == 0:  # the usual widths: constants folded
+                p, q, code = _band_rows(st, lo, o, ob, nb, W, Wb, 2, 0, 0, Pb, Mb, r_a,
                                         r_b, r0, y0, x0, x1, g0, valid, index, offsets,
                                         mu, count, p, q)
             else:
@@ -365,21 +399,23 @@ def _num_modes_bands(st, band_off, H, W, bh, cs, ks, ns):
         r0 = b * bh
         nb = min(H, r0 + bh) - r0
         o = band_off[b]
-        ob = o + nb * Wb
         n1 = nb + 1
-        if (o < 0 or band_off[b + 1] < o or band_off[b + 1] > st.shape[0]
-                or ob + 8 * n1 > st.shape[0]):
+        if o < 0 or band_off[b + 1] <= o or band_off[b + 1] > st.shape[0]:
+            return out, 1
+        full = st[o] & 1
+        ob = o + 1 + (0 if full else nb * Wb)
+        if ob + 8 * n1 > st.shape[0]:
             return out, 1
         Pb = _rd(st, ob, n1, nb, 4)
         Mb = _rd(st, ob + 4 * n1, n1, nb, 4)
-        if Mb < Pb or _band_size(nb, Wb, cs, ks, ns, Pb, Mb) != band_off[b + 1] - o:
+        if Mb < Pb or _band_size(nb, Wb, full, cs, ks, ns, Pb, Mb) != band_off[b + 1] - o:
             return out, 1
         o_col = ob + 8 * n1
         o_k = o_col + cs * Pb
         for r in range(nb):
             y = r0 + r
             for x in range(W):
-                out[y, x] = (st[o + r * Wb + (x >> 3)] >> (7 - (x & 7))) & 1
+                out[y, x] = 1 if full else (st[o + 1 + r * Wb + (x >> 3)] >> (7 - (x & 7))) & 1
             i = _rd(st, ob, n1, r, 4)
             ie = _rd(st, ob, n1, r + 1, 4)
             if ie < i or ie > Pb:
