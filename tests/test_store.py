@@ -325,7 +325,9 @@ def test_codec_reads_only_the_crop_rows():
     rng = np.random.default_rng(1)
     t = random_table(rng, 10 * BAND_ROWS, 50, kept=0.5)
     seg, meta = encode_table(t)
-    for crop, share in (((200, 210, 0, 50), 0.1), ((250, 260, 10, 20), 0.2)):
+    bh = BAND_ROWS
+    for crop, share in (((3 * bh + 1, 3 * bh + bh // 2, 0, 50), 0.1),
+                        ((4 * bh - 3, 4 * bh + 3, 10, 20), 0.2)):
         asked = []
 
         def fetch(ranges):

@@ -5,7 +5,7 @@ segments of its samples one after the other; this module turns a table into its
 segment and decodes any row/column crop of a segment while asking the backend only
 for the byte ranges the crop needs. The layout is specified in ``docs/format.md``
 (section "Sample segment"); in short, the image rows are cut into *bands* of
-``bh`` rows (64), and a segment is its bands one after the other followed by the low
+``bh`` rows (16), and a segment is its bands one after the other followed by the low
 two bytes of all stored means::
 
     band 0 | band 1 | ... | band B-1 | bytes 0 and 1 of every mode 2..'s stored mean
@@ -60,7 +60,7 @@ __all__ = ["SampleMeta", "CorruptData", "BAND_ROWS", "encode_table", "decode_tab
 
 #: Rows per band of the segments this version writes (a crop decodes the bands its
 #: rows touch; smaller bands cost compression and directory size).
-BAND_ROWS = 64
+BAND_ROWS = 16
 
 Fetch = Callable[[Sequence[tuple[int, int]]], list]
 

@@ -30,17 +30,19 @@ CHUNK_BYTES = 65536
 #: partial reads: a 288-row crop of a 540x960 map decodes a little more than half
 #: its chunks; smaller chunks cost more to compress than they save a crop).
 WRITE_CHUNK_BYTES = 32768
-#: zstd level of both backends (a fast level: the noise-like low mantissa bytes gain
-#: nothing from slower ones).
-ZSTD_LEVEL = 1
+#: zstd level of both backends' structured chunks (level 3 stores them ~7% smaller
+#: than level 1 and decodes them slightly faster, for ~0.15 ms more per map).
+ZSTD_LEVEL = 3
 #: A chunk whose zstd frame at :data:`ZSTD_LEVEL` is larger than this share of the
-#: chunk is written as a frame of :data:`FAST_LEVEL` instead: literals stored as they
-#: are (negative levels skip Huffman coding), which decodes at memory speed rather
-#: than at ~0.5-1 GB/s, for the ~10% that coding saved (the two noise-like low bytes
-#: of the means, about 2/3 of a store; ~4% more bytes on disk, a third less time per
-#: crop). Any zstd decoder reads both.
+#: chunk is written at :data:`FAST_LEVEL` instead: so fast a level that on the
+#: noise-like low bytes of the means (about 3/4 of a store) it finds nothing and
+#: zstd stores a raw block, which decodes at memory speed (plus the checksum) rather
+#: than at ~1 GB/s, for the ~10% that entropy coding saved: the crop's low bytes
+#: decode ~5x faster than Huffman-coded and ~2x faster than level -1 (raw literals
+#: in compressed blocks) frames, for ~7% more bytes on disk than Huffman coding.
+#: Any zstd decoder reads all of them.
 RAW_SHARE = 0.85
-FAST_LEVEL = -1
+FAST_LEVEL = -7
 
 
 _LOCAL = threading.local()
