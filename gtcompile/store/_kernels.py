@@ -272,6 +272,8 @@ def _band_rows(st, lo, o, ob, nb, W, Wb, cs, ks, ns, Pb, Mb, r_a, r_b, yb, y0, x
                 rpos += 1
             j += 1
         # pixels inside: decoded; x is the column of pixel j (if j < ie)
+        q_a = q
+        m_a = mpos
         while j < ie:
             if x >= x1:  # the rest of the row lies right of the crop
                 break
@@ -280,17 +282,11 @@ def _band_rows(st, lo, o, ob, nb, W, Wb, cs, ks, ns, Pb, Mb, r_a, r_b, yb, y0, x
                 return p, q, 4
             index[p] = rr * cw + (x - x0)
             mu[q] = _NAN_BITS
-            count[q] = np.uint16(_rd(st, o_cnt, Mb, mpos, ns))
-            q += 1
-            mpos += 1
-            for _t in range(k - 1):
-                d = _dmu(lo, st, o_hi, Rb, g0 + rpos, rpos)
-                vn ^= d
+            for t in range(1, k):
+                vn ^= _dmu(lo, st, o_hi, Rb, g0 + rpos, rpos)
                 rpos += 1
-                mu[q] = vn
-                count[q] = np.uint16(_rd(st, o_cnt, Mb, mpos, ns))
-                q += 1
-                mpos += 1
+                mu[q + t] = vn
+            q += k
             p += 1
             offsets[p] = q
             j += 1
@@ -301,8 +297,17 @@ def _band_rows(st, lo, o, ob, nb, W, Wb, cs, ks, ns, Pb, Mb, r_a, r_b, yb, y0, x
                 x += dx
                 if x >= W:
                     return p, q, 3
+        mpos += q - q_a
         if rpos > rend or mpos > me:
             return p, q, 5
+        # the inside pixels' modes are contiguous: their counts in one run
+        if ns == 0:
+            for t in range(q - q_a):
+                m = m_a + t
+                count[q_a + t] = np.uint16((st[o_cnt + (m >> 1)] >> ((m & 1) << 2)) & 15)
+        else:
+            for t in range(q - q_a):
+                count[q_a + t] = np.uint16(_rd(st, o_cnt, Mb, m_a + t, ns))
         mpos = me
         i = ie
     return p, q, 0
