@@ -266,10 +266,13 @@ def _band_rows(st, lo, o, ob, nb, W, Wb, cs, ks, ns, Pb, Mb, r_a, r_b, yb, y0, x
             if k < 1 or rpos + k - 1 > rend:
                 return p, q, 4
             mpos += k
-            for _t in range(k - 1):
-                d = _dmu(lo, st, o_hi, Rb, g0 + rpos, rpos)
-                vn ^= d
+            if k == 2:  # (most kept pixels have two modes: no loop for them)
+                vn ^= _dmu(lo, st, o_hi, Rb, g0 + rpos, rpos)
                 rpos += 1
+            else:
+                for _t in range(k - 1):
+                    vn ^= _dmu(lo, st, o_hi, Rb, g0 + rpos, rpos)
+                    rpos += 1
             j += 1
         # pixels inside: decoded; x is the column of pixel j (if j < ie)
         q_a = q
@@ -282,10 +285,15 @@ def _band_rows(st, lo, o, ob, nb, W, Wb, cs, ks, ns, Pb, Mb, r_a, r_b, yb, y0, x
                 return p, q, 4
             index[p] = rr * cw + (x - x0)
             mu[q] = _NAN_BITS
-            for t in range(1, k):
+            if k == 2:
                 vn ^= _dmu(lo, st, o_hi, Rb, g0 + rpos, rpos)
                 rpos += 1
-                mu[q + t] = vn
+                mu[q + 1] = vn
+            else:
+                for t in range(1, k):
+                    vn ^= _dmu(lo, st, o_hi, Rb, g0 + rpos, rpos)
+                    rpos += 1
+                    mu[q + t] = vn
             q += k
             p += 1
             offsets[p] = q
