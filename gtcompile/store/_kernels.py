@@ -31,16 +31,20 @@ _NAN_BITS = np.uint32(0x7FC00000)
 def _rd(buf, off, n, i, size):
     """Value ``i`` (as int64) of a byte-plane-split field of ``n`` values of ``size``
     (1, 2 or 4) bytes, or of 4-bit values two to a byte (``size`` 0, low nibble
-    first), that starts at ``buf[off]``: the inverse of :func:`_put`."""
+    first), that starts at ``buf[off]``: the inverse of :func:`_put`. Indices are
+    cast to unsigned: numba then skips the negative-index wraparound it otherwise
+    computes on every access (~40% of the decoder's time); the callers check that
+    every offset lies inside the buffers."""
     if size == 0:
-        return np.int64((buf[off + (i >> 1)] >> ((i & 1) << 2)) & 15)
+        return np.int64((buf[np.uint64(off + (i >> 1))] >> ((i & 1) << 2)) & 15)
     p = off + i
     if size == 1:
-        return np.int64(buf[p])
+        return np.int64(buf[np.uint64(p)])
     if size == 2:
-        return np.int64(buf[p]) | (np.int64(buf[p + n]) << 8)
-    return (np.int64(buf[p]) | (np.int64(buf[p + n]) << 8)
-            | (np.int64(buf[p + 2 * n]) << 16) | (np.int64(buf[p + 3 * n]) << 24))
+        return np.int64(buf[np.uint64(p)]) | (np.int64(buf[np.uint64(p + n)]) << 8)
+    return (np.int64(buf[np.uint64(p)]) | (np.int64(buf[np.uint64(p + n)]) << 8)
+            | (np.int64(buf[np.uint64(p + 2 * n)]) << 16)
+            | (np.int64(buf[np.uint64(p + 3 * n)]) << 24))
 
 
 @njit(cache=True, nogil=True, inline="always")
@@ -50,17 +54,17 @@ def _put(out, off, n, i, v, size):
     0: the nibble ``i`` (values stored in order: an even ``i`` sets its byte)."""
     if size == 0:
         if i & 1:
-            out[off + (i >> 1)] |= np.uint8(v << 4)
+            out[np.uint64(off + (i >> 1))] |= np.uint8(v << 4)
         else:
-            out[off + (i >> 1)] = np.uint8(v)
+            out[np.uint64(off + (i >> 1))] = np.uint8(v)
         return
     p = off + i
-    out[p] = np.uint8(v & 0xFF)
+    out[np.uint64(p)] = np.uint8(v & 0xFF)
     if size > 1:
-        out[p + n] = np.uint8((v >> 8) & 0xFF)
+        out[np.uint64(p + n)] = np.uint8((v >> 8) & 0xFF)
         if size > 2:
-            out[p + 2 * n] = np.uint8((v >> 16) & 0xFF)
-            out[p + 3 * n] = np.uint8((v >> 24) & 0xFF)
+            out[np.uint64(p + 2 * n)] = np.uint8((v >> 16) & 0xFF)
+            out[np.uint64(p + 3 * n)] = np.uint8((v >> 24) & 0xFF)
 
 
 @njit(cache=True, nogil=True, inline="always")
@@ -167,50 +171,45 @@ def _encode_bands(vbits, full, index, offsets, bits, count, H, W, bh, cs, ks, ns
                     first_rest = False
                     pn = w
                     g = q - i - 1  # this mode's index among all modes 2..
-                    seg[lo + 2 * g] = np.uint8(d & np.uint32(0xFF))
-                    seg[lo + 2 * g + 1] = np.uint8((d >> np.uint32(8)) & np.uint32(0xFF))
-                    seg[o_hi + g - q0] = np.uint8((d >> np.uint32(16)) & np.uint32(0xFF))
-                    seg[o_hi + Rb + g - q0] = np.uint8(d >> np.uint32(24))
+                    m8 = np.uint32(0xFF)
+                    seg[np.uint64(lo + 2 * g)] = np.uint8(d & m8)
+                    seg[np.uint64(lo + 2 * g + 1)] = np.uint8((d >> np.uint32(8)) & m8)
+                    seg[np.uint64(o_hi + g - q0)] = np.uint8((d >> np.uint32(16)) & m8)
+                    seg[np.uint64(o_hi + Rb + g - q0)] = np.uint8(d >> np.uint32(24))
         _put(seg, o_rows, n1, nb, Pb, 4)
         _put(seg, o_mrows, n1, nb, Mb, 4)
     return seg, band_off, band_rest, True
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _unpack_row(st, vo, x0, x1, valid, rr):
-    """``valid[rr, :] = `` bits ``x0:x1`` of the packed row at ``st[vo]`` (MSB first)."""
-    c = 0
+def _unpack_row(st, vo, x0, x1, out):
+    """``out[:] = `` bits ``x0:x1`` of the packed row at ``st[vo]`` (MSB first)."""
+    c = np.uint64(0)
     x = x0
     while x < x1 and x & 7:
-        valid[rr, c] = (st[vo + (x >> 3)] >> (7 - (x & 7))) & 1
+        out[c] = (st[np.uint64(vo + (x >> 3))] >> (7 - (x & 7))) & 1
         x += 1
-        c += 1
+        c += np.uint64(1)
     while x + 8 <= x1:
-        v = st[vo + (x >> 3)]
-        if v == 0xFF:
-            for j in range(8):
-                valid[rr, c + j] = True
-        elif v == 0:
-            for j in range(8):
-                valid[rr, c + j] = False
-        else:
-            for j in range(8):
-                valid[rr, c + j] = (v >> (7 - j)) & 1
+        v = st[np.uint64(vo + (x >> 3))]
+        for j in range(8):
+            out[c + np.uint64(j)] = (v >> (7 - j)) & 1
         x += 8
-        c += 8
+        c += np.uint64(8)
     while x < x1:
-        valid[rr, c] = (st[vo + (x >> 3)] >> (7 - (x & 7))) & 1
+        out[c] = (st[np.uint64(vo + (x >> 3))] >> (7 - (x & 7))) & 1
         x += 1
-        c += 1
+        c += np.uint64(1)
 
 
 @njit(cache=True, nogil=True, inline="always")
 def _dmu(lo, st, o_hi, Rb, g, r):
     """The stored delta of a mode 2..: bytes 0-1 from the low pairs (entry ``g``),
     2-3 from the band's ``mhi`` planes at ``st[o_hi]`` (entry ``r`` of ``Rb``)."""
-    return (np.uint32(lo[2 * g]) | (np.uint32(lo[2 * g + 1]) << np.uint32(8))
-            | (np.uint32(st[o_hi + r]) << np.uint32(16))
-            | (np.uint32(st[o_hi + Rb + r]) << np.uint32(24)))
+    return (np.uint32(lo[np.uint64(2 * g)])
+            | (np.uint32(lo[np.uint64(2 * g + 1)]) << np.uint32(8))
+            | (np.uint32(st[np.uint64(o_hi + r)]) << np.uint32(16))
+            | (np.uint32(st[np.uint64(o_hi + Rb + r)]) << np.uint32(24)))
 
 
 @njit(cache=True, nogil=True, inline="always")
@@ -235,11 +234,11 @@ def _band_rows(st, lo, o, ob, nb, W, Wb, cs, ks, ns, Pb, Mb, r_a, r_b, yb, y0, x
         return p, q, 6
     for r in range(r_a, r_b):
         rr = yb + r - y0  # row in the crop
+        vrow = valid[rr]
         if full:
-            for c in range(cw):
-                valid[rr, c] = True
+            vrow[:] = True
         else:
-            _unpack_row(st, o + 1 + r * Wb, x0, x1, valid, rr)
+            _unpack_row(st, o + 1 + r * Wb, x0, x1, vrow)
         ie = _rd(st, ob, n1, r + 1, 4)
         me = _rd(st, o_mrows, n1, r + 1, 4)
         if ie < i or ie > Pb or me > Mb or me - mpos < ie - i or me - ie > Rb:
@@ -283,20 +282,20 @@ def _band_rows(st, lo, o, ob, nb, W, Wb, cs, ks, ns, Pb, Mb, r_a, r_b, yb, y0, x
             k = _rd(st, o_k, Pb, j, ks)
             if k < 1 or rpos + k - 1 > rend:
                 return p, q, 4
-            index[p] = rr * cw + (x - x0)
-            mu[q] = _NAN_BITS
+            index[np.uint64(p)] = rr * cw + (x - x0)
+            mu[np.uint64(q)] = _NAN_BITS
             if k == 2:
                 vn ^= _dmu(lo, st, o_hi, Rb, g0 + rpos, rpos)
                 rpos += 1
-                mu[q + 1] = vn
+                mu[np.uint64(q + 1)] = vn
             else:
                 for t in range(1, k):
                     vn ^= _dmu(lo, st, o_hi, Rb, g0 + rpos, rpos)
                     rpos += 1
-                    mu[q + t] = vn
+                    mu[np.uint64(q + t)] = vn
             q += k
             p += 1
-            offsets[p] = q
+            offsets[np.uint64(p)] = q
             j += 1
             if j < ie:
                 dx = _rd(st, o_col, Pb, j, cs)
@@ -312,7 +311,8 @@ def _band_rows(st, lo, o, ob, nb, W, Wb, cs, ks, ns, Pb, Mb, r_a, r_b, yb, y0, x
         if ns == 0:
             for t in range(q - q_a):
                 m = m_a + t
-                count[q_a + t] = np.uint16((st[o_cnt + (m >> 1)] >> ((m & 1) << 2)) & 15)
+                v = st[np.uint64(o_cnt + (m >> 1))] >> ((m & 1) << 2)
+                count[np.uint64(q_a + t)] = np.uint16(v & 15)
         else:
             for t in range(q - q_a):
                 count[q_a + t] = np.uint16(_rd(st, o_cnt, Mb, m_a + t, ns))
