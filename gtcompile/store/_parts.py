@@ -27,9 +27,10 @@ __all__ = ["CHUNK_BYTES", "WRITE_CHUNK_BYTES", "ChunkCodec", "PartMissing", "Par
 #: own ``chunk_bytes``; this is only the fallback of parts that do not say).
 CHUNK_BYTES = 65536
 #: Uncompressed size of one chunk of the parts this version writes (the unit of
-#: partial reads: a 288-row crop of a 540x960 map decodes a little more than half
-#: its chunks; smaller chunks cost more to compress than they save a crop).
-WRITE_CHUNK_BYTES = 32768
+#: partial reads: a crop decompresses the chunks holding its bands and its low mean
+#: bytes, about one chunk more than it needs per range; 24 KiB read crops ~15%
+#: faster than 32 KiB for +0.002 B/px, 16 KiB cost more frames than they save).
+WRITE_CHUNK_BYTES = 24576
 #: zstd level of both backends' structured chunks (level 3 stores them ~7% smaller
 #: than level 1 and decodes them slightly faster, for ~0.15 ms more per map).
 ZSTD_LEVEL = 3
@@ -51,7 +52,7 @@ _LOCAL = threading.local()
 def zstd_compressor(level: int):
     """This thread's ``zstandard`` compressor for ``level`` (frames with content size and
     checksum, as the Zarr ``zstd`` codec writes them). Contexts are reused: creating one
-    per chunk (what numcodecs does) costs more than compressing a 32 KiB chunk."""
+    per chunk (what numcodecs does) costs more than compressing a 24 KiB chunk."""
     cache = getattr(_LOCAL, "cctx", None)
     if cache is None:
         cache = _LOCAL.cctx = {}
