@@ -662,6 +662,21 @@ def test_verify_detects_flipped_bytes(spath, fmt):
                 s.verify("b")
 
 
+@pytest.mark.parametrize("bad", ["not base64!", "AAAA", 7, "//////////8="])
+def test_malformed_band_directory_is_corrupt_not_a_crash(tmp_path, bad):
+    path = tmp_path / "s.zarr"
+    rng = np.random.default_rng(12)
+    with open_store(path, "a", params=PARAMS) as w:
+        w.put("a", random_table(rng, 40, 9, kept=0.5), {})
+    zj = next((path / "parts").glob("*/zarr.json"))
+    doc = json.loads(zj.read_text())
+    doc["attributes"]["gtcompile_part"]["samples"]["bands"][0][1] = bad
+    zj.write_text(json.dumps(doc))
+    with open_store(path) as s:
+        with pytest.raises(StoreCorruptError, match="slot 0 is malformed"):
+            s.read("a", crop=(0, 5, 0, 5))
+
+
 def test_verify_detects_checksum_mismatch(tmp_path):
     """Bytes that decode fine but are not what was committed: the checksum catches it."""
     path = tmp_path / "s.zarr"

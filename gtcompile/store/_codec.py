@@ -105,8 +105,7 @@ def band_directory(meta: SampleMeta) -> None:
             or len(off) != B + 1 or len(rest) != B + 1:
         raise ValueError(f"band directory has {len(off) - 1} bands, {H} rows of {bh} "
                          f"need {B}")
-    if not isinstance(off, list):
-        off, rest = off.tolist(), rest.tolist()
+    off, rest = off.tolist(), rest.tolist()
     if (off[0] != 0 or rest[0] != 0 or rest[-1] != R or R < 0
             or any(a > b for a, b in zip(off, off[1:]))
             or any(a > b for a, b in zip(rest, rest[1:])) or off[-1] + 2 * R != meta.nbytes):

@@ -6,6 +6,7 @@ its samples column by column (see ``docs/format.md``, "Part").
 """
 from __future__ import annotations
 
+import base64
 import bisect
 import datetime as _dt
 import json
@@ -249,13 +250,33 @@ def assemble_part(name: str, part_id: str, params: TableParams,
             "n_kept": [s.meta.P for s in samples],
             "n_modes": [s.meta.M for s in samples],
             "widths": [[s.meta.cs, s.meta.ks, s.meta.ns] for s in samples],
-            "bands": [[s.meta.bh, s.meta.band_off.tolist(), s.meta.band_rest.tolist()]
+            "bands": [[s.meta.bh, _b64(s.meta.band_off), _b64(s.meta.band_rest)]
                       for s in samples],
             "checksum": [s.checksum for s in samples],
             "provenance": [s.provenance for s in samples],
         },
     }
     return chunks, meta
+
+
+def _b64(values: np.ndarray) -> str:
+    """A band directory array as JSON: base64 of little-endian uint64 (one string per
+    sample parses ~10x faster than a list of numbers; 40,000 samples' lists took
+    ~0.4 s, which every resume check pays)."""
+    return base64.b64encode(np.ascontiguousarray(values, dtype="<u8").tobytes()).decode()
+
+
+def _unb64(text) -> np.ndarray:
+    """Inverse of :func:`_b64` (``ValueError`` on anything else)."""
+    if not isinstance(text, str):
+        raise ValueError(f"band directory must be a base64 string, got {type(text).__name__}")
+    raw = base64.b64decode(text.encode("ascii"), validate=True)
+    if len(raw) % 8:
+        raise ValueError("band directory is not a whole number of uint64 values")
+    out = np.frombuffer(raw, "<u8")
+    if out.size and int(out.max()) >= 2 ** 62:
+        raise ValueError("band directory value out of range")
+    return out.astype(np.int64)
 
 
 _COLUMNS = ("key", "offset", "nbytes", "shape", "n_kept", "n_modes", "widths", "bands",
@@ -284,10 +305,8 @@ class _SampleColumns:
             bh, off, rest = c["bands"][slot]
             got = SampleMeta(int(H), int(W), int(c["n_kept"][slot]), int(c["n_modes"][slot]),
                              int(cs), int(ks), int(ns), int(c["nbytes"][slot]), int(bh),
-                             off, rest)
-            band_directory(got)  # on the JSON lists (cheaper than on arrays)
-            got = got._replace(band_off=np.asarray(off, dtype=np.int64),
-                               band_rest=np.asarray(rest, dtype=np.int64))
+                             _unb64(off), _unb64(rest))
+            band_directory(got)
         except (TypeError, ValueError, IndexError) as e:
             raise StoreCorruptError(f"part metadata of slot {slot} is malformed ({e})") from None
         self._cache[slot] = got
