@@ -662,16 +662,21 @@ def test_verify_detects_flipped_bytes(spath, fmt):
                 s.verify("b")
 
 
+def _store_with_edited_part(path, seed: int, shape, edit):
+    """A one-sample Zarr store ("a") whose part metadata columns went through
+    ``edit(samples)`` after the commit."""
+    with open_store(path, "a", params=PARAMS) as w:
+        w.put("a", random_table(np.random.default_rng(seed), *shape, kept=0.5), {})
+    zj = next((path / "parts").glob("*/zarr.json"))
+    doc = json.loads(zj.read_text())
+    edit(doc["attributes"]["gtcompile_part"]["samples"])
+    zj.write_text(json.dumps(doc))
+
+
 @pytest.mark.parametrize("bad", ["not base64!", "AAAA", 7, "//////////8="])
 def test_malformed_band_directory_is_corrupt_not_a_crash(tmp_path, bad):
     path = tmp_path / "s.zarr"
-    rng = np.random.default_rng(12)
-    with open_store(path, "a", params=PARAMS) as w:
-        w.put("a", random_table(rng, 40, 9, kept=0.5), {})
-    zj = next((path / "parts").glob("*/zarr.json"))
-    doc = json.loads(zj.read_text())
-    doc["attributes"]["gtcompile_part"]["samples"]["bands"][0][1] = bad
-    zj.write_text(json.dumps(doc))
+    _store_with_edited_part(path, 12, (40, 9), lambda cols: cols["bands"][0].__setitem__(1, bad))
     with open_store(path) as s:
         with pytest.raises(StoreCorruptError, match="slot 0 is malformed"):
             s.read("a", crop=(0, 5, 0, 5))
@@ -680,13 +685,8 @@ def test_malformed_band_directory_is_corrupt_not_a_crash(tmp_path, bad):
 def test_verify_detects_checksum_mismatch(tmp_path):
     """Bytes that decode fine but are not what was committed: the checksum catches it."""
     path = tmp_path / "s.zarr"
-    rng = np.random.default_rng(11)
-    with open_store(path, "a", params=PARAMS) as w:
-        w.put("a", random_table(rng, 8, 9, kept=0.5), {})
-    zj = next((path / "parts").glob("*/zarr.json"))
-    doc = json.loads(zj.read_text())
-    doc["attributes"]["gtcompile_part"]["samples"]["checksum"][0] = "0" * 32
-    zj.write_text(json.dumps(doc))
+    _store_with_edited_part(path, 11, (8, 9),
+                            lambda cols: cols["checksum"].__setitem__(0, "0" * 32))
     with open_store(path) as s:
         s["a"]  # decodes
         with pytest.raises(StoreCorruptError, match="checksum mismatch"):
