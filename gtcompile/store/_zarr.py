@@ -33,7 +33,7 @@ from gtcompile.errors import StoreError, StoreFormatError
 from gtcompile.store import _fsutil
 from gtcompile.store._codec import CorruptData
 from gtcompile.store._lock import WriteLock
-from gtcompile.store._parts import CHUNK_BYTES, PartMissing, read_ranges
+from gtcompile.store._parts import CHUNK_BYTES, PartMissing, read_ranges, zstd_decompressor
 
 __all__ = ["ZarrBackend"]
 
@@ -171,8 +171,6 @@ class ZarrPartReader:
     def _decode_into(self, i: int, raw, out: np.ndarray, n: int = 1) -> None:
         """Decode the ``n`` frames in ``raw`` (chunks ``i:i+n``, back to back) into
         ``out`` (``n`` chunks)."""
-        from gtcompile.store._parts import zstd_decompressor
-
         what = f"chunk {i}" if n == 1 else f"chunks {i}:{i + n}"
         try:
             with zstd_decompressor().stream_reader(raw, read_across_frames=True) as r:
