@@ -175,12 +175,10 @@ def field_bytes(segment: np.ndarray, meta: SampleMeta) -> dict:
     (``flags, valid, rows, mrows, col, k, count, mhi``) plus ``lo`` (the low mean
     bytes): what ``benchmarks/bench_store.py`` compresses field by field to show where
     the bytes go."""
+    from gtcompile.store._kernels import _nbytes as nbytes
+
     H, W, bh = meta.H, meta.W, meta.bh
     Wb = (W + 7) // 8
-
-    def nbytes(size, n):
-        return (n + 1) // 2 if size == 0 else size * n
-
     sizes: dict = {f: [] for f in ("flags", "valid", "rows", "mrows", "col", "k", "count",
                                    "mhi")}
     for b in range(meta.band_off.shape[0] - 1):
