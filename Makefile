@@ -1,6 +1,7 @@
 # gtcompile — the two commands a newcomer needs:
 #   make demo   set up .venv, build a mode store from the bundled sample, verify and show it
-#   make test   set up .venv (dev + torch extras) and run the test suite
+#   make test   set up .venv (dev + torch extras, pinned by constraints.txt) and run the test suite
+# Also: make test-latest (the suite against the newest releases, in .venv-latest)
 PYTHON ?= python3
 VENV   ?= .venv
 BIN    := $(VENV)/bin
@@ -8,17 +9,24 @@ BIN    := $(VENV)/bin
 # CUDA build; the package itself asks only for torch>=2.1.
 TORCH_PIN ?= torch==2.13.0
 STAMP  := $(VENV)/.gtcompile-installed
+# the versions the suite last passed with: a new release of a dependency cannot turn
+# `make test` red overnight (pyproject.toml keeps ranges for users)
+CONSTRAINTS ?= constraints.txt
+LATEST ?= .venv-latest
+# under CI (CI=true) hypothesis runs derandomized with no example database, so a clean
+# clone sees exactly what CI saw (profiles in tests/conftest.py)
+PYTEST_ARGS ?= $(if $(CI),--hypothesis-profile=ci,)
 DEMO   ?= demo-out
 
-.PHONY: setup demo test bench clean
+.PHONY: setup demo test test-latest constraints bench clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
 
-$(STAMP): pyproject.toml | $(BIN)/python
+$(STAMP): pyproject.toml $(CONSTRAINTS) | $(BIN)/python
 	$(BIN)/python -m pip install --quiet "$(TORCH_PIN)"
-	$(BIN)/python -m pip install --quiet -e ".[dev,torch]"
+	$(BIN)/python -m pip install --quiet -c $(CONSTRAINTS) -e ".[dev,torch]"
 	touch $(STAMP)
 
 setup: $(STAMP)
@@ -36,7 +44,21 @@ demo: $(STAMP)
 	@echo "demo: stores and picture are in $(DEMO)/"
 
 test: $(STAMP)
-	$(BIN)/python -m pytest
+	$(BIN)/python -m pytest $(PYTEST_ARGS)
+
+# the same suite against the newest release of every dependency (torch stays pinned
+# to the CPU build); when it passes, `make constraints` records those versions
+test-latest:
+	$(PYTHON) -m venv $(LATEST)
+	$(LATEST)/bin/python -m pip install --quiet --upgrade pip
+	$(LATEST)/bin/python -m pip install --quiet "$(TORCH_PIN)"
+	$(LATEST)/bin/python -m pip install --quiet --upgrade --upgrade-strategy eager -e ".[dev,torch]"
+	$(LATEST)/bin/python -m pytest $(PYTEST_ARGS)
+
+constraints:
+	{ sed -n '1,/^# Regenerate/p' $(CONSTRAINTS); \
+	  $(LATEST)/bin/python -m pip freeze --exclude-editable | grep -iv '^torch=='; } > $(CONSTRAINTS).new
+	mv $(CONSTRAINTS).new $(CONSTRAINTS)
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/bench_cluster.py
@@ -44,4 +66,4 @@ bench: $(STAMP)
 	$(BIN)/python benchmarks/bench_loss.py --quick
 
 clean:
-	rm -rf $(VENV) $(DEMO) .pytest_cache
+	rm -rf $(VENV) $(LATEST) $(DEMO) .pytest_cache

@@ -3,8 +3,17 @@ import sys
 
 import numpy as np
 import pytest
+from hypothesis import settings
 
 sys.path.insert(0, os.path.dirname(__file__))  # tests import the oracles as plain modules
+
+# Hypothesis profiles. "ci" (chosen by `make test` when CI is set, or by
+# --hypothesis-profile=ci): the same examples on every run and no example database,
+# so a clean clone replays exactly what CI ran. "dev" (the default): a fresh seed each
+# run; every property test must pass under any seed (`--hypothesis-seed=N` replays one).
+settings.register_profile("ci", derandomize=True, database=None, print_blob=True)
+settings.register_profile("dev")
+settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "dev"))
 
 
 @pytest.fixture(scope="session")
