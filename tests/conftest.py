@@ -34,3 +34,12 @@ def mem():
     for k in set(fs.store) - before:
         fs.store.pop(k, None)
     fs.pseudo_dirs[:] = [d for d in fs.pseudo_dirs if d in dirs]
+
+
+@pytest.fixture(autouse=True)
+def _torch_seed():
+    """Tests that draw with torch's global generator (torch.randn) see the same numbers
+    whatever ran before them: the outcome never depends on test order or selection."""
+    torch = sys.modules.get("torch")  # only where a test module already imported it
+    if torch is not None:
+        torch.manual_seed(0)
