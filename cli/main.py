@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import functools
 import json
+import re
 import sys
 
 import click
@@ -151,6 +152,95 @@ VIEWS = ViewsType()
 
 
 # -------------------------------------------------------------------- helpers
+class CliError(click.ClickException):
+    """A failure the CLI reports: one line ``Error: ...`` on stderr, exit ``exit_code``;
+    with ``--json`` also one JSON object on stdout with ``error`` and ``kind`` (and the
+    fields of ``payload``, e.g. the build summary or the verify report)."""
+
+    def __init__(self, message: str, *, kind: str = "error", exit_code: int = 1,
+                 payload: dict | None = None, label: str = "Error"):
+        super().__init__(_one_line(message))
+        self.kind, self.exit_code, self.payload, self.label = kind, exit_code, payload, label
+
+    def show(self, file=None) -> None:
+        click.echo(f"{self.label}: {self.format_message()}", err=True)
+
+
+def _kind(e: BaseException) -> str:
+    """``DatasetLayoutError`` -> ``"dataset_layout"``, ``OSError`` -> ``"os"``, ..."""
+    name = type(e).__name__
+    if name.endswith("Error") and name != "Error":
+        name = name[:-len("Error")]
+    return re.sub(r"(?<!^)(?=[A-Z])", "_", name).lower()
+
+
+def _wants_json(args) -> bool:
+    """``--json`` among the command-line words (before a ``--``): usage errors happen
+    before click has parsed the option, so the raw words decide."""
+    for a in args:
+        if a == "--":
+            return False
+        if a == "--json":
+            return True
+    return False
+
+
+def _error_json(e: click.ClickException) -> dict:
+    if isinstance(e, click.UsageError):
+        kind = "usage"
+    else:
+        kind = getattr(e, "kind", None) or "error"
+    obj = {"error": e.format_message(), "kind": kind, "exit_code": e.exit_code}
+    if isinstance(e, click.UsageError) and e.ctx is not None:
+        obj["command"] = e.ctx.command_path
+    payload = getattr(e, "payload", None) or {}
+    return {**obj, **{k: v for k, v in payload.items() if k not in obj}}
+
+
+class JsonErrorGroup(click.Group):
+    """The root group. Every failure exits non-zero with one line on stderr (click's
+    usage text too, for usage errors); when the words hold ``--json``, it also prints
+    ONE JSON object on stdout, ``{"error": ..., "kind": ..., "exit_code": ...}``, for
+    usage errors (``kind: "usage"``, exit 2), domain errors (``kind`` from the error
+    type: ``"dataset_layout"``, ``"store_locked"``, ``"build"``, ``"os"``, ...),
+    failed checks (``"samples_failed"``, ``"verify_failed"``, with the summary's
+    fields), Ctrl-C (``"interrupted"``, exit 130) and bugs (``"internal"``, with the
+    traceback on stderr)."""
+
+    def main(self, args=None, prog_name=None, complete_var=None, standalone_mode=True,
+             **extra):
+        if not standalone_mode:
+            return super().main(args, prog_name, complete_var, standalone_mode, **extra)
+        args = list(sys.argv[1:] if args is None else args)
+        as_json = _wants_json(args)
+        try:
+            rv = super().main(args, prog_name, complete_var, False, **extra)
+        except click.ClickException as e:
+            if as_json:
+                _echo_json(_error_json(e))
+            e.show()
+            sys.exit(e.exit_code)
+        except click.Abort as e:  # Ctrl-C outside a command's own handling
+            interrupted = isinstance(e.__cause__, KeyboardInterrupt) or e.__cause__ is None
+            err = CliError("interrupted" if interrupted else "aborted",
+                           kind="interrupted" if interrupted else "aborted",
+                           exit_code=130 if interrupted else 1, label="Interrupted")
+            if as_json:
+                _echo_json(_error_json(err))
+            err.show()
+            sys.exit(err.exit_code)
+        except Exception as e:  # a bug: keep the traceback, but scripts get their JSON
+            if as_json:
+                import traceback
+
+                traceback.print_exc()
+                _echo_json({"error": _one_line(f"{type(e).__name__}: {e}"),
+                            "kind": "internal", "exit_code": 1})
+                sys.exit(1)
+            raise
+        sys.exit(rv if isinstance(rv, int) else 0)
+
+
 def _domain_errors(f):
     """Turn library errors into a one-line ``Error: ...`` and exit code 1."""
 
@@ -160,10 +250,76 @@ def _domain_errors(f):
         try:
             return f(*args, **kwargs)
         except GtcompileError as e:
-            raise click.ClickException(_one_line(str(e))) from None
+            raise CliError(str(e), kind=_kind(e)) from None
         except OSError as e:
             where = f": {e.filename}" if getattr(e, "filename", None) else ""
-            raise click.ClickException(_one_line(f"{e.strerror or e}{where}")) from None
+            raise CliError(f"{e.strerror or e}{where}", kind="os") from None
+
+    return wrapper
+
+
+def _interrupted(message: str, **payload):
+    return CliError(message, kind="interrupted", exit_code=130, payload=payload,
+                    label="Interrupted")
+
+
+def _store_count(store) -> int | None:
+    """Samples committed in ``store`` now (None if it cannot be opened)."""
+    try:
+        from gtcompile.store import open_store
+
+        with open_store(store, mode="r") as s:
+            return len(s)
+    except Exception:  # noqa: BLE001 - no store yet, or not readable: unknown
+        return None
+
+
+def _looks_like(root, dataset) -> str | None:
+    """The layout ``root`` is detected as, when that is not ``dataset``."""
+    try:
+        from gtcompile.build import detect_dataset
+
+        found = detect_dataset(root)
+    except Exception:  # noqa: BLE001 - no unambiguous layout: no hint
+        return None
+    return found if found != dataset else None
+
+
+def _build_guard(f):
+    """Around ``build``: Ctrl-C exits 130 saying what was saved (the library commits
+    what it built before re-raising), and a layout error for an explicit
+    ``--dataset`` names the layout the root looks like."""
+
+    @functools.wraps(f)
+    def wrapper(*args, **kwargs):
+        from gtcompile.errors import DatasetLayoutError
+
+        store, dataset = kwargs.get("store"), kwargs.get("dataset")
+        before = _store_count(store) if store is not None and not kwargs.get("dry_run") \
+            else None
+        try:
+            return f(*args, **kwargs)
+        except KeyboardInterrupt:
+            after = _store_count(store)
+            if after is None:
+                msg = f"build interrupted before {store} held any sample"
+            else:
+                new = "" if before is None else f"{max(after - before, 0)} built by this run, "
+                msg = (f"build interrupted: {store} holds {after} sample(s) ({new}all "
+                       f"committed); rerun the same command to resume")
+            raise _interrupted(msg, store=store, saved=after,
+                               saved_this_run=None if before is None or after is None
+                               else max(after - before, 0)) from None
+        except (DatasetLayoutError, CliError) as e:
+            if dataset is None or (isinstance(e, CliError) and e.kind != "dataset_layout"):
+                raise
+            other = _looks_like(kwargs.get("root"), dataset)
+            if other is None:
+                raise
+            msg = e.format_message() if isinstance(e, CliError) else str(e)
+            raise CliError(f"{msg}; this looks like {other}, not {dataset} (pass "
+                           f"--dataset {other}, or leave --dataset out to detect it)",
+                           kind="dataset_layout", payload={"detected": other}) from None
 
     return wrapper
 
@@ -224,7 +380,7 @@ def _cluster_options(f):
 
 
 # ------------------------------------------------------------------------ group
-@click.group(context_settings=CONTEXT)
+@click.group(cls=JsonErrorGroup, context_settings=CONTEXT)
 @click.version_option(package_name="gtcompile", prog_name="gtcompile")
 def main():
     """Precompile ADL multi-modal ground-truth mode tables for stereo training.
@@ -295,6 +451,7 @@ def main():
               help="List what would be built (new/changed/up-to-date/missing); write nothing.")
 @_json_option
 @click.option("-q", "--quiet", is_flag=True, help="No progress and no summary (errors only).")
+@_build_guard
 @_domain_errors
 def build(root, store, dataset, window, eps, min_pts, max_disp, semantics, split, views,
           kitti_gt, list_file, column, pattern, fmt, workers, executor, scheduler, batch_size,
@@ -330,16 +487,63 @@ def build(root, store, dataset, window, eps, min_pts, max_disp, semantics, split
 
     summary = run_build(root, store, executor=executor, scheduler=scheduler,
                         batch_size=batch_size, notify=None if quiet else _note, **kw)
-    if as_json:
+    if as_json and not summary.failed:  # a failure prints its one JSON object below
         _echo_json(summary.to_dict())
-    elif not quiet:
+    elif not quiet and not as_json:
         click.echo(summary.as_text())
     if summary.failed:
         names = "; ".join(m for _, m in summary.failed[:5])
         more = f" (and {len(summary.failed) - 5} more)" if len(summary.failed) > 5 else ""
-        raise click.ClickException(
+        raise CliError(
             f"{len(summary.failed)} sample(s) failed and were recorded in the store: "
-            f"{names}{more}")
+            f"{names}{more}", kind="samples_failed",
+            payload=summary.to_dict() if as_json else None)
+
+
+# ----------------------------------------------------------------------- export
+@main.command(context_settings=CONTEXT,
+              short_help="Write a store's tables as dense arrays zarr or numpy alone read.")
+@click.argument("store", type=STORE)
+@click.argument("out", type=click.Path(file_okay=False, path_type=str))
+@click.option("--sources", required=True, type=LocationType(exists=True, file_okay=False),
+              help="Dataset root the store was built from (a path or a URL): mode 1 of "
+                   "every pixel is its ground truth, read from there and checked against "
+                   "the hash the store recorded.")
+@click.option("--format", "fmt", type=click.Choice(["zarr", "npz"]), default="zarr",
+              show_default=True,
+              help="zarr: OUT is a Zarr v3 group, one subgroup per sample key; npz: one "
+                   "OUT/<key>.npz per image.")
+@click.option("--overwrite", is_flag=True,
+              help="Delete an earlier export at OUT first (needed when the store's "
+                   "parameters or largest mode count changed).")
+@_json_option
+@click.option("-q", "--quiet", is_flag=True, help="No progress and no summary (errors only).")
+@_domain_errors
+def export(store, out, sources, fmt, overwrite, as_json, quiet):
+    """Write the mode tables of STORE as plain dense arrays to the folder OUT.
+
+    Per sample: num_modes (y, x) uint8, mu (mode, y, x) float32 and count
+    (mode, y, x) uint16, the mode axis padded with NaN / 0 to the store's largest
+    mode count, mode 1 first (the pixel's own ground truth, from --sources). Zarr
+    arrays carry dimension_names (xarray names the axes mode, y, x); the root group's
+    attributes record the parameters, the store and the sources.
+
+    One sample at a time (bounded memory). Resumable: a rerun skips the samples
+    already complete and unchanged, and redoes one a killed export left half-written.
+    """
+    from gtcompile.export import ExportInterrupted, export as run_export
+    from gtcompile.progress import ProgressPrinter
+
+    progress = None if quiet else ProgressPrinter(sys.stderr, label="export")
+    try:
+        summary = run_export(store, out, sources=sources, format=fmt, overwrite=overwrite,
+                             progress=progress)
+    except ExportInterrupted as e:
+        raise _interrupted(str(e), out=e.out, saved=e.saved, total=e.total) from None
+    if as_json:
+        _echo_json(summary.to_dict())
+    elif not quiet:
+        click.echo(summary.as_text())
 
 
 # ------------------------------------------------------------------------- info
@@ -379,12 +583,13 @@ def verify(store, sources, recluster, as_json):
     from gtcompile.report import format_verify, verify_store
 
     rep = verify_store(store, sources=sources, recluster=recluster)
-    if as_json:
-        _echo_json(rep.to_dict())
-    else:
+    if not as_json:
         click.echo(format_verify(rep))
-    if not rep.ok:
-        raise click.ClickException(f"{store}: {len(rep.problems)} problem(s) found")
+    elif rep.ok:
+        _echo_json(rep.to_dict())
+    if not rep.ok:  # with --json: the report's fields in the one error object
+        raise CliError(f"{store}: {len(rep.problems)} problem(s) found", kind="verify_failed",
+                       payload=rep.to_dict() if as_json else None)
 
 
 # ------------------------------------------------------------------------ stats

@@ -495,7 +495,7 @@ def export(store, out, *, sources, format: str = "zarr", overwrite: bool = False
                                            elapsed=time.perf_counter() - t_proc))
         except KeyboardInterrupt:
             raise ExportInterrupted(summary.skipped + done, len(keys), out) from None
-        if progress is not None:
+        if progress is not None and todo:
             progress(ProgressEvent(done=done, total=len(todo), pixels=summary.pixels,
                                    elapsed=time.perf_counter() - t_proc, final=True))
         w.write_root(dict(meta, complete=True, samples=len(keys), keys=keys))
@@ -517,11 +517,12 @@ def _prepare(w, meta: dict, *, overwrite: bool) -> None:
     if os.path.isdir(out) and os.listdir(out):
         old = w.root_meta()
         if old is None or old.get("format") != EXPORT_FORMAT:
-            raise ExportError(f"{out} exists and is not a gtcompile export ({w.fmt}); "
-                              f"export to a new or empty folder")
-        if old.get("layout") != w.fmt:
-            raise ExportError(f"{out} holds a {old.get('layout')} export, not {w.fmt}; "
-                              f"export to another folder")
+            other = (_NpzOut if w.fmt == "zarr" else _ZarrOut)(out).root_meta()
+            if other is not None and other.get("format") == EXPORT_FORMAT:
+                raise ExportError(f"{out} holds a {other.get('layout')} export, not "
+                                  f"{w.fmt}; export to another folder")
+            raise ExportError(f"{out} exists and is not a gtcompile export; export to a "
+                              f"new or empty folder")
         same = old.get("params") == meta["params"] and old.get("kmax") == meta["kmax"]
         if not same and not overwrite:
             why = ("other parameters" if old.get("params") != meta["params"] else
