@@ -25,6 +25,49 @@ and progress and warnings on stderr. Errors in the input (a broken disparity
 file, a missing dataset root, a store built with other parameters, a store locked
 by another live build, a full disk, ...) print one line `Error: ...` and exit with
 code 1; wrong usage (an unknown option, a malformed value) exits with code 2.
+A dataset root that does not match an explicit `--dataset` but looks like another
+layout says which (`... this looks like kitti2015, not sceneflow`).
+
+## For scripts and CI
+
+With `--json`, **every failure** also prints exactly one JSON object on stdout
+(the one-line message still goes to stderr), with the usual exit status:
+
+```json
+{"error": "Invalid value for '--window': '2x2': both window sizes must be odd ...",
+ "kind": "usage", "exit_code": 2, "command": "gtcompile build"}
+```
+
+| `kind` | exit | when |
+|---|---|---|
+| `usage` | 2 | click rejected the command line (unknown option or command, bad value); `command` names the command |
+| `dataset_layout`, `disparity_read`, `store`, `store_format`, `store_locked`, `store_corrupt`, `build`, `export`, `dataset_option` | 1 | the library's error of that type (`DatasetLayoutError` -> `dataset_layout`, ...); `dataset_layout` adds `detected` when the root looks like another layout |
+| `os` | 1 | an operating-system error (permissions, a full disk, ...) |
+| `samples_failed` | 1 | `build --keep-going` recorded failures: the object also holds the build summary's fields |
+| `verify_failed` | 1 | `verify` found problems: the object also holds the report's fields (`problems`, ...) |
+| `interrupted` | 130 | Ctrl-C (SIGINT); `build` adds `store`, `saved` (samples the store holds, all committed) and `saved_this_run`, `export` adds `out`, `saved` and `total` |
+| `internal` | 1 | a bug (the traceback goes to stderr) |
+
+A successful command prints its usual result object and exits 0.
+
+**Ctrl-C** stops `build` and `export` cleanly: what was built is committed (a
+build) or complete (an export), the message says how many samples that is, the
+exit status is 130, and rerunning the same command resumes where it stopped.
+
+## Shell completion
+
+Completion of commands, options and choices comes from click; the variable is
+`_GTCOMPILE_COMPLETE`. Add to `~/.bashrc` (bash >= 4.4):
+
+```bash
+eval "$(_GTCOMPILE_COMPLETE=bash_source gtcompile)"
+```
+
+zsh (`~/.zshrc`): `eval "$(_GTCOMPILE_COMPLETE=zsh_source gtcompile)"`; fish:
+`_GTCOMPILE_COMPLETE=fish_source gtcompile > ~/.config/fish/completions/gtcompile.fish`.
+To avoid running gtcompile at every shell start, write the script to a file once
+(`_GTCOMPILE_COMPLETE=bash_source gtcompile > ~/.gtcompile-complete.bash`) and
+source that file instead.
 """
 
 

@@ -1,9 +1,11 @@
 """The ``gtcompile`` command line (click). It only parses, calls the library and reports.
 
 Domain errors (:class:`gtcompile.errors.GtcompileError`) and OS errors become a
-one-line ``Error: ...`` with exit code 1; bad usage exits 2 (click's convention).
-Results go to stdout (``--json`` for machine-readable output), progress and warnings
-to stderr. Heavy modules (numba, the store backends) are imported by the commands
+one-line ``Error: ...`` with exit code 1; bad usage exits 2 (click's convention);
+Ctrl-C exits 130. Results go to stdout (``--json`` for machine-readable output),
+progress and warnings to stderr. With ``--json`` every failure, usage errors
+included, also prints one JSON object ``{"error", "kind", "exit_code", ...}`` on
+stdout (:class:`JsonErrorGroup`). Heavy modules (numba, the store backends) are imported by the commands
 that need them, so ``gtcompile --help`` and an up-to-date rebuild start fast.
 """
 from __future__ import annotations
@@ -355,7 +357,8 @@ def _json_default(o):
 
 def _json_option(f):
     return click.option("--json", "as_json", is_flag=True,
-                        help="Print the result as JSON on stdout.")(f)
+                        help="Print the result, or the failure, as one JSON object on "
+                             "stdout.")(f)
 
 
 def _cluster_options(f):
