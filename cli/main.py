@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import functools
 import json
+import os
 import re
 import sys
 
@@ -297,8 +298,10 @@ def _build_guard(f):
         from gtcompile.errors import DatasetLayoutError
 
         store, dataset = kwargs.get("store"), kwargs.get("dataset")
-        before = _store_count(store) if store is not None and not kwargs.get("dry_run") \
-            else None
+        before = None
+        if store is not None and not kwargs.get("dry_run"):
+            local = "://" not in str(store) and "::" not in str(store)
+            before = 0 if local and not os.path.exists(store) else _store_count(store)
         try:
             return f(*args, **kwargs)
         except KeyboardInterrupt:
