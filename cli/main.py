@@ -518,7 +518,8 @@ def build(root, store, dataset, window, eps, min_pts, max_disp, semantics, split
 @click.option("--format", "fmt", type=click.Choice(["zarr", "npz"]), default="zarr",
               show_default=True,
               help="zarr: OUT is a Zarr v3 group, one subgroup per sample key; npz: one "
-                   "OUT/<key>.npz per image.")
+                   "OUT/<key>.npz per image (the same three arrays plus 'meta', a JSON "
+                   "string; np.load(path) reads it without pickle) and OUT/export.json.")
 @click.option("--overwrite", is_flag=True,
               help="Delete an earlier export at OUT first (needed when the store's "
                    "parameters or largest mode count changed).")

@@ -30,6 +30,10 @@ Two layouts (``format``):
     One dense ``OUT/<key>.npz`` per image (``numpy.load(path)``, no pickle), holding
     the same three arrays plus ``meta``, a JSON string (key, shape, source hash,
     parameters); ``OUT/export.json`` holds what the Zarr root's attributes hold.
+    The authors' repository (xxxupeng/ADL) publishes no cache file layout to copy:
+    its loss clusters every batch on the fly (``losses/gt_distribution.py``), so
+    "one dense file per image, mirroring the dataset tree" is our choice, with the
+    arrays and axis order of the Zarr layout so that code reads either.
 
 Bounded memory: one sample at a time (``6 K H W`` bytes of dense arrays at most).
 Resumable like ``build``: a sample is written under a temporary name and moved into

@@ -337,3 +337,21 @@ def test_cli_export_json_and_progress(stores, tmp_path):
     assert r.exit_code == 1
     d = json.loads(r.stdout)
     assert d["kind"] == "export" and "holds a zarr export" in d["error"]
+
+
+def test_xarray_names_the_axes(stores, tmp_path):
+    """Where xarray is installed (not a dependency), open_zarr names the axes."""
+    xr = pytest.importorskip("xarray")
+    root, store, arrays = stores["sceneflow"]
+    out = tmp_path / "out"
+    s = export(store, out, sources=root)
+    with open_store(store) as st:
+        key, params = st.keys()[-1], st.params
+    ds = xr.open_zarr(out, group=key, consolidated=False)
+    assert ds["mu"].dims == ("mode", "y", "x") and ds["count"].dims == ("mode", "y", "x")
+    assert ds["num_modes"].dims == ("y", "x") and ds.sizes["mode"] == s.kmax
+    want = expected(arrays[key], params, s.kmax)
+    assert ds["count"].dtype == np.uint16 and ds["num_modes"].dtype == np.uint8
+    for name in ("num_modes", "count"):
+        np.testing.assert_array_equal(ds[name].values, want[name])
+    np.testing.assert_array_equal(ds["mu"].values.view(np.uint32), want["mu"].view(np.uint32))
