@@ -547,6 +547,9 @@ def export(store, out, sources, fmt, overwrite, as_json, quiet):
                              progress=progress)
     except ExportInterrupted as e:
         raise _interrupted(str(e), out=e.out, saved=e.saved, total=e.total) from None
+    except KeyboardInterrupt:  # while checking the store and OUT: nothing new written
+        raise _interrupted(f"export interrupted before it wrote any sample to {out}; "
+                           f"rerun the same command to resume", out=out, saved=None) from None
     if as_json:
         _echo_json(summary.to_dict())
     elif not quiet:

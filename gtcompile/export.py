@@ -454,18 +454,25 @@ def export(store, out, *, sources, format: str = "zarr", overwrite: bool = False
         keys = reader.keys()
         _check_keys(keys, format, store_loc)
         prov_all = reader.provenance_all()
-        kmax = 1
-        for k in keys:  # the mode axis of every sample: the store's largest mode count
-            nm = reader.num_modes(k)
-            if nm.size:
-                kmax = max(kmax, int(nm.max()))
+        info = reader.info()
+        state = [info.get("generation"), info.get("created"), info.get("updated")]
+        old = w.root_meta() if os.path.isdir(out) else None
+        if (not overwrite and isinstance(old, dict) and old.get("store_state") == state
+                and old.get("store") == store_loc and isinstance(old.get("kmax"), int)):
+            kmax = old["kmax"]  # same committed state as the last run: no second scan
+        else:
+            kmax = 1
+            for k in keys:  # the mode axis of every sample: the store's largest mode count
+                nm = reader.num_modes(k)
+                if nm.size:
+                    kmax = max(kmax, int(nm.max()))
         if kmax >= 255:
             raise ExportError(f"store {store_loc}: a pixel has {kmax} modes; num_modes "
                               f"(uint8) holds at most 254")
         summary.samples, summary.kmax = len(keys), kmax
         meta = {"format": EXPORT_FORMAT, "version": EXPORT_VERSION, "layout": format,
                 "params": params, "kmax": kmax, "store": store_loc, "sources": root,
-                "store_format_version": reader.format_version,
+                "store_format_version": reader.format_version, "store_state": state,
                 "gtcompile_version": __version__, "arrays": {a: list(DIMS[a]) for a in ARRAYS},
                 "complete": False}
         _prepare(w, meta, overwrite=overwrite)
@@ -536,5 +543,7 @@ def _prepare(w, meta: dict, *, overwrite: bool) -> None:
         if overwrite:
             shutil.rmtree(out)
     os.makedirs(out, exist_ok=True)
+    if os.path.islink(w.tmp):  # never follow a planted link
+        os.unlink(w.tmp)
     shutil.rmtree(w.tmp, ignore_errors=True)  # left by a killed export
     os.makedirs(w.tmp)

@@ -355,3 +355,37 @@ def test_xarray_names_the_axes(stores, tmp_path):
     for name in ("num_modes", "count"):
         np.testing.assert_array_equal(ds[name].values, want[name])
     np.testing.assert_array_equal(ds["mu"].values.view(np.uint32), want["mu"].view(np.uint32))
+
+
+def test_mode_axis_change_is_refused_and_unchanged_store_is_not_rescanned(tmp_path,
+                                                                          monkeypatch):
+    src = tmp_path / "src"
+    src.mkdir()
+    d = np.full((3, 9), 5.0, np.float32)
+    gtcompile.io.write_pfm(src / "a.pfm", d)
+    t = gtcompile.window_modes(d, window=(1, 9), eps=3.0)
+    store, out = tmp_path / "s.zarr", tmp_path / "out"
+    with open_store(store, "w", params=t.params) as w:
+        w.put("a.pfm", t, {"sha256": None})
+    assert export(store, out, sources=src).kmax == 1
+
+    from gtcompile.store._store import Store
+
+    def no_scan(self, key):
+        raise AssertionError("rescanned an unchanged store")
+
+    with monkeypatch.context() as m:
+        m.setattr(Store, "num_modes", no_scan)
+        assert export(store, out, sources=src).skipped == 1
+
+    # a new sample with three modes: the mode axis of the export would change
+    d2 = np.array([[1, 1, 1, 9, 9, 9, 20, 20, 20]] * 2, np.float32)
+    gtcompile.io.write_pfm(src / "b.pfm", d2)
+    t2 = gtcompile.window_modes(d2, window=(1, 9), eps=3.0)
+    assert t2.kmax == 3
+    with open_store(store, "a", params=t.params) as w:
+        w.put("b.pfm", t2, {"sha256": None})
+    with pytest.raises(ExportError, match="mode axis of 1"):
+        export(store, out, sources=src)
+    s = export(store, out, sources=src, overwrite=True)
+    assert (s.kmax, s.exported, s.skipped) == (3, 2, 0)
