@@ -5,8 +5,9 @@ one-line ``Error: ...`` with exit code 1; bad usage exits 2 (click's convention)
 Ctrl-C exits 130. Results go to stdout (``--json`` for machine-readable output),
 progress and warnings to stderr. With ``--json`` every failure, usage errors
 included, also prints one JSON object ``{"error", "kind", "exit_code", ...}`` on
-stdout (:class:`JsonErrorGroup`). Heavy modules (numba, the store backends) are imported by the commands
-that need them, so ``gtcompile --help`` and an up-to-date rebuild start fast.
+stdout (:class:`JsonErrorGroup`). Heavy modules (numba, the store backends) are
+imported by the commands that need them, so ``gtcompile --help`` and an up-to-date
+rebuild start fast.
 """
 from __future__ import annotations
 

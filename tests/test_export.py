@@ -19,7 +19,6 @@ from click.testing import CliRunner
 
 import gtcompile
 from gtcompile.build import build
-from gtcompile.errors import GtcompileError
 from gtcompile.export import ExportError, ExportInterrupted, _ZarrOut, export
 from gtcompile.store import open_store
 from gtcompile.table import TableParams

@@ -86,7 +86,8 @@ def stores(tmp_path_factory, motorcycle):
     params = TableParams(window=(1, 9))
     hand = {
         "narrow.pfm": rand_table(rng, 33, 40, kept=0.3, kmax=4, cmax=9, valid=0.8, params=params),
-        "wide-k.pfm": rand_table(rng, 20, 31, kept=0.5, kmax=40, cmax=300, valid=1.0, params=params),
+        "wide-k.pfm": rand_table(rng, 20, 31, kept=0.5, kmax=40, cmax=300, valid=1.0,
+                                 params=params),
         "big-count.pfm": rand_table(rng, 17, 9, kept=0.9, kmax=3, cmax=70000 % 65536, valid=0.5,
                                     params=params),
         "wide/W70000.pfm": rand_table(rng, 2, 70000, kept=0.01, kmax=3, cmax=9, valid=0.9,
