@@ -304,9 +304,9 @@ class RefStore:
             return bytes(np.asarray(data[start:stop], np.uint8))
         cb = int(data.attrs["chunk_bytes"])
         index = np.asarray(g["index"][()], np.int64)
-        raw = np.asarray(data[()], np.uint8)
         c0, c1 = start // cb, (stop + cb - 1) // cb
-        out = b"".join(_zstd_decompress(bytes(raw[o:o + n])) for o, n in index[c0:c1])
+        out = b"".join(_zstd_decompress(bytes(np.asarray(data[o:o + n], np.uint8)))
+                       for o, n in index[c0:c1])
         return out[start - c0 * cb: stop - c0 * cb]
 
     # ------------------------------------------------------------------ read
