@@ -19,6 +19,7 @@ from gtcompile.torch import (  # noqa: E402
     band_radius,
     collate_modes,
     multi_head_loss,
+    smooth_l1_disparity,
     smooth_l1_soft_argmax,
     target_distribution,
     unimodal_laplacian_ce,
@@ -422,3 +423,156 @@ def test_smooth_l1_soft_argmax_by_hand():
     probs = smooth_l1_soft_argmax(torch.softmax(x, 1), gt, from_logits=False)
     assert probs.item() == pytest.approx(sum(sl1) / 2, rel=1e-12)
     assert math.isfinite(smooth_l1_soft_argmax(x.float(), gt.float()).item())
+
+
+# ------------------------------------------- disparity heads (issues #10.10, #14)
+def _volume_losses():
+    return [("adl_loss", lambda x, gt, **kw: adl_loss(x, gt, **kw)),
+            ("adl_loss", lambda x, gt, **kw: ADLLoss()(x, gt)),
+            ("adl_loss", lambda x, gt, **kw: unimodal_laplacian_ce(x, gt)),
+            ("smooth_l1_soft_argmax", lambda x, gt, **kw: smooth_l1_soft_argmax(x, gt))]
+
+
+@pytest.mark.parametrize("impl", IMPLS)
+def test_volume_losses_refuse_a_disparity_head(impl):
+    """A (B, 1, H, W) regression output used to give ADL = 0.0 (every gt fails gt < 1)."""
+    x = torch.randn(2, 1, 4, 5, requires_grad=True)
+    gt = torch.full((2, 4, 5), 3.0)
+    rng = np.random.default_rng(3)
+    mb = collate_modes(random_tables(rng, gt.numpy(), "dbscan"))
+    for name, fn in _volume_losses():
+        with pytest.raises(ValueError) as err:
+            fn(x, gt, implementation=impl)
+        msg = str(err.value)
+        assert "(2, 1, 4, 5)" in msg and name in msg
+        assert "cost volume" in msg and "D candidates" in msg
+        assert "multi_head_loss" in msg and "smooth_l1_disparity" in msg
+    with pytest.raises(ValueError, match=r"\(2, 1, 4, 5\).*cost volume"):
+        adl_loss(x, gt, mb, implementation=impl)
+    # a (B, H, W) map given to a volume loss says where to go too
+    with pytest.raises(ValueError, match=r"got \(2, 4, 5\) \(a \(B, H, W\) disparity map"):
+        adl_loss(x[:, 0], gt, implementation=impl)
+    # D = 2 is a (tiny) volume: still accepted
+    assert torch.isfinite(adl_loss(torch.randn(2, 2, 4, 5), torch.full((2, 4, 5), 1.5),
+                                   implementation=impl))
+
+
+def _smooth_l1_loop(pred, gt, beta, max_disp=None, mask=None):
+    """Oracle: smooth L1 pixel by pixel in Python floats, mean over valid pixels."""
+    tot, n = 0.0, 0
+    P, G = pred.reshape(gt.shape).tolist(), gt.tolist()
+    M = None if mask is None else mask.tolist()
+    for b in range(len(G)):
+        for y in range(len(G[b])):
+            for x in range(len(G[b][y])):
+                g = G[b][y][x]
+                if not (math.isfinite(g) and g > 0) or (max_disp is not None and g >= max_disp):
+                    continue
+                if M is not None and not M[b][y][x]:
+                    continue
+                e = abs(P[b][y][x] - g)
+                tot += 0.5 * e * e / beta if e < beta else e - 0.5 * beta
+                n += 1
+    return tot / max(n, 1), n
+
+
+@pytest.mark.parametrize("beta", [1.0, 0.5])
+def test_smooth_l1_disparity_against_loop(beta):
+    rng = np.random.default_rng(11)
+    gt = rng.uniform(0.5, 40.0, (2, 5, 7))
+    gt[0, 0, 0], gt[1, 2, 3], gt[0, 4, 6], gt[1, 0, 1] = np.nan, 0.0, np.inf, 35.0
+    gt = torch.from_numpy(gt)
+    pred = (gt.nan_to_num(0.0, 0.0, 0.0) + torch.from_numpy(rng.normal(0, 1.5, (2, 5, 7))))
+    mask = torch.from_numpy(rng.random((2, 5, 7)) > 0.2)
+    for kw in ({}, {"max_disp": 32}, {"mask": mask}, {"max_disp": 32, "mask": mask}):
+        expect, n = _smooth_l1_loop(pred, gt, beta, kw.get("max_disp"), kw.get("mask"))
+        assert n > 0
+        for p in (pred[:, None], pred):  # (B, 1, H, W) and (B, H, W) alike
+            got = smooth_l1_disparity(p, gt, beta=beta, **kw)
+            assert got.item() == pytest.approx(expect, rel=1e-12)
+        tot = smooth_l1_disparity(pred, gt, beta=beta, reduction="sum", **kw)
+        assert tot.item() == pytest.approx(expect * n, rel=1e-12)
+    per = smooth_l1_disparity(pred[:, None], gt, beta=beta, reduction="none")
+    assert per.shape == (2, 5, 7) and per[0, 0, 0] == 0 and per[0, 4, 6] == 0
+
+
+def test_smooth_l1_disparity_gradient_and_errors():
+    gt = torch.tensor([[[2.0, float("nan"), 0.0, 9.0]]])
+    pred = torch.tensor([[[[2.5, 7.0, 1.0, 5.0]]]], requires_grad=True)
+    loss = smooth_l1_disparity(pred, gt, torch.zeros(0))  # modes are accepted, unused
+    loss.backward()
+    # valid pixels 0 and 3: d/dpred of mean(0.5 e^2, |e| - 0.5) = (0.5, -1) / 2
+    assert pred.grad.tolist() == [[[[0.25, 0.0, 0.0, -0.5]]]]
+    with pytest.raises(ValueError, match=r"\(1, 8, 1, 4\): a cost volume with D = 8 "
+                                         r"candidates needs a volume loss"):
+        smooth_l1_disparity(torch.zeros(1, 8, 1, 4), gt)
+    with pytest.raises(ValueError, match=r"expected pred of shape \(B, 1, H, W\) or "
+                                         r"\(B, H, W\), got \(4,\)"):
+        smooth_l1_disparity(torch.zeros(4), gt)
+    with pytest.raises(ValueError, match=r"expected gt of shape \(B, H, W\) = \(1, 1, 3\)"):
+        smooth_l1_disparity(torch.zeros(1, 1, 3), gt)
+    with pytest.raises(ValueError, match="floating-point"):
+        smooth_l1_disparity(torch.zeros(1, 1, 4, dtype=torch.long), gt)
+    with pytest.raises(ValueError, match="max_disp must be a positive int"):
+        smooth_l1_disparity(pred, gt, max_disp=0)
+    with pytest.raises(ValueError, match="reduction must be one of"):
+        smooth_l1_disparity(pred, gt, reduction="avg")
+
+
+def test_multi_head_loss_one_loss_per_head():
+    """IGEV/PCWNet: a volume head with ADL, disparity heads with smooth L1, one call;
+    every head's output reaches its function unchanged (the same object)."""
+    rng = np.random.default_rng(12)
+    gt = torch.from_numpy(random_gt(rng, 2, 3, 4, 16)).float()
+    mb = collate_modes(random_tables(rng, gt.numpy(), "dbscan"))
+    vol = torch.randn(2, 16, 3, 4)
+    d4 = gt.nan_to_num(0.0)[:, None] + torch.randn(2, 1, 3, 4)
+    d3 = gt.nan_to_num(0.0) + torch.randn(2, 3, 4)
+    seen = []
+
+    def record(fn):
+        def wrapped(out, gt_, modes_, **kw):
+            seen.append((out, gt_, modes_, kw))
+            return fn(out, gt_, modes_, **kw)
+        return wrapped
+
+    mask = torch.ones(2, 3, 4, dtype=torch.bool)
+    fns = [record(adl_loss), record(smooth_l1_disparity), record(smooth_l1_disparity)]
+    total = multi_head_loss([vol, d4, d3], gt, mb, weights=(1.0, 0.5, 0.25), loss_fn=fns,
+                            mask=mask)
+    assert [s[0] is o for s, o in zip(seen, (vol, d4, d3))] == [True] * 3
+    assert all(s[1] is gt and s[2] is mb and s[3] == {"mask": mask} for s in seen)
+    expect = (adl_loss(vol, gt, mb).item() + 0.5 * smooth_l1_disparity(d4, gt).item()
+              + 0.25 * smooth_l1_disparity(d3, gt).item())
+    assert total.item() == pytest.approx(expect, rel=1e-6)
+    # module losses and tuples work; one function for all heads is the old behaviour
+    t2 = multi_head_loss((vol, d3), gt, mb, weights=(1.0, 2.0),
+                         loss_fn=(ADLLoss(b=1.0), smooth_l1_disparity))
+    assert t2.item() == pytest.approx(adl_loss(vol, gt, mb, b=1.0).item()
+                                      + 2 * smooth_l1_disparity(d3, gt).item(), rel=1e-6)
+    t3 = multi_head_loss((vol, vol), gt, mb, weights=(1.0, 2.0),
+                         loss_fn=torch.nn.ModuleList([ADLLoss(b=1.0), ADLLoss(b=2.0)]))
+    assert t3.item() == pytest.approx(adl_loss(vol, gt, mb, b=1.0).item()
+                                      + 2 * adl_loss(vol, gt, mb, b=2.0).item(), rel=1e-6)
+    same = multi_head_loss([vol, vol], gt, mb, weights=(1.0, 1.0), loss_fn=[adl_loss] * 2)
+    assert same.item() == pytest.approx(
+        multi_head_loss([vol, vol], gt, mb, weights=(1.0, 1.0)).item(), rel=1e-7)
+
+
+def test_multi_head_loss_per_head_errors():
+    gt = torch.full((1, 2, 2), 3.0)
+    vol, disp = torch.randn(1, 8, 2, 2), torch.randn(1, 1, 2, 2)
+    with pytest.raises(ValueError, match="got 3 outputs but 2 loss functions; pass one loss "
+                                         "function per head, or a single one for all"):
+        multi_head_loss([vol, disp, disp], gt, None, loss_fn=[adl_loss, smooth_l1_disparity])
+    with pytest.raises(ValueError, match="got 2 outputs but 3 loss functions"):
+        multi_head_loss([vol, disp], gt, None, weights=(1, 1),
+                        loss_fn=[adl_loss, smooth_l1_disparity, smooth_l1_disparity])
+    with pytest.raises(TypeError, match="loss_fn\\[1\\] must be callable, got str"):
+        multi_head_loss([vol, disp], gt, None, weights=(1, 1), loss_fn=[adl_loss, "l1"])
+    with pytest.raises(TypeError, match="loss_fn must be a callable or a sequence of "
+                                        "callables \\(one per head\\), got int"):
+        multi_head_loss([vol, disp], gt, None, weights=(1, 1), loss_fn=3)
+    # the default (ADL for every head) on a disparity head is the shape error, not 0.0
+    with pytest.raises(ValueError, match=r"\(1, 1, 2, 2\): D = 1"):
+        multi_head_loss([vol, disp], gt, None, weights=(1, 1))

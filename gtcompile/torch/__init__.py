@@ -3,7 +3,10 @@
 * :func:`collate_modes` / :class:`ModeBatch`: the mode tables of a batch as flat tensors.
 * :func:`adl_loss` / :class:`ADLLoss`: the adaptive multi-modal cross-entropy, with
   :func:`target_distribution` (the dense reference target), :func:`multi_head_loss`
+  (one loss per head: volume heads ADL, disparity heads :func:`smooth_l1_disparity`)
   and the baselines :func:`unimodal_laplacian_ce` and :func:`smooth_l1_soft_argmax`.
+  On CPU ``adl_loss`` compiles with ``torch.compile(fullgraph=True)`` (a custom op,
+  :mod:`gtcompile.torch._ops`).
 * Estimators :func:`soft_argmax`, :func:`sme`, :func:`dme`; metrics :func:`epe`,
   :func:`outlier_rate`, :func:`d1`, :func:`count_modes`, :func:`mode_statistics`.
 * :class:`StereoModesDataset` / :func:`collate_stereo` (``gtcompile.torch.data``): images,
@@ -23,6 +26,7 @@ from gtcompile.torch.loss import (
     adl_loss,
     band_radius,
     multi_head_loss,
+    smooth_l1_disparity,
     smooth_l1_soft_argmax,
     target_distribution,
     unimodal_laplacian_ce,
@@ -41,7 +45,7 @@ def __getattr__(name):
 __all__ = [
     "ModeBatch", "collate_modes", "mode_weights_torch",
     "adl_loss", "ADLLoss", "target_distribution", "multi_head_loss",
-    "unimodal_laplacian_ce", "smooth_l1_soft_argmax", "band_radius",
+    "unimodal_laplacian_ce", "smooth_l1_soft_argmax", "smooth_l1_disparity", "band_radius",
     "soft_argmax", "sme", "dme",
     "epe", "outlier_rate", "d1", "count_modes", "mode_statistics",
     "StereoModesDataset", "collate_stereo",

@@ -50,6 +50,7 @@ __all__ = [
     "multi_head_loss",
     "unimodal_laplacian_ce",
     "smooth_l1_soft_argmax",
+    "smooth_l1_disparity",
     "band_radius",
 ]
 
@@ -100,27 +101,50 @@ def _check_modes(modes, B, H, W, device) -> None:
                          f"call modes.to(x.device)")
 
 
-def _check_x(x, who: str = "x"):
+def _check_x(x, who: str = "x", loss: str = "adl_loss"):
     if not isinstance(x, torch.Tensor):
         raise TypeError(f"{who} must be a torch.Tensor, got {type(x).__name__}")
     if x.ndim != 4:
-        raise ValueError(f"expected {who} of shape (B, D, H, W), got {_shape(x)}")
+        hint = (" (a (B, H, W) disparity map needs a disparity loss such as "
+                "smooth_l1_disparity; multi_head_loss takes one loss per head)"
+                if x.ndim == 3 else "")
+        raise ValueError(f"expected {who} of shape (B, D, H, W), got {_shape(x)}{hint}")
     if not x.dtype.is_floating_point:
         raise ValueError(f"{who} must be a floating-point tensor, got {x.dtype}")
     B, D, H, W = x.shape
     if D < 1:
         raise ValueError(f"expected {who} of shape (B, D, H, W) with D >= 1, got {_shape(x)}")
+    if D == 1:
+        # a disparity-regression head (PCWNet/IGEV refinement, (B, 1, H, W)): every gt
+        # would fail 0 < gt < D and the loss would be a silent 0. Shapes only, so the
+        # check costs nothing under torch.compile.
+        raise ValueError(
+            f"{who} has shape {_shape(x)}: D = 1 disparity candidate. {loss} expects a cost "
+            f"volume (B, D, H, W) with D candidates (logits or probabilities over "
+            f"d = 0..D-1); a (B, 1, H, W) or (B, H, W) output is a disparity map. For "
+            f"disparity heads use a disparity loss such as smooth_l1_disparity, e.g. "
+            f"multi_head_loss(outputs, gt, modes, weights, loss_fn=[adl_loss, ..., "
+            f"smooth_l1_disparity]) with one loss per head")
     return B, D, H, W
 
 
-def _valid_mask(gt: torch.Tensor, D: int, mask) -> torch.Tensor:
-    valid = torch.isfinite(gt) & (gt > 0) & (gt < D)
+def _check_mask(mask, gt) -> None:
+    if mask is None:
+        return
+    if not isinstance(mask, torch.Tensor):
+        raise TypeError(f"mask must be a bool torch.Tensor or None, got {type(mask).__name__}")
+    if _shape(mask) != _shape(gt):
+        raise ValueError(f"expected mask of shape (B, H, W) = {_shape(gt)}, "
+                         f"got {_shape(mask)}")
+
+
+def _valid_mask(gt: torch.Tensor, D: int | None, mask) -> torch.Tensor:
+    """``isfinite(gt) & (0 < gt < D) & mask`` (``D=None``: no upper bound)."""
+    _check_mask(mask, gt)
+    valid = torch.isfinite(gt) & (gt > 0)
+    if D is not None:
+        valid = valid & (gt < D)
     if mask is not None:
-        if not isinstance(mask, torch.Tensor):
-            raise TypeError(f"mask must be a bool torch.Tensor or None, got {type(mask).__name__}")
-        if _shape(mask) != _shape(gt):
-            raise ValueError(f"expected mask of shape (B, H, W) = {_shape(gt)}, "
-                             f"got {_shape(mask)}")
         valid = valid & mask.to(device=gt.device, dtype=torch.bool)
     return valid
 
@@ -412,8 +436,85 @@ def _numba_threads_like_torch():
         numba.set_num_threads(old)
 
 
+def _kernel_tables(index, offsets, mu, count, semantics, alpha, B, H, W):
+    """The kernels' numpy inputs from a batch's CPU tensors (``index is None``: no modes).
+
+    Returns ``(index, offsets, mu, weight, blk_ptr)``: int64 / float64 arrays, weights
+    by :func:`gtcompile.table.mode_weights`, ``blk_ptr[t]`` the first kept pixel at or
+    after block ``t`` of ``_BLOCK`` pixels of an image row.
+    """
+    if index is None or index.shape[0] == 0:
+        index = np.zeros(0, np.int64)
+        offsets = np.zeros(1, np.int64)
+        mu = np.zeros(0, np.float64)
+        wt = np.zeros(0, np.float64)
+    else:
+        index = np.ascontiguousarray(index.detach().numpy(), dtype=np.int64)
+        offsets = np.ascontiguousarray(offsets.detach().numpy(), dtype=np.int64)
+        mu = mu.detach().numpy().astype(np.float64)
+        wt = mode_weights(count.detach().numpy(), offsets, semantics, alpha).astype(np.float64)
+    nblk = -(-W // _BLOCK)
+    starts = (np.arange(B * H, dtype=np.int64)[:, None] * W
+              + np.arange(nblk, dtype=np.int64)[None, :] * _BLOCK).reshape(-1)
+    blk_ptr = np.searchsorted(index, np.append(starts, B * H * W)).astype(np.int64)
+    return index, offsets, mu, wt, blk_ptr
+
+
+def _valid_numpy(gt: torch.Tensor, D: int, mask) -> tuple[np.ndarray, np.ndarray]:
+    """``(gt as float64, valid)`` for CPU tensors, in numpy (no torch thread pool).
+    ``mask`` was checked by :func:`_check_mask`."""
+    g = np.ascontiguousarray(gt.detach().numpy(), dtype=np.float64)
+    with np.errstate(invalid="ignore"):
+        valid = np.isfinite(g) & (g > 0) & (g < D)
+    if mask is not None:
+        valid &= mask.detach().cpu().numpy().astype(bool)
+    return g, valid
+
+
+def _band_forward(xd, gt_n, valid_n, tables, b, radius, from_logits, fold):
+    """The CPU forward shared by :class:`_ADLBandCE` (eager) and the custom op
+    ``gtcompile::adl_band_ce`` (``torch.compile``).
+
+    ``xd`` (B, D, H, W) contiguous float32/float64, no autograd. Returns
+    ``(loss, mass, e, s_n, m)``: per-pixel loss and band mass (B, H, W) float64
+    arrays; for logits ``e = exp(x - max)`` (a tensor like ``xd``; the band part of
+    the gradient folded in when ``fold``), ``s_n`` its sum over D (float64 array) and
+    ``m`` the max (tensor (B, 1, H, W)); for probabilities ``e`` and ``m`` are None.
+    """
+    B, D, H, W = xd.shape
+    index, offsets, mu, weight, blk_ptr = tables
+    e = m = None
+    if from_logits:
+        m = xd.amax(1, keepdim=True)
+        e = torch.sub(xd, m)
+        e.exp_()
+        s = e.sum(1, keepdim=True)
+        s_n = s.numpy()[:, 0].astype(np.float64)
+        lse = m.numpy()[:, 0].astype(np.float64) + np.log(s_n)
+    else:
+        lse = s_n = np.zeros((B, H, W), np.float64)
+    e_n = e.numpy() if fold else np.zeros((1, 1, 1, 1), xd.numpy().dtype)
+    loss = np.empty((B, H, W), np.float64)
+    mass = np.empty((B, H, W), np.float64)
+    with _numba_threads_like_torch():
+        _adl_forward(xd.numpy(), lse, gt_n, valid_n, blk_ptr, _BLOCK, index, offsets, mu,
+                     weight, float(b), int(radius), bool(from_logits), bool(fold), loss, mass,
+                     e_n, s_n)
+    return loss, mass, e, s_n, m
+
+
+def _band_backward_probs(xd, coef, gt_n, valid_n, tables, b, radius):
+    """Gradient of ``sum(coef * loss)`` for probabilities (``from_logits=False``)."""
+    index, offsets, mu, weight, blk_ptr = tables
+    grad = torch.zeros_like(xd)
+    with _numba_threads_like_torch():
+        _adl_backward(xd.numpy(), coef, gt_n, valid_n, blk_ptr, _BLOCK, index, offsets, mu,
+                      weight, float(b), int(radius), False, grad.numpy())
+    return grad
+
+
 class _ADLBandCE(torch.autograd.Function):
-    """Per-pixel band cross-entropy on CPU for float32/float64 ``x``.
+    """Per-pixel band cross-entropy on CPU for float32/float64 ``x`` (eager mode).
 
     Dense work uses vectorised torch ops, the bands a numba kernel. Logits: the
     forward computes ``e = exp(x - max)`` and ``s = sum_d e`` (so ``lse = max + log s``);
@@ -421,33 +522,20 @@ class _ADLBandCE(torch.autograd.Function):
     (see :func:`_adl_forward`); the backward is ``grad = e * (g * mass / s)``, in
     place in ``e``, so a step allocates one dense buffer. Probabilities: no dense work
     in the forward; the backward fills a zero gradient's bands.
+
+    Under ``torch.compile`` :func:`adl_loss` calls the custom op of
+    :mod:`gtcompile.torch._ops` instead (same kernel, same numbers).
     """
 
     @staticmethod
-    def forward(ctx, x, gt, valid, blk_ptr, index, offsets, mu, weight, b, radius, from_logits):
+    def forward(ctx, x, gt, valid, tables, b, radius, from_logits):
         xd = x.detach().contiguous()
-        B, D, H, W = xd.shape
         fold = bool(from_logits) and bool(ctx.needs_input_grad[0])
-        e = s = m = None
-        if from_logits:
-            m = xd.amax(1, keepdim=True)
-            e = torch.sub(xd, m)
-            e.exp_()
-            s = e.sum(1, keepdim=True)
-            s_n = s.numpy()[:, 0].astype(np.float64)
-            lse = m.numpy()[:, 0].astype(np.float64) + np.log(s_n)
-        else:
-            lse = s_n = np.zeros((B, H, W), np.float64)
-        e_n = e.numpy() if fold else np.zeros((1, 1, 1, 1), xd.numpy().dtype)
-        loss = np.empty((B, H, W), np.float64)
-        mass = np.empty((B, H, W), np.float64)
-        with _numba_threads_like_torch():
-            _adl_forward(xd.numpy(), lse, gt, valid, blk_ptr, _BLOCK, index, offsets, mu,
-                         weight, float(b), int(radius), bool(from_logits), fold, loss, mass,
-                         e_n, s_n)
+        loss, mass, e, s_n, m = _band_forward(xd, gt, valid, tables, b, radius,
+                                              from_logits, fold)
         ctx.save_for_backward(xd)
         ctx.dense = [e if fold else None, s_n, m]
-        ctx.arrays = (gt, valid, blk_ptr, index, offsets, mu, weight, mass)
+        ctx.arrays = (gt, valid, tables, mass)
         ctx.params = (float(b), int(radius), bool(from_logits))
         return torch.from_numpy(loss).to(x.dtype)
 
@@ -455,62 +543,58 @@ class _ADLBandCE(torch.autograd.Function):
     @torch.autograd.function.once_differentiable
     def backward(ctx, g):
         (xd,) = ctx.saved_tensors
-        gt, valid, blk_ptr, index, offsets, mu, weight, mass = ctx.arrays
+        gt, valid, tables, mass = ctx.arrays
         b, radius, from_logits = ctx.params
         coef = np.ascontiguousarray(g.detach().cpu().numpy() * valid, dtype=np.float64)
-        if from_logits:
-            e, s_n, m = ctx.dense
-            scale = torch.from_numpy((coef * mass / s_n)[:, None]).to(xd.dtype)
-            if e is not None:  # the forward already folded the bands into e
-                ctx.dense[0] = None
-                return (e.mul_(scale),) + (None,) * 10
-            # a second backward (retain_graph=True): e was used up, rebuild it
-            grad = torch.sub(xd, m)
-            grad.exp_()
-            grad.mul_(scale)
-        else:
-            grad = torch.zeros_like(xd)
+        nones = (None,) * 6
+        if not from_logits:
+            return (_band_backward_probs(xd, coef, gt, valid, tables, b, radius),) + nones
+        e, s_n, m = ctx.dense
+        scale = torch.from_numpy((coef * mass / s_n)[:, None]).to(xd.dtype)
+        if e is not None:  # the forward already folded the bands into e
+            ctx.dense[0] = None
+            return (e.mul_(scale),) + nones
+        # a second backward (retain_graph=True): e was used up, rebuild it
+        grad = torch.sub(xd, m)
+        grad.exp_()
+        grad.mul_(scale)
+        index, offsets, mu, weight, blk_ptr = tables
         with _numba_threads_like_torch():
             _adl_backward(xd.numpy(), coef, gt, valid, blk_ptr, _BLOCK, index, offsets, mu,
-                          weight, b, radius, from_logits, grad.numpy())
-        return (grad,) + (None,) * 10
+                          weight, b, radius, True, grad.numpy())
+        return (grad,) + nones
 
 
-def _valid_numpy(gt: torch.Tensor, D: int, mask) -> tuple[np.ndarray, np.ndarray]:
-    """``(gt as float64, valid)`` for CPU tensors, in numpy (no torch thread pool)."""
-    g = np.ascontiguousarray(gt.detach().numpy(), dtype=np.float64)
-    with np.errstate(invalid="ignore"):
-        valid = np.isfinite(g) & (g > 0) & (g < D)
-    if mask is not None:
-        if not isinstance(mask, torch.Tensor):
-            raise TypeError(f"mask must be a bool torch.Tensor or None, got {type(mask).__name__}")
-        if _shape(mask) != _shape(gt):
-            raise ValueError(f"expected mask of shape (B, H, W) = {_shape(gt)}, "
-                             f"got {_shape(mask)}")
-        valid &= mask.detach().cpu().numpy().astype(bool)
-    return g, valid
+def _batch_tensors(modes):
+    """``(index, offsets, mu, count)`` of a batch, or four Nones."""
+    if modes is None:
+        return None, None, None, None
+    return modes.index, modes.offsets, modes.mu, modes.count
 
 
 def _adl_cpu(x, gt, modes, mask, alpha, b, radius, from_logits, reduction):
     """The CPU path of :func:`adl_loss` (float32/float64 ``x``)."""
     B, D, H, W = x.shape
+    semantics = "dbscan" if modes is None else modes.semantics
+    if torch.compiler.is_compiling():
+        # torch.compile cannot trace numpy/numba: the same kernel as a custom op with a
+        # fake-tensor implementation and a registered backward (gtcompile.torch._ops)
+        index, offsets, mu, count = _batch_tensors(modes)
+        if modes is None:
+            index = offsets = count = torch.zeros(0, dtype=torch.int64)
+            mu = torch.zeros(0, dtype=torch.float32)
+        fold = from_logits and x.requires_grad and torch.is_grad_enabled()
+        per = _ops.adl_band_ce(x, gt, mask, index, offsets, mu, count, semantics, alpha, b,
+                               radius, from_logits, fold)[0]
+        if reduction == "none":
+            return per
+        total = per.sum()
+        if reduction == "sum":
+            return total
+        return total / _valid_mask(gt, D, mask).sum().clamp(min=1)
     gt_n, valid_n = _valid_numpy(gt, D, mask)
-    if modes is None or modes.num_kept == 0:
-        index = np.zeros(0, np.int64)
-        offsets = np.zeros(1, np.int64)
-        mu = np.zeros(0, np.float64)
-        wt = np.zeros(0, np.float64)
-    else:
-        index = modes.index.numpy()
-        offsets = modes.offsets.numpy()
-        mu = modes.mu.numpy().astype(np.float64)
-        wt = mode_weights(modes.count.numpy(), offsets, modes.semantics, alpha).astype(np.float64)
-    nblk = -(-W // _BLOCK)
-    starts = (np.arange(B * H, dtype=np.int64)[:, None] * W
-              + np.arange(nblk, dtype=np.int64)[None, :] * _BLOCK).reshape(-1)
-    blk_ptr = np.searchsorted(index, np.append(starts, B * H * W)).astype(np.int64)
-    per = _ADLBandCE.apply(x, gt_n, valid_n, blk_ptr, index, offsets, mu, wt, b, radius,
-                           from_logits)
+    tables = _kernel_tables(*_batch_tensors(modes), semantics, alpha, B, H, W)
+    per = _ADLBandCE.apply(x, gt_n, valid_n, tables, b, radius, from_logits)
     if reduction == "none":
         return per
     total = per.sum()
@@ -519,23 +603,30 @@ def _adl_cpu(x, gt, modes, mask, alpha, b, radius, from_logits, reduction):
 
 # --------------------------------------------------------------- torch path
 def _per_pixel_torch(x, gt, valid, modes, weight, b, radius, from_logits):
-    """Same numbers as the numba kernel with plain torch ops (autograd backward)."""
+    """Same numbers as the numba kernel with plain torch ops (autograd backward).
+
+    Every shape depends on the shapes of the inputs only (no ``nonzero``, no boolean
+    indexing), so ``torch.compile(fullgraph=True)`` traces it: each pixel gets one
+    entry for its own ground truth (weight 0 unless valid and not kept) and each
+    stored mode one entry (weight 0 unless its pixel is valid).
+    """
     B, D, H, W = x.shape
     dev, ct = x.device, x.dtype
     N = B * H * W
     vflat = valid.reshape(-1)
-    kept = torch.zeros(N, dtype=torch.bool, device=dev)
-    if modes is not None and modes.num_kept:
-        kept[modes.index] = True
-    plain = torch.nonzero(vflat & ~kept).squeeze(1)
-    pix, mus, wts = [plain], [gt.reshape(-1)[plain].to(ct)], [torch.ones_like(plain, dtype=ct)]
-    if modes is not None and modes.num_mode_entries:
+    zero = torch.zeros((), dtype=ct, device=dev)
+    mu = torch.where(vflat, gt.reshape(-1).to(ct), zero)
+    wt = vflat.to(ct)
+    if modes is not None:
+        kept = torch.zeros(N, dtype=torch.bool, device=dev).index_fill(0, modes.index, True)
+        wt = torch.where(kept, zero, wt)
         mpix = modes.index[modes.mode_pixel]
         keep = vflat[mpix]
-        pix.append(mpix[keep])
-        mus.append(modes.mu[keep].to(ct))
-        wts.append(weight[keep].to(ct))
-    pix, mu, wt = torch.cat(pix), torch.cat(mus), torch.cat(wts)
+        mu = torch.cat([mu, torch.where(keep, modes.mu.to(ct), zero)])
+        wt = torch.cat([wt, torch.where(keep, weight.to(ct), zero)])
+        pix = torch.cat([torch.arange(N, device=dev), mpix])
+    else:
+        pix = torch.arange(N, device=dev)
     mu = mu.clamp(0.0, D - 1.0)
     k = torch.floor(mu).clamp(max=D - 1)
     f = mu - k
@@ -544,9 +635,8 @@ def _per_pixel_torch(x, gt, valid, modes, weight, b, radius, from_logits):
     z = (el * -torch.expm1(-(k + 1.0) / b) + er * -torch.expm1(-(D - 1.0 - k) / b)) / one_m_r
     j = torch.arange(-radius, radius + 2, device=dev, dtype=ct)
     d = k[:, None] + j[None, :]  # (E, 2R+2)
-    inside = (d >= 0) & (d <= D - 1)
+    use = (d >= 0) & (d <= D - 1) & (wt > 0)[:, None]
     q = wt[:, None] * torch.exp(-(d - mu[:, None]).abs() / b) / z[:, None]
-    q = torch.where(inside, q, torch.zeros((), dtype=ct, device=dev))
     dc = d.clamp(0, D - 1).to(torch.int64)
     bidx, hw = pix // (H * W), pix % (H * W)
     flat = (bidx * (D * H * W) + hw)[:, None] + dc * (H * W)
@@ -554,8 +644,8 @@ def _per_pixel_torch(x, gt, valid, modes, weight, b, radius, from_logits):
         vals = F.log_softmax(x, dim=1).reshape(-1)[flat]
     else:
         vals = torch.log(x.reshape(-1)[flat] + PROB_EPS)
-    per = -(q * vals).sum(1)
-    out = torch.zeros(N, dtype=ct, device=dev).index_add(0, pix, per)
+    per = -torch.where(use, q * vals, zero).sum(1)
+    out = per[:N].index_add(0, pix[N:], per[N:])
     return out.reshape(B, H, W)
 
 
@@ -641,6 +731,7 @@ def adl_loss(x: torch.Tensor, gt: torch.Tensor, modes: ModeBatch | None = None, 
     alpha = float(alpha)
     if not 0.0 <= alpha <= 1.0:
         raise ValueError(f"alpha must lie in [0, 1], got {alpha!r}")
+    _check_mask(mask, gt)
     gt = gt.to(x.device)
     xc = x if x.dtype in (torch.float32, torch.float64) else x.float()
     radius = band_radius(b)
@@ -650,7 +741,7 @@ def adl_loss(x: torch.Tensor, gt: torch.Tensor, modes: ModeBatch | None = None, 
             raise ValueError(f"implementation='numba' needs CPU tensors, x is on {x.device}")
         return _adl_cpu(xc, gt, modes, mask, alpha, b, radius, bool(from_logits), reduction)
     valid = _valid_mask(gt, D, mask)
-    weight = None if modes is None or modes.num_mode_entries == 0 else modes.weights(alpha)
+    weight = None if modes is None else modes.weights(alpha)
     per = _per_pixel_torch(xc, gt, valid, modes, weight, b, radius, bool(from_logits))
     return _reduce(per, valid, reduction)
 
@@ -719,7 +810,7 @@ def smooth_l1_soft_argmax(x: torch.Tensor, gt: torch.Tensor, *, mask=None,
     reduction : {"none", "mean", "sum"}
         ``"none"``: (B, H, W), zero at invalid pixels; ``"mean"``: over valid pixels.
     """
-    B, D, H, W = _check_x(x)
+    B, D, H, W = _check_x(x, loss="smooth_l1_soft_argmax")
     _check_gt(gt, B, H, W)
     if reduction not in _REDUCTIONS:
         raise ValueError(f"reduction must be one of {_REDUCTIONS}, got {reduction!r}")
@@ -735,30 +826,109 @@ def smooth_l1_soft_argmax(x: torch.Tensor, gt: torch.Tensor, *, mask=None,
     return _reduce(per, valid, reduction)
 
 
-def multi_head_loss(outputs: Sequence[torch.Tensor], gt: torch.Tensor,
-                    modes: ModeBatch | None = None, weights: Sequence[float] = (0.5, 0.7, 1.0),
-                    loss_fn: Callable[..., torch.Tensor] = adl_loss, **kw) -> torch.Tensor:
-    """Weighted sum of one loss over several output heads (PSMNet's stacked hourglasses).
+def smooth_l1_disparity(pred: torch.Tensor, gt: torch.Tensor, modes: ModeBatch | None = None,
+                        *, mask=None, max_disp: int | None = None, beta: float = 1.0,
+                        reduction: str = "mean") -> torch.Tensor:
+    r"""Smooth L1 between a predicted disparity map and the ground truth (a disparity head).
+
+    For the heads that output a disparity rather than a cost volume: PCWNet's
+    refinement, IGEV's and RAFT-Stereo's iterations, a soft-argmax taken inside the
+    network. Loss ``0.5 e^2 / beta`` if ``|e| < beta`` else ``|e| - 0.5 beta`` with
+    ``e = pred - gt``, over valid pixels.
 
     Parameters
     ----------
-    outputs : sequence of tensors (B, D, H, W)
-        One volume per head, coarsest first.
+    pred : tensor (B, 1, H, W) or (B, H, W)
+        Predicted disparity in pixels (any floating dtype).
     gt : tensor (B, H, W)
     modes : ModeBatch or None
-        Passed to ``loss_fn`` as third argument when not None (so baselines without a
-        ``modes`` parameter work with ``modes=None``).
+        Accepted and not used, so that the function takes the place of a volume loss in
+        :func:`multi_head_loss` (which passes a batch's modes to every head).
+    mask : bool tensor (B, H, W), optional
+        ANDed with ``isfinite(gt) & (gt > 0)`` (and ``gt < max_disp``).
+    max_disp : int, optional
+        Pixels with ``gt >= max_disp`` are invalid; give the volume heads' ``D`` so
+        that every head of a network averages over the same pixels.
+    beta : float
+        Transition point in pixels (1.0: PSMNet, IGEV's ``smooth_l1_loss`` default).
+    reduction : {"none", "mean", "sum"}
+        ``"none"``: (B, H, W), zero at invalid pixels; ``"mean"``: over valid pixels
+        (0 if none).
+
+    Examples
+    --------
+    >>> pred = torch.full((1, 1, 2, 2), 5.0)
+    >>> smooth_l1_disparity(pred, torch.full((1, 2, 2), 7.0)).item()
+    1.5
+    """
+    if not isinstance(pred, torch.Tensor):
+        raise TypeError(f"pred must be a torch.Tensor, got {type(pred).__name__}")
+    if not pred.dtype.is_floating_point:
+        raise ValueError(f"pred must be a floating-point tensor, got {pred.dtype}")
+    if pred.ndim == 4 and pred.shape[1] == 1:
+        p = pred[:, 0]
+    elif pred.ndim == 3:
+        p = pred
+    elif pred.ndim == 4:
+        raise ValueError(f"expected pred of shape (B, 1, H, W) or (B, H, W), got "
+                         f"{_shape(pred)}: a cost volume with D = {pred.shape[1]} candidates "
+                         f"needs a volume loss (adl_loss, smooth_l1_soft_argmax)")
+    else:
+        raise ValueError(f"expected pred of shape (B, 1, H, W) or (B, H, W), got "
+                         f"{_shape(pred)}")
+    B, H, W = p.shape
+    _check_gt(gt, B, H, W)
+    if reduction not in _REDUCTIONS:
+        raise ValueError(f"reduction must be one of {_REDUCTIONS}, got {reduction!r}")
+    if max_disp is not None and not (isinstance(max_disp, int) and max_disp >= 1):
+        raise ValueError(f"max_disp must be a positive int or None, got {max_disp!r}")
+    gt = gt.to(p.device)
+    valid = _valid_mask(gt, max_disp, mask)
+    # invalid pixels compare the prediction with itself: no NaN from gt reaches the graph
+    target = torch.where(valid, gt.to(p.dtype), p.detach())
+    per = F.smooth_l1_loss(p, target, beta=beta, reduction="none")
+    per = torch.where(valid, per, torch.zeros((), dtype=per.dtype, device=per.device))
+    return _reduce(per, valid, reduction)
+
+
+def multi_head_loss(outputs: Sequence[torch.Tensor], gt: torch.Tensor,
+                    modes: ModeBatch | None = None, weights: Sequence[float] = (0.5, 0.7, 1.0),
+                    loss_fn: Callable[..., torch.Tensor]
+                    | Sequence[Callable[..., torch.Tensor]] = adl_loss,
+                    **kw) -> torch.Tensor:
+    """Weighted sum of per-head losses over a network's output heads.
+
+    PSMNet's three hourglasses (one loss for every head), or a mixed network such as
+    IGEV or PCWNet: a cost-volume head with ADL and disparity heads (iterations,
+    refinement) with smooth L1, in one call::
+
+        multi_head_loss([volume, disp1, disp2], gt, modes, weights=(1.0, 0.5, 1.0),
+                        loss_fn=[adl_loss, smooth_l1_disparity, smooth_l1_disparity])
+
+    Parameters
+    ----------
+    outputs : sequence of tensors
+        One output per head, each given to its loss function unchanged, whatever its
+        shape: (B, D, H, W) volumes, (B, 1, H, W) or (B, H, W) disparities.
+    gt : tensor (B, H, W)
+    modes : ModeBatch or None
+        Passed to every head's function as third argument when not None (so baselines
+        without a ``modes`` parameter work with ``modes=None``; a disparity loss for a
+        mixed network accepts and ignores it, as :func:`smooth_l1_disparity` does).
     weights : sequence of float
         One per head (PSMNet: 0.5, 0.7, 1.0).
-    loss_fn : callable
-        ``loss_fn(out, gt[, modes], **kw)``; default :func:`adl_loss`.
+    loss_fn : callable or sequence of callables
+        ``loss_fn(out, gt[, modes], **kw)`` for every head (default :func:`adl_loss`),
+        or one function per head (a sequence as long as ``outputs``). Options for one
+        head only go in the function (``ADLLoss(b=1.0)``, ``functools.partial``).
     **kw
-        Keyword arguments of ``loss_fn`` (``alpha``, ``b``, ``mask``, ...).
+        Keyword arguments given to every head's function (``mask``, or ``alpha`` and
+        ``b`` when all heads are ADL).
 
     Returns
     -------
     tensor
-        ``sum_i weights[i] * loss_fn(outputs[i], gt, modes, **kw)``.
+        ``sum_i weights[i] * loss_fn[i](outputs[i], gt, modes, **kw)``.
     """
     if isinstance(outputs, torch.Tensor):
         raise TypeError("outputs must be a sequence of tensors (one per head), got one tensor; "
@@ -769,8 +939,26 @@ def multi_head_loss(outputs: Sequence[torch.Tensor], gt: torch.Tensor,
         raise ValueError(f"got {len(outputs)} outputs but {len(weights)} weights")
     if not outputs:
         raise ValueError("outputs is empty")
+    if callable(loss_fn) and not isinstance(loss_fn, torch.nn.ModuleList):
+        fns = [loss_fn] * len(outputs)
+    else:
+        try:
+            fns = list(loss_fn)  # a list, a tuple, an nn.ModuleList of loss modules
+        except TypeError:
+            raise TypeError(f"loss_fn must be a callable or a sequence of callables (one per "
+                            f"head), got {type(loss_fn).__name__}") from None
+        if len(fns) != len(outputs):
+            raise ValueError(f"got {len(outputs)} outputs but {len(fns)} loss functions; "
+                             f"pass one loss function per head, or a single one for all")
+        for i, fn in enumerate(fns):
+            if not callable(fn):
+                raise TypeError(f"loss_fn[{i}] must be callable, got {type(fn).__name__}")
     total = None
-    for out, wgt in zip(outputs, weights):
-        term = loss_fn(out, gt, **kw) if modes is None else loss_fn(out, gt, modes, **kw)
+    for out, wgt, fn in zip(outputs, weights, fns):
+        term = fn(out, gt, **kw) if modes is None else fn(out, gt, modes, **kw)
         total = wgt * term if total is None else total + wgt * term
     return total
+
+
+# the custom ops wrap the kernels above, so they are registered once those exist
+from gtcompile.torch import _ops  # noqa: E402
