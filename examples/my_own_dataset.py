@@ -36,8 +36,8 @@ import torch
 import torch.nn as nn
 from PIL import Image
 
-from _common import (MAX_DISP, Features, concat_volume, conv3d, parse_args, sample_store,
-                     train, upsample_volume)
+from _common import (MAX_DISP, Features, concat_volume, conv3d, maybe_compile, parse_args,
+                     sample_store, train, upsample_volume)
 import gtcompile
 from gtcompile.torch import ADLLoss, collate_modes
 
@@ -140,8 +140,13 @@ def main(argv=None) -> int:
                                              drop_last=True, num_workers=args.workers,
                                              collate_fn=collate)
         crit = ADLLoss(alpha=0.8, b=0.8)
+
+        def step(net, left, right, gt, modes):
+            return crit(net(left, right), gt, modes)
+
+        step = maybe_compile(step, args)
         train(TinyNet(), loader, args.steps,
-              lambda net, b: crit(net(b["left"], b["right"]), b["gt"], b["modes"]),
+              lambda net, b: step(net, b["left"], b["right"], b["gt"], b["modes"]),
               name="ADL loss")
     return 0
 

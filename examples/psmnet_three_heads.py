@@ -16,8 +16,8 @@ from __future__ import annotations
 
 import torch.nn as nn
 
-from _common import (MAX_DISP, Features, concat_volume, conv3d, parse_args, sample_store,
-                     sceneflow_loader, train, upsample_volume)
+from _common import (MAX_DISP, Features, concat_volume, conv3d, maybe_compile, parse_args,
+                     sample_store, sceneflow_loader, train, upsample_volume)
 from gtcompile.torch import dme, epe, multi_head_loss
 
 
@@ -49,13 +49,16 @@ def main(argv=None) -> int:
         loader = sceneflow_loader(root, store, args)
         net = TinyPSMNet()
 
-        def loss_of_batch(net, batch):
-            outs = net(batch["left"], batch["right"])
+        def step(net, left, right, gt, modes):
+            outs = net(left, right)
             # one ADL per head, valid pixels 0 < gt < D; weights as in PSMNet
-            return multi_head_loss(outs, batch["gt"], batch["modes"],
-                                   weights=(0.5, 0.7, 1.0), alpha=0.8, b=0.8)
+            return multi_head_loss(outs, gt, modes, weights=(0.5, 0.7, 1.0), alpha=0.8,
+                                   b=0.8)
 
-        train(net, loader, args.steps, loss_of_batch, name="ADL loss (3 heads)")
+        step = maybe_compile(step, args)
+        train(net, loader, args.steps,
+              lambda net, b: step(net, b["left"], b["right"], b["gt"], b["modes"]),
+              name="ADL loss (3 heads)")
         batch = next(iter(loader))
         net.eval()
         pred = dme(net(batch["left"], batch["right"])[-1].softmax(1))
