@@ -33,7 +33,7 @@ def test_the_families_are_there():
 def test_example_runs(name):
     env = {**os.environ, "PYTHONHASHSEED": "0"}
     proc = subprocess.run([sys.executable, f"examples/{name}", "--steps", "2"], cwd=REPO,
-                          env=env, capture_output=True, text=True, timeout=600)
+                          env=env, capture_output=True, text=True, timeout=280)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     steps = re.findall(r"^step (\d+)/2 .*?(-?\d+\.\d+)", proc.stdout, re.M)
     assert [s for s, _ in steps] == ["1", "2"], proc.stdout

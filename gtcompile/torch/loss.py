@@ -605,28 +605,36 @@ def _adl_cpu(x, gt, modes, mask, alpha, b, radius, from_logits, reduction):
 def _per_pixel_torch(x, gt, valid, modes, weight, b, radius, from_logits):
     """Same numbers as the numba kernel with plain torch ops (autograd backward).
 
-    Every shape depends on the shapes of the inputs only (no ``nonzero``, no boolean
-    indexing), so ``torch.compile(fullgraph=True)`` traces it: each pixel gets one
-    entry for its own ground truth (weight 0 unless valid and not kept) and each
-    stored mode one entry (weight 0 unless its pixel is valid).
+    Eager: one entry per valid non-kept pixel (its own ground truth, found with
+    ``nonzero``) plus one per stored mode (weight 0 where its pixel is invalid).
+    While compiling every shape must follow the inputs' shapes (``nonzero`` is a
+    graph break), so every pixel gets an entry, of weight 0 unless it is valid and
+    not kept: the same sums, with band work for invalid pixels too (about 2x slower
+    than compacting on a KITTI-like map with 30% valid pixels, the same when dense).
     """
     B, D, H, W = x.shape
     dev, ct = x.device, x.dtype
     N = B * H * W
     vflat = valid.reshape(-1)
     zero = torch.zeros((), dtype=ct, device=dev)
-    mu = torch.where(vflat, gt.reshape(-1).to(ct), zero)
-    wt = vflat.to(ct)
+    plain = vflat
     if modes is not None:
         kept = torch.zeros(N, dtype=torch.bool, device=dev).index_fill(0, modes.index, True)
-        wt = torch.where(kept, zero, wt)
+        plain = vflat & ~kept
+    if torch.compiler.is_compiling():
+        pix = torch.arange(N, device=dev)
+        mu = torch.where(plain, gt.reshape(-1).to(ct), zero)
+        wt = plain.to(ct)
+    else:
+        pix = torch.nonzero(plain).squeeze(1)
+        mu = gt.reshape(-1)[pix].to(ct)
+        wt = torch.ones_like(mu)
+    if modes is not None:
         mpix = modes.index[modes.mode_pixel]
         keep = vflat[mpix]
+        pix = torch.cat([pix, mpix])
         mu = torch.cat([mu, torch.where(keep, modes.mu.to(ct), zero)])
         wt = torch.cat([wt, torch.where(keep, weight.to(ct), zero)])
-        pix = torch.cat([torch.arange(N, device=dev), mpix])
-    else:
-        pix = torch.arange(N, device=dev)
     mu = mu.clamp(0.0, D - 1.0)
     k = torch.floor(mu).clamp(max=D - 1)
     f = mu - k
@@ -645,7 +653,7 @@ def _per_pixel_torch(x, gt, valid, modes, weight, b, radius, from_logits):
     else:
         vals = torch.log(x.reshape(-1)[flat] + PROB_EPS)
     per = -torch.where(use, q * vals, zero).sum(1)
-    out = per[:N].index_add(0, pix[N:], per[N:])
+    out = torch.zeros(N, dtype=ct, device=dev).index_add(0, pix, per)
     return out.reshape(B, H, W)
 
 
