@@ -705,8 +705,20 @@ def adl_loss(x: torch.Tensor, gt: torch.Tensor, modes: ModeBatch | None = None, 
     tensor
         Scalar, or (B, H, W) for ``reduction="none"``.
 
+    Raises
+    ------
+    ValueError
+        A shape that is not a cost volume, in particular ``D == 1``: a
+        ``(B, 1, H, W)`` disparity head needs a disparity loss
+        (:func:`smooth_l1_disparity`, with :func:`multi_head_loss` taking one loss per
+        head). The checks read shapes only.
+
     Notes
     -----
+    Compiles with ``torch.compile(..., fullgraph=True)``: on CPU the numba kernel
+    runs as the custom op ``gtcompile::adl_band_ce`` while compiling
+    (:mod:`gtcompile.torch._ops`), the torch path traces as it is.
+
     Equals the cross-entropy of the untruncated :func:`target_distribution` up to the
     band truncation (relative weight below ``exp(-30)``); neither a
     ``(B, K, D, H, W)`` mixture nor a dense target is built. Kept pixels use the
