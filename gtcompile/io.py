@@ -52,6 +52,7 @@ import math
 import os
 import posixpath
 import re
+import stat
 import struct
 import tempfile
 import threading
@@ -69,17 +70,37 @@ __all__ = [
     "write_disparity",
     "write_pfm",
     "write_png16",
+    "MAX_PIXELS",
     "MAX_PNG_PIXELS",
     "DisparityReadError",
 ]
 
-#: Largest PNG (width * height) read or written; bigger headers are refused
-#: before decoding. Below Pillow's own default bomb limit.
-MAX_PNG_PIXELS = 1 << 26
+#: Largest disparity map (width * height) read, in every format (PNG, PFM, .npy);
+#: bigger headers are refused before anything is allocated. Below Pillow's own
+#: default bomb limit.
+MAX_PIXELS = 1 << 26
+#: The PNG name of the cap (PNG had it first; also the limit of :func:`write_png16`).
+#: Lowering either name lowers the cap of every reader (:func:`max_pixels`).
+MAX_PNG_PIXELS = MAX_PIXELS
+
+
+def max_pixels() -> int:
+    """The pixel cap readers apply now: the smaller of :data:`MAX_PIXELS` and
+    :data:`MAX_PNG_PIXELS`."""
+    return min(MAX_PIXELS, MAX_PNG_PIXELS)
+
+
+def _max_file_bytes() -> int:
+    """No disparity file of at most :func:`max_pixels` pixels is larger (PFM ``PF``: 12
+    bytes a pixel, .npy float64: 8, plus headers): bigger files are refused unread."""
+    return 12 * max_pixels() + (1 << 20)
+
 
 _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 _NPY_MAGIC = b"\x93NUMPY"
 _PFM_MAX_HEADER = 1 << 16  # bytes; a header (with comments) longer than this is refused
+_PFM_MAX_DIGITS = 18  # a size token longer than this is refused before int() parses it
+_NPY_MAX_HEADER = 1 << 17  # bytes of a .npy header parsed (numpy refuses > 10000 anyway)
 _PFM_WHITESPACE = frozenset(b" \t\n\r\v\f")
 _PFM_INT = re.compile(rb"[0-9]+\Z")
 _PFM_FLOAT = re.compile(rb"[+-]?(?:[0-9]+\.?[0-9]*|\.[0-9]+)(?:[eE][+-]?[0-9]+)?\Z")
@@ -125,25 +146,84 @@ def read_disparity(path) -> np.ndarray:
             return decode_disparity(_fs.read_source(where), name=where)
         path = where
     suffix = Path(path).suffix.lower()
+    data = _read_local(path, suffix)
+    return _decode(data, len(data), bytes(data[:8]), suffix, path)
+
+
+def _file_kind(mode: int) -> str:
+    for test, what in ((stat.S_ISFIFO, "a FIFO"), (stat.S_ISCHR, "a character device"),
+                       (stat.S_ISBLK, "a block device"), (stat.S_ISSOCK, "a socket")):
+        if test(mode):
+            return what
+    return f"not a regular file (mode {stat.filemode(mode)})"
+
+
+def open_regular(path) -> int:
+    """A read-only descriptor of ``path`` if it is a regular file, judged after
+    following links (a dataset tree's links are followed), else
+    :class:`DisparityReadError`: a FIFO, a device or a socket is never opened for
+    reading (it could block forever or never end)."""
     try:
-        f = open(path, "rb")
+        st = os.stat(path)
+    except FileNotFoundError:
+        raise DisparityReadError(path, "no such file") from None
+    except OSError as err:
+        raise DisparityReadError(path, f"cannot open: {err.strerror or err}") from None
+    if stat.S_ISDIR(st.st_mode):
+        raise DisparityReadError(path, "is a directory, not a disparity file")
+    if not stat.S_ISREG(st.st_mode):
+        raise DisparityReadError(path, f"is {_file_kind(st.st_mode)}, not a regular file; "
+                                       f"only regular files are read")
+    try:  # non-blocking: if a FIFO replaced the file since the stat, open cannot hang
+        fd = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0)
+                     | getattr(os, "O_CLOEXEC", 0))
     except FileNotFoundError:
         raise DisparityReadError(path, "no such file") from None
     except IsADirectoryError:
         raise DisparityReadError(path, "is a directory, not a disparity file") from None
     except OSError as err:
         raise DisparityReadError(path, f"cannot open: {err.strerror or err}") from None
-    with f:
+    st = os.fstat(fd)
+    if not stat.S_ISREG(st.st_mode):
+        os.close(fd)
+        raise DisparityReadError(path, f"is {_file_kind(st.st_mode)}, not a regular file; "
+                                       f"only regular files are read")
+    os.set_blocking(fd, True)
+    return fd
+
+
+def _read_local(path: str, suffix: str) -> bytearray:
+    """The bytes of a local disparity file, each read once, after checking what can
+    be checked before allocating them: a regular file, no larger than any map
+    under the pixel cap holds, and (PFM) a header that fits the file's size."""
+    fd = open_regular(path)
+    with open(fd, "rb", buffering=0) as f:
         try:
-            size = os.fstat(f.fileno()).st_size
-            head = f.read(8)
-            f.seek(0)
-        except OSError as err:
-            raise DisparityReadError(path, f"cannot read: {err.strerror or err}") from None
-        try:
-            return _decode(f, size, head, suffix, path)
+            size = os.fstat(fd).st_size
+            if size > _max_file_bytes():
+                raise DisparityReadError(
+                    path, f"file is {size} bytes, more than a disparity map of at most "
+                          f"{max_pixels()} pixels (gtcompile.io.MAX_PIXELS) can hold")
+            head = f.read(min(size, _PFM_MAX_HEADER + 8))
+            if suffix == ".pfm" or (suffix not in (".png", ".npy")
+                                    and _sniff(head[:8]) == "PFM"):
+                if head[:2] in (b"PF", b"Pf"):
+                    _pfm_header(head, size, path)  # refuses a bad header unallocated
+            data = bytearray(size)
+            n = len(head)
+            data[:n] = head
+            mv = memoryview(data)
+            while n < size:
+                got = f.readinto(mv[n:])
+                if not got:
+                    break
+                n += got
+            del mv
         except OSError as err:  # an I/O error while reading, not a format problem
             raise DisparityReadError(path, f"cannot read: {err.strerror or err}") from None
+    if n < size:  # the file shrank while we read it: decode what is there
+        del data[n:]
+    return data
 
 
 def decode_disparity(data, *, name: str) -> np.ndarray:
@@ -168,14 +248,15 @@ def decode_disparity(data, *, name: str) -> np.ndarray:
         The bytes are not a valid disparity file of that format (the message is
         ``"<name>: <reason>"``).
     """
-    data = bytes(data)
+    mv = memoryview(data)  # no copy: the readers parse and view these bytes
+    if mv.ndim != 1 or mv.itemsize != 1:
+        mv = mv.cast("B")
     name = os.fspath(name)
     suffix = posixpath.splitext(name.rsplit("/", 1)[-1])[1].lower()
-    f = _io.BytesIO(data)
-    return _decode(f, len(data), data[:8], suffix, name)
+    return _decode(mv, mv.nbytes, bytes(mv[:8]), suffix, name)
 
 
-def _decode(f, size: int, head: bytes, suffix: str, path: str) -> np.ndarray:
+def _decode(data, size: int, head: bytes, suffix: str, path: str) -> np.ndarray:
     """Pick the reader by suffix (else by the first bytes) and run it."""
     if suffix == ".pfm":
         reader = _read_pfm
@@ -190,7 +271,7 @@ def _decode(f, size: int, head: bytes, suffix: str, path: str) -> np.ndarray:
                 path, f"unknown disparity format: suffix {suffix or '(none)'!r} is not "
                       f".pfm/.png/.npy and the content is none of PFM, PNG, NPY")
         reader = {"PFM": _read_pfm, "PNG": _read_png, "NPY": _read_npy}[kind]
-    return reader(f, size, head, path)
+    return reader(data, size, head, path)
 
 
 def _sniff(head: bytes) -> str | None:
@@ -209,16 +290,30 @@ def _looks_like(head: bytes) -> str:
 
 
 def _finite_or_nan(a: np.ndarray) -> np.ndarray:
-    a[~np.isfinite(a)] = np.nan
+    """Non-finite values of the float32 array ``a`` set to NaN, in place, a block of
+    rows at a time (the mask of a block is small: decoding peaks at the file's bytes
+    plus the map, not plus two full-size masks)."""
+    flat = a.reshape(-1) if a.flags.c_contiguous else None
+    if flat is None:
+        a[np.isinf(a)] = np.nan
+        return a
+    step = 1 << 20
+    for i in range(0, flat.shape[0], step):
+        blk = flat[i:i + step]
+        blk[np.isinf(blk)] = np.nan  # NaN stays NaN; only the infinities change
     return a
 
 
-def _read_pfm(f, size: int, head: bytes, path: str) -> np.ndarray:
+def _pfm_header(buf, size: int, path: str) -> tuple[int, int, int, bool, int]:
+    """``(width, height, channels, little_endian, data offset)`` of a PFM whose first
+    bytes are ``buf`` (at least the header, or the whole file) and whose size is
+    ``size``; every check on the header and the size, before any data is touched."""
+    head = bytes(buf[:8])
     if head[:2] not in (b"PF", b"Pf"):
         raise DisparityReadError(
             path, f"not a PFM file: magic is {head[:2]!r}, expected b'Pf' or b'PF'"
                   f"{_looks_like(head)}")
-    buf = f.read(_PFM_MAX_HEADER)
+    buf = bytes(buf[:_PFM_MAX_HEADER])
     channels = 3 if buf[:2] == b"PF" else 1
     pos = 2
     tokens = []
@@ -252,6 +347,10 @@ def _read_pfm(f, size: int, head: bytes, path: str) -> np.ndarray:
         if not _PFM_INT.match(tok):
             raise DisparityReadError(path, f"bad PFM header: {name} {_show(tok)} is not "
                                            f"a positive integer")
+        if len(tok) > _PFM_MAX_DIGITS:  # before int(): no huge number is ever parsed
+            raise DisparityReadError(path, f"truncated PFM data: the header's {name} has "
+                                           f"{len(tok)} digits ({_show(tok)}), more than "
+                                           f"the file's {size} bytes could hold")
         value = int(tok)
         if value <= 0:
             raise DisparityReadError(path, f"bad PFM header: {name} is {value}, "
@@ -280,14 +379,19 @@ def _read_pfm(f, size: int, head: bytes, path: str) -> np.ndarray:
         raise DisparityReadError(path, f"trailing data in PFM: header says {shape_txt} = "
                                        f"{expected} bytes, the file has {have} after the "
                                        f"header ({have - expected} too many)")
-    f.seek(offset)
-    data = f.read(expected)
-    if len(data) != expected:  # the file shrank while we read it
-        raise DisparityReadError(path, f"truncated PFM data: read {len(data)} of "
-                                       f"{expected} bytes")
-    dtype = np.dtype("<f4" if scale < 0 else ">f4")
-    img = np.frombuffer(data, dtype=dtype).reshape(height, width, channels)
-    out = img[::-1, :, 0].astype(np.float32)  # bottom-to-top rows; copy, native order
+    if width * height > max_pixels():
+        raise DisparityReadError(path, f"PFM size {width}x{height} exceeds the limit of "
+                                       f"{max_pixels()} pixels (gtcompile.io.MAX_PIXELS)")
+    return width, height, channels, scale < 0, offset
+
+
+def _read_pfm(data, size: int, head: bytes, path: str) -> np.ndarray:
+    width, height, channels, little, offset = _pfm_header(data, size, path)
+    dtype = np.dtype("<f4" if little else ">f4")
+    img = np.frombuffer(data, dtype=dtype, count=width * height * channels,
+                        offset=offset).reshape(height, width, channels)  # a view
+    # the one copy: bottom-to-top rows flipped, channel 0, native byte order
+    out = img[::-1, :, 0].astype(np.float32)
     return _finite_or_nan(out)
 
 
@@ -295,11 +399,11 @@ def _show(tok: bytes) -> str:
     return repr(tok[:32].decode("latin-1")) + ("..." if len(tok) > 32 else "")
 
 
-def _read_png(f, size: int, head: bytes, path: str) -> np.ndarray:
+def _read_png(data, size: int, head: bytes, path: str) -> np.ndarray:
     if not head.startswith(_PNG_SIGNATURE):
         raise DisparityReadError(path, f"not a PNG file: bad signature {head[:8]!r}"
                                        f"{_looks_like(head)}")
-    data = f.read()
+    data = bytes(data)  # compressed: small next to the map it decodes to
     width, height, idat = _check_png_chunks(data, path)
     raw = height * (1 + 2 * width)
     if raw > _DEFLATE_MAX_RATIO * idat + 1024:
@@ -379,10 +483,10 @@ def _check_png_chunks(data: bytes, path: str) -> tuple[int, int, int]:
                 raise DisparityReadError(
                     path, f"PNG is {depth}-bit {cname}: KITTI disparity must be a "
                           f"16-bit grayscale PNG")
-            if width * height > MAX_PNG_PIXELS:
+            if width * height > max_pixels():
                 raise DisparityReadError(
                     path, f"PNG size {width}x{height} exceeds the limit of "
-                          f"{MAX_PNG_PIXELS} pixels (gtcompile.io.MAX_PNG_PIXELS)")
+                          f"{max_pixels()} pixels (gtcompile.io.MAX_PNG_PIXELS)")
             first = False
         elif ctype == b"IDAT":
             idat += length
@@ -394,11 +498,12 @@ def _check_png_chunks(data: bytes, path: str) -> tuple[int, int, int]:
         pos = end
 
 
-def _read_npy(f, size: int, head: bytes, path: str) -> np.ndarray:
+def _read_npy(data, size: int, head: bytes, path: str) -> np.ndarray:
     fmt = np.lib.format
     if not head.startswith(_NPY_MAGIC):
         raise DisparityReadError(path, f"not a .npy file: magic is {head[:6]!r}, expected "
                                        f"{_NPY_MAGIC!r}{_looks_like(head)}")
+    f = _io.BytesIO(bytes(data[:_NPY_MAX_HEADER]))  # the header only
     try:
         version = fmt.read_magic(f)
         if version == (1, 0):
@@ -426,18 +531,19 @@ def _read_npy(f, size: int, head: bytes, path: str) -> np.ndarray:
         raise DisparityReadError(path, f".npy array has shape {shape}: sizes must be "
                                        f"positive")
     expected = math.prod(shape) * dtype.itemsize
-    have = size - f.tell()
+    offset = f.tell()
+    have = size - offset
     if have < expected:
         raise DisparityReadError(path, f"truncated .npy data: shape {shape} of {dtype} "
                                        f"needs {expected} bytes, the file has {have}")
     if have > expected:
         raise DisparityReadError(path, f"trailing data in .npy: shape {shape} of {dtype} "
                                        f"needs {expected} bytes, the file has {have}")
-    data = f.read(expected)
-    if len(data) != expected:
-        raise DisparityReadError(path, f"truncated .npy data: read {len(data)} of "
-                                       f"{expected} bytes")
-    arr = np.frombuffer(data, dtype=dtype).reshape(shape, order="F" if fortran else "C")
+    if math.prod(shape) > max_pixels():
+        raise DisparityReadError(path, f".npy array of shape {shape} exceeds the limit of "
+                                       f"{max_pixels()} pixels (gtcompile.io.MAX_PIXELS)")
+    arr = np.frombuffer(data, dtype=dtype, count=math.prod(shape),
+                        offset=offset).reshape(shape, order="F" if fortran else "C")
     out = np.ascontiguousarray(arr, dtype=np.float32)
     if out is arr or not out.flags.writeable:
         out = out.copy()
