@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import os
 import shutil
+import stat
 import uuid
 from pathlib import Path
 
@@ -52,7 +53,10 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
     path = Path(path)
     tmp = tmp_name(path)
     try:
-        with open(tmp, "wb") as f:
+        # a fresh name, never an existing file or a link planted under it
+        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_NOFOLLOW", 0)
+                     | getattr(os, "O_CLOEXEC", 0), 0o644)
+        with open(fd, "wb") as f:
             f.write(data)
             f.flush()
             os.fsync(f.fileno())
@@ -64,11 +68,17 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
 
 
 def remove_path(path: str | os.PathLike) -> None:
-    """Remove a file or a directory tree; missing paths are fine."""
+    """Remove a file or a directory tree; missing paths are fine. A symbolic link is
+    removed itself, never followed (``lstat``; ``shutil.rmtree`` follows no link
+    inside the tree)."""
     path = Path(path)
-    if path.is_dir() and not path.is_symlink():
+    try:
+        st = os.lstat(path)
+    except FileNotFoundError:
+        return
+    if stat.S_ISDIR(st.st_mode):
         shutil.rmtree(path, ignore_errors=True)
-        if path.exists():  # something really could not be removed: say what
+        if os.path.lexists(path):  # something really could not be removed: say what
             shutil.rmtree(path)
         return
     try:
@@ -96,7 +106,7 @@ def tree_size(path: str | os.PathLike) -> int:
     total = 0
     for f in tree_files(path):
         try:
-            total += f.stat().st_size
+            total += f.lstat().st_size
         except FileNotFoundError:
             pass
     return total

@@ -11,10 +11,11 @@ import fcntl
 import json
 import os
 import socket
+import stat
 import weakref
 from pathlib import Path
 
-from gtcompile.errors import StoreLockedError
+from gtcompile.errors import StoreError, StoreLockedError
 
 __all__ = ["WriteLock"]
 
@@ -69,7 +70,7 @@ class WriteLock:
         if self._fd is not None:
             return self
         for _attempt in range(100):
-            fd = os.open(self.lock_path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o644)
+            fd = self._open()
             try:
                 fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
             except BlockingIOError:
@@ -101,6 +102,32 @@ class WriteLock:
             return self
         raise StoreLockedError(f"store {self.store}: could not take the write lock "
                                f"{self.lock_path} (it keeps being replaced)")
+
+    def _open(self) -> int:
+        """The lock file, created if missing: never through a symbolic link (a link
+        planted at the lock's name, e.g. beside an HDF5 store in a shared folder,
+        would make us truncate its target), and only a regular file with one name."""
+        flags = (os.O_RDWR | os.O_CREAT | os.O_CLOEXEC | getattr(os, "O_NOFOLLOW", 0)
+                 | getattr(os, "O_NONBLOCK", 0))
+        try:
+            fd = os.open(self.lock_path, flags, 0o644)
+        except OSError as e:
+            if os.path.islink(self.lock_path):
+                raise StoreError(
+                    f"store {self.store}: its lock file {self.lock_path} is a symbolic link "
+                    f"(to {os.readlink(self.lock_path)}); gtcompile never writes through a "
+                    f"link: remove the link") from None
+            raise StoreError(f"store {self.store}: cannot open its lock file "
+                             f"{self.lock_path} ({e.strerror or e})") from None
+        st = os.fstat(fd)
+        if not stat.S_ISREG(st.st_mode) or st.st_nlink > 1:
+            os.close(fd)
+            what = ("is not a regular file" if not stat.S_ISREG(st.st_mode) else
+                    f"has {st.st_nlink} names (a hard link to another file)")
+            raise StoreError(f"store {self.store}: its lock file {self.lock_path} {what}; "
+                             f"gtcompile writes its lock only into a file of its own: "
+                             f"remove {self.lock_path}")
+        return fd
 
     def release(self) -> None:
         fd, self._fd = self._fd, None

@@ -20,7 +20,7 @@ from gtcompile.store._codec import SampleMeta, band_directory, encode_table, seg
 from gtcompile.store._keys import validate_key
 from gtcompile.table import FORMAT_VERSION, ModeTable, TableParams
 
-__all__ = ["CHUNK_BYTES", "WRITE_CHUNK_BYTES", "ChunkCodec", "PartMissing", "PartMeta",
+__all__ = ["CHUNK_BYTES", "WRITE_CHUNK_BYTES", "MAX_CHUNK_BYTES", "ChunkCodec", "PartMissing", "PartMeta",
            "EncodedSample", "encode_sample", "check_provenance", "assemble_part",
            "read_ranges", "check_version", "now_iso"]
 
@@ -32,6 +32,10 @@ CHUNK_BYTES = 65536
 #: bytes, about one chunk more than it needs per range; 24 KiB read crops ~15%
 #: faster than 32 KiB for +0.002 B/px, 16 KiB cost more frames than they save).
 WRITE_CHUNK_BYTES = 24576
+#: Largest chunk a reader decompresses (16x the largest any writer used, 65536): a
+#: part whose metadata or array document claims bigger chunks is refused before
+#: anything is allocated for it.
+MAX_CHUNK_BYTES = 1 << 20
 #: zstd level of both backends' structured chunks (level 3 stores them ~7% smaller
 #: than level 1 and decodes them slightly faster, for ~0.15 ms more per map).
 ZSTD_LEVEL = 3
@@ -283,14 +287,33 @@ _COLUMNS = ("key", "offset", "nbytes", "shape", "n_kept", "n_modes", "widths", "
             "checksum", "provenance")
 
 
+def _int(v, field: str, lo: int = 0, hi: int | None = None) -> int:
+    """A JSON integer of the part metadata in ``[lo, hi]`` (bool, float, str refused)."""
+    if type(v) is not int or v < lo or (hi is not None and v > hi):
+        rng = f">= {lo}" if hi is None else f"in [{lo}, {hi}]"
+        raise ValueError(f"{field} is {v!r}, not an integer {rng}")
+    return v
+
+
+def max_pixels() -> int:
+    """The pixel cap of the disparity readers (:data:`gtcompile.io.MAX_PIXELS`): no
+    table of more pixels can have been built, so none is decoded."""
+    from gtcompile import io
+
+    return io.max_pixels()
+
+
 class _SampleColumns:
-    """``samples[slot] -> SampleMeta``, built on demand from the JSON columns."""
+    """``samples[slot] -> SampleMeta``, built on demand from the JSON columns, each
+    value checked (types, ranges, the pixel cap, the band directory against the
+    segment's size) before anything is allocated from it."""
 
-    __slots__ = ("_cols", "_cache")
+    __slots__ = ("_cols", "_cache", "_where")
 
-    def __init__(self, cols):
+    def __init__(self, cols, where: str = "part"):
         self._cols = cols
         self._cache: dict = {}
+        self._where = where
 
     def __len__(self) -> int:
         return len(self._cols["key"])
@@ -300,15 +323,32 @@ class _SampleColumns:
         if got is not None:
             return got
         c = self._cols
+        field = "shape"
         try:
-            (H, W), (cs, ks, ns) = c["shape"][slot], c["widths"][slot]
+            H, W = c["shape"][slot]
+            H, W = _int(H, "H"), _int(W, "W")
+            if H * W > max_pixels():
+                raise ValueError(f"{H}x{W} is more pixels than any disparity map read "
+                                 f"({max_pixels()}, gtcompile.io.MAX_PIXELS)")
+            field = "widths"
+            cs, ks, ns = c["widths"][slot]
+            if cs not in (2, 4) or ks not in (0, 1, 2, 4) or ns not in (0, 1, 2, 4) \
+                    or not all(type(v) is int for v in (cs, ks, ns)):
+                raise ValueError(f"{[cs, ks, ns]} are not field widths")
+            field = "n_kept"
+            P = _int(c["n_kept"][slot], "n_kept", 0, H * W)
+            field = "n_modes"
+            M = _int(c["n_modes"][slot], "n_modes", P)
+            field = "nbytes"
+            nbytes = _int(c["nbytes"][slot], "nbytes")
+            field = "bands"
             bh, off, rest = c["bands"][slot]
-            got = SampleMeta(int(H), int(W), int(c["n_kept"][slot]), int(c["n_modes"][slot]),
-                             int(cs), int(ks), int(ns), int(c["nbytes"][slot]), int(bh),
+            got = SampleMeta(H, W, P, M, cs, ks, ns, nbytes, _int(bh, "band height", 1),
                              _unb64(off), _unb64(rest))
             band_directory(got)
         except (TypeError, ValueError, IndexError) as e:
-            raise StoreCorruptError(f"part metadata of slot {slot} is malformed ({e})") from None
+            raise StoreCorruptError(f"{self._where}: part metadata field {field} of slot "
+                                    f"{slot} is malformed ({e})") from None
         self._cache[slot] = got
         return got
 
@@ -320,43 +360,63 @@ class PartMeta:
                  "samples", "checksum", "provenance", "raw")
 
     def __init__(self, raw: dict, where: str):
+        field = "format"
         try:
-            if raw.get("format") != PART_FORMAT:
-                raise StoreFormatError(f"{where} is not a gtcompile part "
-                                       f"(format {raw.get('format')!r})")
+            if not isinstance(raw, dict) or raw.get("format") != PART_FORMAT:
+                got = raw.get("format") if isinstance(raw, dict) else type(raw).__name__
+                raise StoreFormatError(f"{where} is not a gtcompile part (format {got!r})")
             check_version(raw.get("format_version"), where)
+            field = "samples"
             cols = raw["samples"]
             n = len(cols["key"])
-            if any(len(cols[c]) != n for c in _COLUMNS):
-                raise ValueError("sample columns of unequal length")
+            if any(type(cols[c]) is not list or len(cols[c]) != n for c in _COLUMNS):
+                raise ValueError("sample columns are not lists of equal length")
             self.name = str(raw["name"])
+            field = "params"
             self.params = TableParams.from_dict(raw["params"])
-            self.nbytes = int(raw["nbytes"])
-            self.chunk_bytes = int(raw["chunk_bytes"])
+            field = "nbytes"
+            self.nbytes = _int(raw["nbytes"], "nbytes")
+            field = "chunk_bytes"
+            self.chunk_bytes = _int(raw["chunk_bytes"], "chunk_bytes", 1, MAX_CHUNK_BYTES)
             self.aligned = raw.get("aligned") is True
+            field = "samples.key"
             self.keys = cols["key"]
-            self.offset = cols["offset"]
+            for k in self.keys:
+                validate_key(k)
+            field = "samples.checksum"
+            if not all(type(v) is str for v in cols["checksum"]):
+                raise ValueError("a checksum is not a string")
+            field = "samples.provenance"
+            if not all(type(v) is dict for v in cols["provenance"]):
+                raise ValueError("a provenance is not an object")
             self.checksum = cols["checksum"]
             self.provenance = cols["provenance"]
-            if n:
-                off = np.asarray(self.offset, dtype=np.int64)
-                end = off + np.asarray(cols["nbytes"], dtype=np.int64)
-                if off.min() < 0 or end.max() > self.nbytes:
-                    raise ValueError(f"sample bytes run past the part's {self.nbytes} bytes")
-            self.samples = _SampleColumns(cols)
+            field = "samples.offset"
+            self.offset = [_int(v, "offset") for v in cols["offset"]]
+            ends = [o + _int(nb, "nbytes") for o, nb in zip(self.offset, cols["nbytes"])]
+            if n and max(ends) > self.nbytes:
+                raise ValueError(f"sample bytes run past the part's {self.nbytes} bytes")
+            self.samples = _SampleColumns(cols, where)
         except StoreFormatError:
             raise
         except (KeyError, TypeError, ValueError, IndexError, AttributeError) as e:
-            raise StoreCorruptError(f"{where}: part metadata is malformed ({e})") from None
+            raise StoreCorruptError(f"{where}: part metadata field {field} is malformed "
+                                    f"({e})") from None
         self.raw = raw
 
     def __len__(self) -> int:
         return len(self.keys)
 
 
+#: No zstd frame decompresses to more than this many times its size (an RLE block,
+#: the densest zstd has, is 4 bytes for 128 KiB): what a reader checks the stored
+#: bytes of a chunk span against before it allocates the span's output.
+ZSTD_MAX_RATIO = 32768
+
+
 def read_ranges(ranges: Sequence[tuple[int, int]], chunk: int, length: int,
-                read_span: Callable, scratch: Callable[[int], np.ndarray] | None = None
-                ) -> list:
+                read_span: Callable, scratch: Callable[[int], np.ndarray] | None = None,
+                check_span: Callable[[int, int], None] | None = None) -> list:
     """Serve byte ranges of a chunked array by reading whole chunk spans.
 
     The chunks the ranges touch are merged into maximal runs of consecutive chunks;
@@ -364,7 +424,9 @@ def read_ranges(ranges: Sequence[tuple[int, int]], chunk: int, length: int,
     Each chunk is thus read at most once per call. With ``scratch(n)`` (a reusable
     buffer of at least ``n`` bytes), the spans are decoded into it with
     ``read_span(c0, c1, out)`` and the results are views of it, valid until the
-    buffer's next use.
+    buffer's next use. ``check_span(c0, c1)``, if given, is called for every span
+    before anything is allocated for it (and raises if its stored bytes cannot hold
+    it).
     """
     want = []
     for s, e in ranges:
@@ -378,6 +440,9 @@ def read_ranges(ranges: Sequence[tuple[int, int]], chunk: int, length: int,
             spans[-1][1] = max(spans[-1][1], c1)
         else:
             spans.append([c0, c1])
+    if check_span is not None:
+        for c0, c1 in spans:
+            check_span(c0, c1)
     if scratch is None:
         bufs = [read_span(c0, c1) for c0, c1 in spans]
     else:

@@ -32,6 +32,7 @@ import weakref
 from pathlib import PurePosixPath
 
 from gtcompile.errors import StoreError, StoreFormatError, StoreLockedError
+from gtcompile.store import _safe
 from gtcompile.store._codec import CorruptData
 from gtcompile.store._parts import PartMissing
 from gtcompile.store._zarr import ZarrBackend, ZarrPartReader, _group_json, part_files
@@ -318,6 +319,9 @@ class RemotePartReader(ZarrPartReader):
     def _open(self) -> int:
         return 0
 
+    def _check_tree(self) -> None:  # object stores have no links
+        pass
+
     def _size(self) -> int:
         if self._nbytes is None:
             try:
@@ -376,6 +380,8 @@ class RemoteZarrBackend(ZarrBackend):
         self._lock: LeaseLock | None = None
 
     def _part(self, name: str) -> str:
+        """``parts/<name>`` for a part name writers make (no separator, no dot)."""
+        _safe.part_name(name, f"store {self.url}", "a part")
         return f"{self.parts_dir}/{name}"
 
     def exists(self) -> bool:
@@ -497,8 +503,9 @@ class RemoteZarrBackend(ZarrBackend):
         removed = []
         live = manifest["parts"]
         for name in self._names(self.parts_dir):
-            if name != "zarr.json" and name not in live:
-                self._rm(self._part(name))
+            if name != "zarr.json" and name not in live and "/" not in name \
+                    and name not in ("", ".", ".."):  # a listed entry of parts/
+                self._rm(f"{self.parts_dir}/{name}")
                 removed.append(f"{self.url}/parts/{name}")
         return removed
 

@@ -21,6 +21,7 @@ import collections
 import dataclasses
 import json
 import os
+import re
 import uuid
 import warnings
 from pathlib import Path
@@ -37,6 +38,7 @@ from gtcompile.store._keys import validate_key, validate_part_id
 from gtcompile.store._parts import (ZSTD_LEVEL, ChunkCodec, EncodedSample,
                                     PartMeta, PartMissing, assemble_part, check_provenance,
                                     check_version, encode_sample, now_iso)
+from gtcompile.store._safe import part_name
 from gtcompile.store._remote import HDF5_URL_MESSAGE, RemoteZarrBackend, parse_location
 from gtcompile.store._zarr import ZarrBackend
 from gtcompile.table import FORMAT_VERSION, ModeTable, TableParams
@@ -80,7 +82,59 @@ def _new_manifest(params: TableParams, generation: int) -> dict:
             "parts": {}, "samples": {}, "failures": {}}
 
 
-def _validate_state(state: Any, where, *, for_writing: bool = False) -> TableParams:
+_KEY_OK = re.compile(r"[^/\\\x00]+(?:/[^/\\\x00]+)*\Z")
+_KEY_DOTS = re.compile(r"(?:\A|/)\.\.?(?:/|\Z)")
+
+
+def _check_key(key, where, field: str) -> None:
+    """A key read from a store: the rules of :func:`validate_key` (a fast regular
+    expression for the common case, the function itself for the message)."""
+    if type(key) is str and _KEY_OK.match(key) and not _KEY_DOTS.search(key):
+        return
+    try:
+        validate_key(key)
+    except ValueError as e:
+        raise StoreCorruptError(f"store {where}: manifest field {field} holds an invalid "
+                                f"key ({e})") from None
+    raise StoreCorruptError(f"store {where}: manifest field {field} holds an invalid key "
+                            f"{key!r}")  # pragma: no cover (the two rules agree)
+
+
+def _check_manifest(state: dict, where) -> None:
+    """Everything of a manifest read from disk that names something: part names (they
+    become paths), keys (sources are looked up by them), ``[part, slot]`` entries
+    (indices), part entry sizes. A store may come from anywhere; nothing in it is
+    used before it passed these checks."""
+    parts = state["parts"]
+    for name, entry in parts.items():
+        part_name(name, f"store {where}", "manifest field parts")
+        if not isinstance(entry, dict):
+            raise StoreCorruptError(f"store {where}: manifest field parts[{name!r}] is not "
+                                    f"an object")
+        for f in ("n", "nbytes", "disk"):
+            v = entry.get(f, 0)
+            if type(v) is not int or v < 0:
+                raise StoreCorruptError(f"store {where}: manifest field parts[{name!r}].{f} "
+                                        f"is {v!r}, not a non-negative integer")
+        loc = entry.get("loc", "main")
+        if loc not in ("main", "side"):
+            raise StoreCorruptError(f"store {where}: manifest field parts[{name!r}].loc is "
+                                    f"{loc!r}, not 'main' or 'side'")
+    for key, v in state["samples"].items():
+        _check_key(key, where, "samples")
+        if (type(v) is not list or len(v) != 2 or type(v[0]) is not str
+                or type(v[1]) is not int or v[1] < 0):
+            raise StoreCorruptError(f"store {where}: manifest field samples[{key!r}] is "
+                                    f"{v!r}, not [part name, slot >= 0]")
+        if v[0] not in parts:
+            raise StoreCorruptError(f"store {where}: manifest field samples[{key!r}] names "
+                                    f"part {v[0]!r}, which manifest field parts does not list")
+    for key in state["failures"]:
+        _check_key(key, where, "failures")
+
+
+def _validate_state(state: Any, where, *, for_writing: bool = False,
+                    check: bool = True) -> TableParams:
     if not isinstance(state, dict) or state.get("format") != STORE_FORMAT:
         got = state.get("format") if isinstance(state, dict) else type(state).__name__
         raise StoreFormatError(f"{where} is not a gtcompile store (format {got!r})")
@@ -90,9 +144,12 @@ def _validate_state(state: Any, where, *, for_writing: bool = False) -> TablePar
         for field in ("parts", "samples", "failures"):
             if not isinstance(state[field], dict):
                 raise TypeError(f"{field} is not an object")
-        int(state["generation"])
+        if type(state["generation"]) is not int:
+            raise TypeError(f"generation is {state['generation']!r}, not an integer")
     except (KeyError, TypeError, ValueError) as e:
         raise StoreCorruptError(f"store {where}: its manifest is malformed ({e})") from None
+    if check:
+        _check_manifest(state, where)
     return params
 
 
@@ -234,8 +291,10 @@ class Store:
             raise
 
     # -------------------------------------------------------------- state
-    def _set_state(self, state: dict) -> None:
-        self._params = _validate_state(state, self._backend.path)
+    def _set_state(self, state: dict, *, check: bool = True) -> None:
+        """``check=False`` only for a state this writer made itself (its commits): one
+        read from disk is always checked (:func:`_check_manifest`)."""
+        self._params = _validate_state(state, self._backend.path, check=check)
         self._state = state
         self._sorted: list[str] | None = None
 
@@ -446,7 +505,14 @@ class Store:
                 samples = self._state["samples"]
                 for key in self.keys():
                     name, slot = samples[key]
-                    out[key] = _json_copy(self._meta(name).provenance[slot])
+                    meta = self._meta(name)
+                    if not slot < len(meta) or meta.keys[slot] != key:
+                        raise StoreCorruptError(
+                            f"store {self.path}: manifest field samples[{key!r}] is "
+                            f"[{name!r}, {slot}], but slot {slot} of part {name} "
+                            f"{'does not exist' if slot >= len(meta) else 'holds another key'}"
+                            f" (the part has {len(meta)} samples)")
+                    out[key] = _json_copy(meta.provenance[slot])
                 return out
             except PartMissing as e:
                 if self._writable or attempt == 2:
@@ -581,7 +647,9 @@ class StoreWriter(Store):
         try:
             if backend.exists():
                 state = backend.load_state()
-                stored = _validate_state(state, path, for_writing=True)
+                # the manifest's names are checked when the writer takes the state
+                # (Store.__init__); one being replaced is never used
+                stored = _validate_state(state, path, for_writing=True, check=False)
                 if overwrite:
                     state = _new_manifest(params or stored, int(state["generation"]) + 1)
                     backend.create(state, _dumps)
@@ -747,7 +815,7 @@ class StoreWriter(Store):
         state["updated"] = now
         state["gtcompile_version"] = _version()
         self._backend.commit(state, _dumps)
-        self._set_state(state)
+        self._set_state(state, check=False)
         for name in dead:
             self._drop_part(name)
         self._backend.remove_parts(dead)
@@ -893,7 +961,7 @@ class StoreWriter(Store):
             new = self._backend.finalize(self._state, _dumps)
             if new is not self._state:
                 self._reset_handles()
-                self._set_state(new)
+                self._set_state(new, check=False)
         finally:
             try:
                 super().close()

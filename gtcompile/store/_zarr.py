@@ -32,8 +32,10 @@ import numpy as np
 from gtcompile.errors import StoreError, StoreFormatError
 from gtcompile.store import _fsutil
 from gtcompile.store._codec import CorruptData
+from gtcompile.store import _safe
 from gtcompile.store._lock import WriteLock
-from gtcompile.store._parts import CHUNK_BYTES, PartMissing, read_ranges, zstd_decompressor
+from gtcompile.store._parts import (CHUNK_BYTES, MAX_CHUNK_BYTES, ZSTD_MAX_RATIO, PartMissing,
+                                    read_ranges, zstd_decompressor)
 
 __all__ = ["ZarrBackend"]
 
@@ -103,7 +105,13 @@ class ZarrPartReader:
 
     def __init__(self, path: Path, meta_json: dict):
         self.path = path
-        self.length = int(meta_json["shape"][0])
+        try:
+            self.length = int(meta_json["shape"][0])
+            if self.length < 0:
+                raise ValueError(self.length)
+        except (KeyError, IndexError, TypeError, ValueError):
+            raise CorruptData(f"{path}/zarr.json: field shape is "
+                              f"{meta_json.get('shape')!r}, not [bytes]") from None
         codecs = meta_json.get("codecs", [])
         self.fast = False
         try:
@@ -122,7 +130,13 @@ class ZarrPartReader:
                          and meta_json.get("chunk_key_encoding", {}).get("name") == "default")
             self.n_chunks = shard // self.chunk
         except (KeyError, IndexError, TypeError, ValueError, ZeroDivisionError):
-            self.chunk = CHUNK_BYTES
+            try:  # not sharded: zarr-python reads it, chunk by chunk
+                self.chunk = int(meta_json["chunk_grid"]["configuration"]["chunk_shape"][0])
+            except (KeyError, IndexError, TypeError, ValueError):
+                self.chunk = CHUNK_BYTES
+        if not 1 <= self.chunk <= MAX_CHUNK_BYTES:
+            raise CorruptData(f"{path}/zarr.json: field chunk_shape is {self.chunk} bytes "
+                              f"(readers take 1 to {MAX_CHUNK_BYTES})")
         sep = meta_json.get("chunk_key_encoding", {}).get("configuration", {}).get("separator", "/")
         self.shard_path = path / ("c" + sep + "0" if sep == "/" else "c.0")
         self._fd: int | None = None
@@ -132,11 +146,16 @@ class ZarrPartReader:
 
     # -- file access (a remote reader overrides these three) ---------------------
     def _open(self) -> int:
-        if self._fd is None:
+        if self._fd is None:  # no link followed from parts/ on (see _safe)
+            rel = self.shard_path.relative_to(self.path.parent).parts
             try:
-                self._fd = os.open(self.shard_path, os.O_RDONLY | os.O_CLOEXEC)
-            except FileNotFoundError:
+                self._fd = _safe.open_in(self.path.parent, rel)
+            except (FileNotFoundError, NotADirectoryError):
                 raise PartMissing(str(self.shard_path)) from None
+            except _safe.LinkError as e:
+                raise CorruptData(str(e)) from None
+            except StoreError as e:
+                raise CorruptData(str(e)) from None
         return self._fd
 
     def _size(self) -> int:
@@ -254,11 +273,42 @@ class ZarrPartReader:
         except Exception as e:
             raise CorruptData(f"{self.path}: {e}") from None
 
+    def _check_span(self, c0: int, c1: int) -> None:
+        """Before chunks ``c0:c1`` are allocated: each is in the shard index, present,
+        and their stored bytes can hold them (:data:`ZSTD_MAX_RATIO`)."""
+        offs, sizes, _breaks = self._runs()
+        if c1 > len(offs):
+            raise CorruptData(f"chunks {c0}:{c1} of {self.shard_path} are not in its index "
+                              f"of {len(offs)} chunks")
+        stored = 0
+        for i in range(c0, c1):
+            if offs[i] == _MAX_INT:
+                raise CorruptData(f"chunk {i} of {self.shard_path} is missing from its "
+                                  f"index (gtcompile writes every chunk)")
+            stored += sizes[i]
+        if (c1 - c0) * self.chunk > ZSTD_MAX_RATIO * stored:
+            raise CorruptData(f"chunks {c0}:{c1} of {self.shard_path}: {stored} stored bytes "
+                              f"cannot decompress to {(c1 - c0) * self.chunk}")
+
     def read(self, ranges, scratch=None):
         """One uint8 array per ``(start, stop)`` byte range of the part array: new
-        arrays, or with ``scratch`` (see :func:`read_ranges`) views of its buffer."""
-        span = self._span_fast if self.fast else self._span_zarr
-        return read_ranges(ranges, self.chunk, self.length, span, scratch)
+        arrays, or with ``scratch`` (see :func:`read_ranges`) views of its buffer.
+        Nothing is allocated before the shard index says the bytes are there."""
+        if self.fast:
+            return read_ranges(ranges, self.chunk, self.length, self._span_fast, scratch,
+                               self._check_span)
+        self._check_tree()
+        return read_ranges(ranges, self.chunk, self.length, self._span_zarr, scratch)
+
+    def _check_tree(self) -> None:
+        """(Before zarr-python reads a part.) No link anywhere in the part's folder."""
+        if self._zarr is not None:
+            return
+        _safe.check_no_link(self.path)
+        for root, dirs, files in os.walk(self.path):
+            for n in dirs + files:
+                if os.path.islink(os.path.join(root, n)):
+                    raise CorruptData(_safe._link_message(Path(root) / n))
 
     def close(self) -> None:
         fd, self._fd = self._fd, None
@@ -297,18 +347,33 @@ class ZarrBackend:
     def lock(self) -> WriteLock:
         return WriteLock(self.path / ".lock", self.path)
 
+    def check_links(self) -> None:
+        """Refuse a store whose own files or folders are symbolic links (naming the
+        link): nothing inside a store is followed (``docs/format.md``, trust model)."""
+        for p in (self.manifest_path, self.path / "zarr.json", self.parts_dir,
+                  self.parts_dir / "zarr.json", self.staging, self.path / ".lock"):
+            _safe.check_no_link(p)
+
+    def _part_dir(self, name: str) -> Path:
+        """``parts/<name>``: a part name writers make, inside the store."""
+        _safe.part_name(name, f"store {self.path}", "a part")
+        return _safe.child(self.path, self.parts_dir, name)
+
     def prepare(self) -> None:
         """(Before taking the lock.) Refuse a directory that is not a store (it is never
         touched) and create the store directory."""
         if not self.exists() and self.path.exists() and not self.is_empty_dir():
             self.load_state()  # raises
         self.path.mkdir(parents=True, exist_ok=True)
+        self.check_links()
 
     # -- state -----------------------------------------------------------------
     def load_state(self) -> dict:
+        if self.path.is_dir():
+            self.check_links()
         try:
-            raw = self.manifest_path.read_bytes()
-        except FileNotFoundError:
+            raw = _safe.read_in(self.path, ["manifest.json"])
+        except (FileNotFoundError, NotADirectoryError):
             if not self.path.exists():
                 raise StoreError(f"{self.path}: no such store") from None
             if not self.path.is_dir():
@@ -335,6 +400,7 @@ class ZarrBackend:
     def ensure_layout(self, manifest: dict, *, force: bool = False) -> None:
         """(Under the lock.) Create ``parts/`` and the group ``zarr.json`` files if they
         are missing (a writer killed right after the first manifest leaves none)."""
+        self.check_links()
         self.parts_dir.mkdir(exist_ok=True)
         root = self.path / "zarr.json"
         if force or not root.is_file():
@@ -362,9 +428,11 @@ class ZarrBackend:
             raise StoreError(f"{self.path}: not a gtcompile Zarr store (no parts/ directory)")
         if codec.kind != "zstd":
             raise ValueError(f"a Zarr part needs zstd chunks, got {codec!r}")
+        self.check_links()
+        final = self._part_dir(name)
         self.staging.mkdir(exist_ok=True)
-        tmp = self.staging / f"{name}.{uuid.uuid4().hex[:8]}"
-        final = self.parts_dir / name
+        _safe.check_no_link(self.staging)
+        tmp = _safe.child(self.path, self.staging, f"{name}.{uuid.uuid4().hex[:8]}")
         doc, shard, bare = part_files(chunks, meta, codec)
         try:
             (tmp / "c").mkdir(parents=True)
@@ -408,14 +476,25 @@ class ZarrBackend:
             reader.close()
 
     def part_exists(self, name: str, entry: dict | None = None) -> bool:
-        return (self.parts_dir / name / "zarr.json").is_file()
+        try:
+            os.close(_safe.open_in(self.parts_dir, [name, "zarr.json"]))
+        except (OSError, StoreError):
+            return False
+        return True
 
     def _part_json_path(self, name: str) -> str:
-        return str(self.parts_dir / name / "zarr.json")
+        return str(self._part_dir(name) / "zarr.json")
 
     def _read_bytes(self, path: str) -> bytes:
-        """A whole file of the store (a remote backend reads it from its file system)."""
-        return Path(path).read_bytes()
+        """A whole file of the store, no link followed (a remote backend reads it from
+        its file system)."""
+        rel = Path(path).relative_to(self.path).parts
+        try:
+            return _safe.read_in(self.path, rel)
+        except NotADirectoryError:
+            raise FileNotFoundError(path) from None
+        except StoreError as e:  # a link, or not a regular file
+            raise CorruptData(str(e)) from None
 
     def _part_json(self, name: str) -> dict:
         path = self._part_json_path(name)
@@ -442,28 +521,32 @@ class ZarrBackend:
 
     def part_reader(self, name: str, entry: dict) -> ZarrPartReader:
         doc = self._array_docs.get(name) or self._part_json(name)
-        return ZarrPartReader(self.parts_dir / name, doc)
+        return ZarrPartReader(self._part_dir(name), doc)
 
     def remove_parts(self, entries: dict) -> None:
+        self.check_links()
         for name in entries:
-            _fsutil.remove_path(self.parts_dir / name)
+            _safe.remove_entry(self.path, self._part_dir(name))
 
     def gc(self, manifest: dict) -> list[str]:
-        """(Under the lock.) Remove staging leftovers and parts no state refers to."""
+        """(Under the lock.) Remove staging leftovers and parts no state refers to
+        (entries of the store's own folders, found by listing them, never by a name
+        from the manifest; a link is removed itself, never followed)."""
+        self.check_links()
         removed = []
         if self.staging.is_dir():
             for p in self.staging.iterdir():
-                _fsutil.remove_path(p)
+                _safe.remove_entry(self.path, p)
                 removed.append(str(p))
         if self.parts_dir.is_dir():
             live = manifest["parts"]
             for p in self.parts_dir.iterdir():
-                if p.is_dir() and p.name not in live:
-                    _fsutil.remove_path(p)
+                if p.name not in live and (p.is_symlink() or p.is_dir()):
+                    _safe.remove_entry(self.path, p)
                     removed.append(str(p))
         for d in (self.path, self.parts_dir):
             for p in d.glob(".*.tmp-*"):
-                _fsutil.remove_path(p)
+                _safe.remove_entry(self.path, p)
                 removed.append(str(p))
         return removed
 
