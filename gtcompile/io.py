@@ -297,7 +297,7 @@ def _finite_or_nan(a: np.ndarray) -> np.ndarray:
     if flat is None:
         a[np.isinf(a)] = np.nan
         return a
-    step = 1 << 20
+    step = 1 << 16
     for i in range(0, flat.shape[0], step):
         blk = flat[i:i + step]
         blk[np.isinf(blk)] = np.nan  # NaN stays NaN; only the infinities change

@@ -29,16 +29,17 @@ from __future__ import annotations
 
 import json
 import os
+import time
 import uuid
 from pathlib import Path
 
 import numpy as np
 
-from gtcompile.errors import StoreError, StoreFormatError
-from gtcompile.store import _fsutil
+from gtcompile.errors import StoreCorruptError, StoreError, StoreFormatError
+from gtcompile.store import _fsutil, _safe
 from gtcompile.store._codec import CorruptData
 from gtcompile.store._lock import WriteLock
-from gtcompile.store._parts import CHUNK_BYTES, PartMissing, read_ranges
+from gtcompile.store._parts import CHUNK_BYTES, MAX_CHUNK_BYTES, PartMissing, read_ranges
 from gtcompile.store._zarr import ZarrPartReader
 
 __all__ = ["Hdf5Backend"]
@@ -63,6 +64,37 @@ def _open_ro(path: Path):
         if not path.exists():
             raise FileNotFoundError(str(path)) from None
         raise StoreFormatError(f"{path} is not a readable HDF5 file ({e})") from None
+
+
+def _node(group, name: str, where: str, *, dataset: bool):
+    """``group[name]`` if it is a hard link (never an external or soft link, which
+    would lead out of the file) to a dataset (``dataset``) or a group; a dataset must
+    keep its bytes in the file (no external storage, not virtual). ``KeyError`` if
+    missing; :class:`CorruptData` naming ``where`` otherwise."""
+    h5py = _h5py()
+    link = group.get(name, getlink=True)
+    if link is None:
+        raise KeyError(name)
+    if not isinstance(link, h5py.HardLink):
+        kind = type(link).__name__
+        target = getattr(link, "filename", None)
+        to = f" to {target}:{link.path}" if target else f" to {getattr(link, 'path', '?')}"
+        raise CorruptData(f"{where}/{name} is an HDF5 {kind}{to}; gtcompile follows no "
+                          f"links out of a store")
+    node = group[name]
+    if dataset:
+        if not isinstance(node, h5py.Dataset):
+            raise CorruptData(f"{where}/{name} is not a dataset")
+        if node.external is not None:
+            raise CorruptData(f"{where}/{name} keeps its data in external files "
+                              f"({', '.join(str(e[0]) for e in node.external)}); gtcompile "
+                              f"reads only bytes inside the store")
+        if node.is_virtual:
+            raise CorruptData(f"{where}/{name} is a virtual dataset (data mapped from "
+                              f"other files); gtcompile reads only bytes inside the store")
+    elif not isinstance(node, h5py.Group):
+        raise CorruptData(f"{where}/{name} is not a group")
+    return node
 
 
 def _json_dataset(group, name: str, payload: bytes):
@@ -92,8 +124,18 @@ class Hdf5PartReader:
         self.dset = dset
         self.where = where
         self._owner = owner  # a sidecar file this reader opened (closed with it)
+        if dset.ndim != 1 or dset.dtype != np.uint8:
+            raise CorruptData(f"{where}/data is {dset.dtype} of shape {dset.shape}, not "
+                              f"1-D uint8")
         self.length = int(dset.shape[0])
         self.chunk = int(dset.chunks[0]) if dset.chunks else CHUNK_BYTES
+        if not 1 <= self.chunk <= MAX_CHUNK_BYTES:
+            raise CorruptData(f"{where}/data has chunks of {self.chunk} bytes (readers take "
+                              f"1 to {MAX_CHUNK_BYTES})")
+        stored = dset.id.get_storage_size()
+        if self.length > 1100 * stored + self.chunk:  # deflate expands ~1032:1 at most
+            raise CorruptData(f"{where}/data claims {self.length} bytes, but only "
+                              f"{stored} are stored")
 
     def _span(self, c0: int, c1: int) -> np.ndarray:
         try:
@@ -116,18 +158,35 @@ class Hdf5FramePartReader(ZarrPartReader):
     reader's fast path), with none of HDF5's per-selection cost."""
 
     def __init__(self, group, where: str, owner=None):  # noqa: D107 (no super().__init__)
-        data = group["data"]
+        field = "data"
         try:
+            data = _node(group, "data", where, dataset=True)
+            field = "data.attrs chunk_bytes"
             self.chunk = int(data.attrs["chunk_bytes"])
+            if not 1 <= self.chunk <= MAX_CHUNK_BYTES:
+                raise ValueError(f"{self.chunk} bytes (readers take 1 to {MAX_CHUNK_BYTES})")
+            field = "data.attrs length"
             self.length = int(data.attrs["length"])
-            index = np.asarray(group["index"][()], dtype="<u8")
-        except (KeyError, ValueError, TypeError, OSError) as e:
-            raise CorruptData(f"{where}: frame part attributes cannot be read ({e})") from None
-        self.n_chunks = -(-self.length // self.chunk) if self.chunk > 0 else -1
+            if self.length < 0:
+                raise ValueError(self.length)
+            field = "index"
+            idx = _node(group, "index", where, dataset=True)
+            self.n_chunks = -(-self.length // self.chunk)
+            # the index is read only once its size is known to fit the claim
+            if idx.shape != (self.n_chunks, 2) or idx.dtype.kind not in "iu":
+                raise ValueError(f"shape {idx.shape} of {idx.dtype}, {self.length} bytes in "
+                                 f"chunks of {self.chunk} need ({self.n_chunks}, 2)")
+            index = np.asarray(idx[()], dtype="<u8")
+            if data.ndim != 1 or data.dtype != np.uint8:
+                raise ValueError(f"data is {data.dtype} of shape {data.shape}, not 1-D uint8")
+        except KeyError as e:
+            raise CorruptData(f"{where}: field {field} is missing ({e})") from None
+        except (ValueError, TypeError, OSError) as e:
+            raise CorruptData(f"{where}: field {field} is malformed ({e})") from None
         self._nbytes = int(data.shape[0])
-        if (self.chunk < 1 or index.shape != (self.n_chunks, 2)
-                or np.any(index[:, 0] + index[:, 1] > self._nbytes)):
-            raise CorruptData(f"{where}: the frame index does not match the data")
+        if np.any(index[:, 0] + index[:, 1] > self._nbytes) or np.any(index[:, 0] >= 2 ** 62):
+            raise CorruptData(f"{where}: field index points past the {self._nbytes} bytes "
+                              f"of data")
         self._base = data.id.get_offset() if self._nbytes else 0
         if self._base is None:
             raise CorruptData(f"{where}: its data are not stored contiguously")
@@ -141,6 +200,9 @@ class Hdf5FramePartReader(ZarrPartReader):
         self._run_lists = None
         self._zarr = None
         self._owner = owner
+
+    def _check_tree(self) -> None:
+        pass
 
     def _open(self) -> int:
         if self._fd is None:
@@ -200,6 +262,17 @@ class Hdf5Backend:
         return WriteLock(self.path.with_name(self.path.name + ".lock"), self.path,
                          remove_on_release=True)
 
+    def check_links(self) -> None:
+        """Refuse a sidecar (or its manifest) that is a symbolic link, naming it."""
+        _safe.check_no_link(self.side)
+        _safe.check_no_link(self.side_manifest)
+
+    def _side_part(self, name: str) -> Path:
+        """``store.h5.parts/<name>.h5`` for a part name writers make, inside the
+        sidecar."""
+        _safe.part_name(name, f"store {self.path}", "a sidecar part")
+        return _safe.child(self.side, self.side, f"{name}.h5")
+
     # -- state -----------------------------------------------------------------
     def _close_main(self) -> None:
         main, self._main = self._main, None
@@ -227,27 +300,52 @@ class Hdf5Backend:
                     raise StoreFormatError(f"{self.path} is an HDF5 file but not a "
                                            f"gtcompile store")
                 try:
-                    main_state = _read_json_dataset(main["manifest"])
+                    main_state = _read_json_dataset(_node(main, "manifest", str(self.path),
+                                                          dataset=True))
+                except CorruptData as e:
+                    raise StoreCorruptError(f"store {e}") from None
                 except (KeyError, ValueError, OSError) as e:
                     raise StoreFormatError(f"{self.path}: its /manifest cannot be read "
                                            f"({e})") from None
-                gen = int(main_state.get("generation", 0))
+                gen = main_state.get("generation", 0) if isinstance(main_state, dict) else None
+                if type(gen) is not int:
+                    raise StoreCorruptError(f"store {self.path}: field generation of its "
+                                            f"/manifest is {gen!r}, not an integer")
             side_state = None
+            self.check_links()
             try:
-                side_state = json.loads(self.side_manifest.read_bytes())
-            except FileNotFoundError:
+                side_state = json.loads(_safe.read_in(self.side, ["manifest.json"]))
+            except (FileNotFoundError, NotADirectoryError):
                 pass
             except ValueError as e:
                 raise StoreFormatError(f"{self.side_manifest} is not valid JSON ({e})") from None
-            base = None if side_state is None else int(side_state.get("base_generation", -1))
-            if base is not None and base > gen:
-                continue  # the .h5 was replaced after we opened it
+            base = None
+            if side_state is not None:
+                base = side_state.get("base_generation", -1) \
+                    if isinstance(side_state, dict) else None
+                if type(base) is not int:
+                    raise StoreCorruptError(f"store {self.path}: field base_generation of "
+                                            f"{self.side_manifest} is {base!r}, not an integer")
             try:
                 now = os.stat(self.path).st_ino
             except FileNotFoundError:
                 now = None
             if now != ino:
-                continue
+                continue  # the .h5 was replaced after we opened it: look again
+            if base is not None and base > gen:
+                # the .h5 is still the one we opened, yet the sidecar extends a newer
+                # one: not a consolidation under way (that replaces the .h5 before any
+                # sidecar names its generation), so look once more, then say so
+                if _attempt < 2:
+                    time.sleep(0.05)
+                    continue
+                raise StoreCorruptError(
+                    f"store {self.path}: its sidecar {self.side_manifest} extends generation "
+                    f"{base}, but {self.path} is generation {gen} (the .h5 is older than the "
+                    f"sidecar: restored from a backup, or copied without its newest "
+                    f"version); to open the store as {self.path} has it, move {self.side} "
+                    f"away (its newer commits are then lost), or put back the .h5 of "
+                    f"generation {base}")
             if base == gen:
                 self._from_side = True
                 state = side_state
@@ -268,7 +366,7 @@ class Hdf5Backend:
         self.path.parent.mkdir(parents=True, exist_ok=True)
         tmp = _fsutil.tmp_name(self.path)
         try:
-            with h5py.File(tmp, "w", locking=False) as out:
+            with h5py.File(tmp, "x", locking=False) as out:
                 out.attrs["gtcompile_format"] = STORE_FORMAT
                 out.attrs["format_version"] = manifest["format_version"]
                 out.attrs["generation"] = int(manifest["generation"])
@@ -299,9 +397,10 @@ class Hdf5Backend:
     def _drop_sidecar(self, names) -> None:
         """Remove the sidecar manifest, then the given part files (then the directory
         if nothing else is left in it)."""
-        _fsutil.remove_path(self.side_manifest)
+        self.check_links()
+        _safe.remove_entry(self.side, self.side_manifest)
         for name in names:
-            _fsutil.remove_path(self.side / f"{name}.h5")
+            _safe.remove_entry(self.side, self._side_part(name))
         try:
             self.side.rmdir()
         except OSError:
@@ -327,6 +426,7 @@ class Hdf5Backend:
 
     def commit(self, manifest: dict, dumps) -> None:
         self.side.mkdir(exist_ok=True)
+        self.check_links()
         side = dict(manifest, base_generation=self._main_gen)
         _fsutil.atomic_write_bytes(self.side_manifest, dumps(side))
         self._from_side = True
@@ -354,12 +454,13 @@ class Hdf5Backend:
         if codec.kind != "zstd":
             raise ValueError(f"an HDF5 part needs zstd chunks, got {codec!r}")
         self.side.mkdir(exist_ok=True)
-        final = self.side / f"{name}.h5"
-        tmp = self.side / f".tmp-{name}-{uuid.uuid4().hex[:8]}.h5"
+        self.check_links()
+        final = self._side_part(name)
+        tmp = _safe.child(self.side, self.side, f".tmp-{name}-{uuid.uuid4().hex[:8]}.h5")
         sizes = np.array([len(c) for c in chunks], dtype="<u8")
         index = np.stack([np.cumsum(sizes) - sizes, sizes], axis=1).astype("<u8")
         try:
-            with h5py.File(tmp, "w", locking=False) as f:
+            with h5py.File(tmp, "x", locking=False) as f:  # a new file, never a link's target
                 g = f.create_group(f"parts/{name}")
                 d = g.create_dataset("data", data=np.frombuffer(b"".join(chunks), np.uint8))
                 d.attrs["codec"] = "zstd"
@@ -387,8 +488,10 @@ class Hdf5Backend:
         the same chunk size), else None (the caller decodes and re-encodes)."""
         g, f = self._open_group(name, entry)
         try:
-            d = g["data"]
+            where = f"{g.file.filename}:/parts/{name}"
+            d = _node(g, "data", where, dataset=True)
             if "index" in g:  # zstd frames
+                _node(g, "index", where, dataset=True)
                 if codec.kind != "zstd" or int(d.attrs.get("chunk_bytes", -1)) != codec.chunk:
                     return None
                 index = np.asarray(g["index"][()], dtype=np.int64)
@@ -413,24 +516,43 @@ class Hdf5Backend:
                 f.close()
 
     def _open_group(self, name: str, entry: dict):
-        """``(group /parts/<name>, file to close or None)`` of a part."""
+        """``(group /parts/<name>, file to close or None)`` of a part: hard links only
+        (an HDF5 external link would read another file), a sidecar part file that is
+        no symbolic link."""
+        _safe.part_name(name, f"store {self.path}", "a part")
         if entry.get("loc", "main") == "main":
             if self._main is None:
                 raise PartMissing(f"{self.path} (part {name})")
             try:
-                return self._main[f"parts/{name}"], None
+                parts = _node(self._main, "parts", f"{self.path}:", dataset=False)
+                return _node(parts, name, f"{self.path}:/parts", dataset=False), None
             except KeyError:
                 raise PartMissing(f"{self.path}:/parts/{name}") from None
-        path = self.side / f"{name}.h5"
+        self.check_links()
+        path = self._side_part(name)
+        try:
+            st = os.lstat(path)
+        except FileNotFoundError:
+            raise PartMissing(str(path)) from None
+        if not os.path.isfile(path) or os.path.islink(path):
+            raise CorruptData(_safe._link_message(path) if os.path.islink(path)
+                              else f"{path} is not a regular file")
         try:
             f = _open_ro(path)
         except FileNotFoundError:
             raise PartMissing(str(path)) from None
         try:
-            return f[f"parts/{name}"], f
+            fst = os.fstat(f.id.get_vfd_handle())
+            if (fst.st_ino, fst.st_dev) != (st.st_ino, st.st_dev):
+                raise CorruptData(f"{path} changed while being opened")
+            parts = _node(f, "parts", f"{path}:", dataset=False)
+            return _node(parts, name, f"{path}:/parts", dataset=False), f
         except KeyError:
             f.close()
             raise CorruptData(f"{path} has no /parts/{name}") from None
+        except BaseException:
+            f.close()
+            raise
 
     def part_exists(self, name: str, entry: dict | None = None) -> bool:
         try:
@@ -444,7 +566,8 @@ class Hdf5Backend:
     def part_meta(self, name: str, entry: dict) -> dict:
         g, f = self._open_group(name, entry)
         try:
-            return _read_json_dataset(g["meta"])
+            return _read_json_dataset(_node(g, "meta", f"{g.file.filename}:/parts/{name}",
+                                            dataset=True))
         except (KeyError, ValueError, OSError) as e:
             raise CorruptData(f"{g.file.filename}:/parts/{name}: part metadata cannot be "
                               f"read ({e})") from None
@@ -454,13 +577,19 @@ class Hdf5Backend:
 
     def part_reader(self, name: str, entry: dict) -> Hdf5PartReader:
         g, f = self._open_group(name, entry)
+        where = f"{g.file.filename}:/parts/{name}"
         try:
-            dset = g["data"]
+            dset = _node(g, "data", where, dataset=True)
+            if "index" not in g:
+                return Hdf5PartReader(dset, where, owner=f)
         except KeyError:
             if f is not None:
                 f.close()
             raise CorruptData(f"{g.file.filename}:/parts/{name} has no data") from None
-        where = f"{g.file.filename}:/parts/{name}"
+        except BaseException:
+            if f is not None:
+                f.close()
+            raise
         if "index" in g:
             try:
                 return Hdf5FramePartReader(g, where, owner=f)
@@ -471,17 +600,19 @@ class Hdf5Backend:
         return Hdf5PartReader(dset, where, owner=f)
 
     def remove_parts(self, entries: dict) -> None:
+        self.check_links()
         for name, entry in entries.items():
             if entry.get("loc") == "side":
-                _fsutil.remove_path(self.side / f"{name}.h5")
+                _safe.remove_entry(self.side, self._side_part(name))
 
     def gc(self, manifest: dict) -> list[str]:
         """(Under the lock.) Remove temporary files, a stale sidecar manifest and sidecar
         parts no state refers to."""
         removed = []
         for p in self.path.parent.glob(f".{self.path.name}.tmp-*"):
-            _fsutil.remove_path(p)
+            _safe.remove_entry(self.path.parent, p)
             removed.append(str(p))
+        self.check_links()
         if not self.side.is_dir():
             return removed
         live = {n for n, e in manifest["parts"].items() if e.get("loc") == "side"}
@@ -491,7 +622,7 @@ class Hdf5Backend:
                     continue
             elif p.suffix == ".h5" and not p.name.startswith(".") and p.stem in live:
                 continue
-            _fsutil.remove_path(p)
+            _safe.remove_entry(self.side, p)
             removed.append(str(p))
         try:
             self.side.rmdir()

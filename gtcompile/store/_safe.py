@@ -44,6 +44,8 @@ _NOFOLLOW = getattr(os, "O_NOFOLLOW", 0)
 _DIRECTORY = getattr(os, "O_DIRECTORY", 0)
 _CLOEXEC = getattr(os, "O_CLOEXEC", 0)
 _NONBLOCK = getattr(os, "O_NONBLOCK", 0)
+#: shutil.rmtree follows no link inside the tree it removes (fd-based on Linux)
+_RMTREE_SAFE = getattr(shutil.rmtree, "avoids_symlink_attacks", False)
 
 
 class LinkError(StoreError):
@@ -183,7 +185,7 @@ def remove_entry(root, path) -> None:
     except FileNotFoundError:
         return
     if stat.S_ISDIR(st.st_mode):
-        if not shutil.rmtree.avoids_symlink_attacks:  # pragma: no cover (not Linux)
+        if not _RMTREE_SAFE:  # pragma: no cover (not Linux)
             raise StoreError(f"cannot remove {path} safely on this platform")
         shutil.rmtree(path, ignore_errors=True)
         if os.path.lexists(path):  # something really could not be removed: say what

@@ -137,6 +137,15 @@ class ZarrPartReader:
         if not 1 <= self.chunk <= MAX_CHUNK_BYTES:
             raise CorruptData(f"{path}/zarr.json: field chunk_shape is {self.chunk} bytes "
                               f"(readers take 1 to {MAX_CHUNK_BYTES})")
+        try:
+            grid = int(meta_json["chunk_grid"]["configuration"]["chunk_shape"][0])
+        except (KeyError, IndexError, TypeError, ValueError):
+            raise CorruptData(f"{path}/zarr.json: field chunk_grid is malformed") from None
+        # a shard (or chunk) larger than the array holds nothing but would size every
+        # index and buffer a reader makes for it
+        if not 1 <= grid <= -(-max(self.length, 1) // self.chunk) * self.chunk:
+            raise CorruptData(f"{path}/zarr.json: field chunk_grid.chunk_shape is {grid} "
+                              f"bytes, larger than the array's {self.length}")
         sep = meta_json.get("chunk_key_encoding", {}).get("configuration", {}).get("separator", "/")
         self.shard_path = path / ("c" + sep + "0" if sep == "/" else "c.0")
         self._fd: int | None = None
