@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import operator
 from typing import Any, Mapping
 
 import numpy as np
@@ -262,8 +263,13 @@ class ModeTable:
         full-image window, which the crop keeps.
         """
         H, W = self.shape
-        y0, y1 = max(0, int(y0)), min(H, int(y1))
-        x0, x1 = max(0, int(x0)), min(W, int(x1))
+        try:  # integers only: a crop of 0.5 is a mistake, not a row
+            y0, y1, x0, x1 = (operator.index(v) for v in (y0, y1, x0, x1))
+        except TypeError:
+            raise ValueError(f"crop must be integers, got ({y0!r}, {y1!r}, {x0!r}, "
+                             f"{x1!r})") from None
+        y0, y1 = max(0, y0), min(H, y1)
+        x0, x1 = max(0, x0), min(W, x1)
         if y1 < y0 or x1 < x0:
             raise ValueError(f"empty or inverted crop ({y0}, {y1}, {x0}, {x1})")
         rows = np.arange(y0, y1, dtype=np.int64)

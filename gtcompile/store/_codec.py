@@ -48,6 +48,7 @@ disparity=d)``) puts the ground truth back.
 from __future__ import annotations
 
 import hashlib
+import operator
 from typing import Callable, NamedTuple, Sequence
 
 import numpy as np
@@ -201,10 +202,10 @@ def field_bytes(segment: np.ndarray, meta: SampleMeta) -> dict:
 def _clip_crop(crop, H: int, W: int):
     if crop is None:
         return 0, H, 0, W
-    try:
-        y0, y1, x0, x1 = (int(v) for v in crop)
+    try:  # integers only: a crop of 0.5 is a mistake, not a row
+        y0, y1, x0, x1 = (operator.index(v) for v in crop)
     except (TypeError, ValueError):
-        raise ValueError(f"crop must be (y0, y1, x0, x1), got {crop!r}") from None
+        raise ValueError(f"crop must be (y0, y1, x0, x1) of integers, got {crop!r}") from None
     y0, y1 = max(0, y0), min(H, y1)
     x0, x1 = max(0, x0), min(W, x1)
     if y1 < y0 or x1 < x0:

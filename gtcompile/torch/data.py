@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import operator
 import os
 from pathlib import Path
 from typing import Any, Callable, Sequence
@@ -132,10 +133,11 @@ def _resize_image(img: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
 def _pair(value, who: str) -> tuple[int, int] | None:
     if value is None:
         return None
-    try:
-        h, w = (int(v) for v in value)
+    try:  # integers only (numpy ones too): a crop of 287.5 rows is a mistake
+        h, w = (operator.index(v) for v in value)
     except (TypeError, ValueError):
-        raise DatasetOptionError(f"{who} must be (height, width) or None, got {value!r}") from None
+        raise DatasetOptionError(f"{who} must be (height, width) of integers or None, "
+                                 f"got {value!r}") from None
     if h < 1 or w < 1:
         raise DatasetOptionError(f"{who} must be positive (height, width), got {value!r}")
     return h, w
@@ -256,8 +258,8 @@ class StereoModesDataset(torch.utils.data.Dataset):
         ``DataLoader``; reproducible with ``torch.manual_seed`` or the loader's
         ``generator``). An int: item ``i`` of epoch ``e`` uses
         ``numpy.random.default_rng([seed, e, i])``, whatever the worker count;
-        :meth:`set_epoch` sets ``e`` (call it before each epoch; with
-        ``persistent_workers=True`` the workers keep the epoch they started with).
+        :meth:`set_epoch` sets ``e`` (call it before each epoch; the loader's
+        workers see it, persistent ones included).
     on_the_fly : bool
         Compute tables in the worker even when a store is given (with the store's
         parameters unless ``params`` is given).
@@ -339,7 +341,9 @@ class StereoModesDataset(torch.utils.data.Dataset):
         if seed is not None and (isinstance(seed, bool) or not isinstance(seed, (int, np.integer))):
             raise DatasetOptionError(f"seed must be an int or None, got {seed!r}")
         self.seed = None if seed is None else int(seed)
-        self.epoch = 0
+        # the epoch lives in shared memory: DataLoader workers (forked or spawned,
+        # persistent or not) hold this same tensor, so set_epoch reaches them
+        self._epoch = torch.zeros((), dtype=torch.int64).share_memory_()
         if image_transform is not None and not callable(image_transform):
             raise DatasetOptionError(f"image_transform must be callable, got {image_transform!r}")
         self.image_transform = image_transform
@@ -486,9 +490,22 @@ class StereoModesDataset(torch.utils.data.Dataset):
     def __len__(self) -> int:
         return len(self.samples)
 
+    @property
+    def epoch(self) -> int:
+        """The epoch mixed into the draws when ``seed`` is set (:meth:`set_epoch`)."""
+        return int(self._epoch)
+
+    @epoch.setter
+    def epoch(self, value: int) -> None:
+        self.set_epoch(value)
+
     def set_epoch(self, epoch: int) -> None:
-        """Epoch number mixed into the draws when ``seed`` is set."""
-        self.epoch = int(epoch)
+        """Epoch number mixed into the draws when ``seed`` is set. Call it before each
+        epoch's ``iter(loader)``: the workers of a ``DataLoader`` see it too, those of
+        ``persistent_workers=True`` included (the value is in shared memory)."""
+        if isinstance(epoch, bool) or not isinstance(epoch, (int, np.integer)):
+            raise DatasetOptionError(f"epoch must be an int, got {epoch!r}")
+        self._epoch.fill_(int(epoch))
 
     def _draws(self, index: int) -> np.ndarray:
         """Four uniforms in [0, 1): flip, scale, crop y, crop x."""
