@@ -7,6 +7,7 @@ stores are opened read-only.
 from __future__ import annotations
 
 import collections
+import hashlib
 import dataclasses
 import os
 import time
@@ -16,6 +17,7 @@ import numpy as np
 
 from gtcompile.errors import GtcompileError, StoreCorruptError, StoreError
 from gtcompile.progress import format_bytes
+from gtcompile.store._keys import validate_key
 from gtcompile.table import ModeTable, TableParams, mode_weights
 
 __all__ = ["store_info", "format_info", "verify_store", "VerifyReport", "format_verify",
@@ -73,6 +75,11 @@ def _sample_from_provenance(key: str, prov: dict, root):
 
     fields = dict(prov.get("sample") or {})
     source = prov.get("source") or key
+    try:  # a path under the root, never one a hostile store picks
+        validate_key(source)
+    except ValueError as e:
+        raise StoreCorruptError(f"sample {key!r}: the store's provenance field source is "
+                                f"not a path under the root ({e})") from None
     remote, where = _fs.split_root(root)
     if remote:  # a root at a URL: the sample's path is the URL ROOT/<source>
         root, path = where, _fs.join(where, source)
@@ -281,6 +288,12 @@ def verify_store(path, *, sources=None, recluster: int = 3) -> VerifyReport:
                 if not p:
                     continue
                 rel = p.get("source") or k
+                try:  # the store's provenance names a file *under* the root, or nothing
+                    validate_key(rel)
+                except ValueError as e:
+                    rep.problems.append(f"{k}: the store's provenance field source is not a "
+                                        f"path under the root ({e}); not read")
+                    continue
                 src = _fs.join(root, rel) if remote else os.path.join(root, rel)
                 rep.sources_checked += 1
                 try:
@@ -297,7 +310,7 @@ def verify_store(path, *, sources=None, recluster: int = 3) -> VerifyReport:
                 if _fs.same_stamp(p, stamp):
                     continue
                 try:
-                    same = _fs.source_sha256(src) == p.get("sha256")
+                    same = _source_sha256(src, remote) == p.get("sha256")
                 except OSError as e:
                     rep.problems.append(f"{k}: cannot read source {src} ({e.strerror or e})")
                     continue
@@ -325,6 +338,26 @@ def verify_store(path, *, sources=None, recluster: int = 3) -> VerifyReport:
         _close(store)
     rep.elapsed = time.perf_counter() - t0
     return rep
+
+
+def _source_sha256(src: str, remote: bool) -> str:
+    """sha256 of a source: a local one only if it is a regular file (after following
+    links, as dataset trees do), opened non-blocking, so that a FIFO or a device in
+    its place is reported instead of hanging ``verify --sources``."""
+    from gtcompile import _fs
+
+    if remote:
+        return _fs.source_sha256(src)
+    from gtcompile.io import open_regular
+
+    h = hashlib.sha256()
+    with open(open_regular(src), "rb") as f:
+        while True:
+            chunk = f.read(1 << 20)
+            if not chunk:
+                break
+            h.update(chunk)
+    return h.hexdigest()
 
 
 def _tables_equal(a: ModeTable, b: ModeTable) -> bool:
