@@ -1,0 +1,152 @@
+"""A hostile-store kit: every bad store of ``tests/test_untrusted.py`` is made from a
+good one (built by ``gtcompile build`` from a fake SceneFlow tree) by one edit, the
+way someone else's store could arrive: a manifest naming paths, links in or beside
+the store, HDF5 links and external storage, metadata whose sizes lie.
+
+The edits go through plain JSON / h5py / os calls, never through gtcompile's store
+code (which is what is being tested).
+"""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+SUFFIX = {"zarr": ".zarr", "hdf5": ".h5"}
+
+
+def copy_store(src: Path, dst: Path) -> Path:
+    """A copy of the (closed, consolidated) store ``src`` at ``dst``."""
+    src, dst = Path(src), Path(dst)
+    if src.is_dir():
+        shutil.copytree(src, dst, symlinks=True)
+    else:
+        shutil.copy2(src, dst)
+    return dst
+
+
+def is_zarr(store: Path) -> bool:
+    return Path(store).is_dir()
+
+
+def _sidecar(store: Path) -> Path:
+    return store.with_name(store.name + ".parts")
+
+
+def _h5_state(store: Path) -> dict:
+    with h5py.File(store, "r") as f:
+        return json.loads(np.asarray(f["manifest"][()]).tobytes())
+
+
+def manifest(store: Path) -> dict:
+    """The committed state as the store's files hold it."""
+    store = Path(store)
+    if is_zarr(store):
+        return json.loads((store / "manifest.json").read_text())
+    side = _sidecar(store) / "manifest.json"
+    if side.is_file():
+        return json.loads(side.read_text())
+    return _h5_state(store)
+
+
+def set_manifest(store: Path, state: dict) -> None:
+    """Make ``state`` the store's committed state. HDF5: as a sidecar manifest extending
+    the ``.h5`` (what a writer killed mid-build leaves), which readers take as the
+    state, with its parts ``"loc": "side"`` where the edit says so."""
+    store = Path(store)
+    if is_zarr(store):
+        (store / "manifest.json").write_text(json.dumps(state))
+        return
+    state = dict(state)
+    state["base_generation"] = _h5_state(store)["generation"]
+    _sidecar(store).mkdir(exist_ok=True)
+    (_sidecar(store) / "manifest.json").write_text(json.dumps(state))
+
+
+def edit_manifest(store: Path, fn) -> dict:
+    """``fn(state)`` edits the state in place; it is written back (see
+    :func:`set_manifest`)."""
+    state = manifest(store)
+    fn(state)
+    set_manifest(store, state)
+    return state
+
+
+def part_names(store: Path) -> list[str]:
+    return sorted(manifest(store)["parts"])
+
+
+def first_part(store: Path) -> str:
+    return part_names(store)[0]
+
+
+def edit_part_json(store: Path, name: str, fn) -> None:
+    """Zarr: ``fn(doc)`` edits ``parts/<name>/zarr.json`` (the array document, part
+    metadata in ``attributes.gtcompile_part``) in place."""
+    p = Path(store) / "parts" / name / "zarr.json"
+    doc = json.loads(p.read_text())
+    fn(doc)
+    p.write_text(json.dumps(doc))
+
+
+def h5_part_to_external_link(store: Path, name: str, target: Path) -> None:
+    """HDF5: ``/parts/<name>`` becomes an ExternalLink to the same group in ``target``
+    (a copy of the part in a file outside the store)."""
+    with h5py.File(store, "r") as f, h5py.File(target, "w") as out:
+        out.create_group("parts")
+        f.copy(f[f"parts/{name}"], out["parts"], name=name)
+    with h5py.File(store, "a") as f:
+        del f[f"parts/{name}"]
+        f[f"parts/{name}"] = h5py.ExternalLink(str(target), f"/parts/{name}")
+
+
+def h5_part_data_to_external_storage(store: Path, name: str, victim: Path) -> None:
+    """HDF5: ``/parts/<name>/data`` becomes a dataset whose bytes live in ``victim``
+    (HDF5 external storage), with the part's own attributes."""
+    with h5py.File(store, "a") as f:
+        g = f[f"parts/{name}"]
+        old = g["data"]
+        attrs = dict(old.attrs)
+        raw = np.asarray(old[()])
+        del g["data"]
+    Path(victim).write_bytes(raw.tobytes())
+    with h5py.File(store, "a") as f:
+        g = f[f"parts/{name}"]
+        d = g.create_dataset("data", shape=raw.shape, dtype=np.uint8,
+                             external=[(str(victim), 0, raw.nbytes)])
+        for k, v in attrs.items():
+            d.attrs[k] = v
+
+
+def plant_link(link: Path, target: Path) -> None:
+    """Replace ``link`` (file or folder, if present) by a symbolic link to ``target``."""
+    link = Path(link)
+    if link.is_dir() and not link.is_symlink():
+        shutil.rmtree(link)
+    elif link.exists() or link.is_symlink():
+        link.unlink()
+    os.symlink(target, link)
+
+
+def victim_dir(path: Path) -> Path:
+    """A folder outside every store, with content to lose: ``a.txt``, ``sub/b.txt``."""
+    path = Path(path)
+    (path / "sub").mkdir(parents=True)
+    (path / "a.txt").write_text("precious")
+    (path / "sub" / "b.txt").write_text("precious too")
+    return path
+
+
+def victim_intact(path: Path) -> bool:
+    path = Path(path)
+    return ((path / "a.txt").read_text() == "precious"
+            and (path / "sub" / "b.txt").read_text() == "precious too")
+
+
+def key_in_part(store: Path, name: str) -> str:
+    """A key the manifest maps to part ``name``."""
+    return sorted(k for k, v in manifest(store)["samples"].items() if v[0] == name)[0]
