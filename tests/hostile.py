@@ -106,20 +106,24 @@ def h5_part_to_external_link(store: Path, name: str, target: Path) -> None:
 
 def h5_part_data_to_external_storage(store: Path, name: str, victim: Path) -> None:
     """HDF5: ``/parts/<name>/data`` becomes a dataset whose bytes live in ``victim``
-    (HDF5 external storage), with the part's own attributes."""
+    (HDF5 external storage): the part's uncompressed bytes, written to ``victim``, in
+    the layout of early writers (a plain byte dataset, no frame index), so that a
+    reader following the external storage would read the part back from the file
+    outside the store."""
+    import zstandard
+
     with h5py.File(store, "a") as f:
         g = f[f"parts/{name}"]
-        old = g["data"]
-        attrs = dict(old.attrs)
-        raw = np.asarray(old[()])
-        del g["data"]
-    Path(victim).write_bytes(raw.tobytes())
+        frames = np.asarray(g["data"][()]).tobytes()
+        index = np.asarray(g["index"][()])
+        length = int(g["data"].attrs["length"])
+        dctx = zstandard.ZstdDecompressor()
+        raw = b"".join(dctx.decompress(frames[int(o):int(o + n)]) for o, n in index)[:length]
+        del g["data"], g["index"]
+    Path(victim).write_bytes(raw)
     with h5py.File(store, "a") as f:
-        g = f[f"parts/{name}"]
-        d = g.create_dataset("data", shape=raw.shape, dtype=np.uint8,
-                             external=[(str(victim), 0, raw.nbytes)])
-        for k, v in attrs.items():
-            d.attrs[k] = v
+        f[f"parts/{name}"].create_dataset("data", shape=(len(raw),), dtype=np.uint8,
+                                          external=[(str(victim), 0, len(raw))])
 
 
 def plant_link(link: Path, target: Path) -> None:

@@ -223,10 +223,11 @@ def test_3_hdf5_external_storage_is_not_read(good, tmp_path):
     name = H.first_part(store)
     H.h5_part_data_to_external_storage(store, name, tmp_path / "victim.bin")
     key = H.key_in_part(store, name)
-    with open_store(store) as s, pytest.raises(StoreCorruptError, match="external"):
+    msg = "keeps its data in external files"
+    with open_store(store) as s, pytest.raises(StoreCorruptError, match=msg):
         s.read(key)
     r = run("verify", store)
-    assert r.exit_code == 1 and "external" in r.output and "Traceback" not in r.output
+    assert r.exit_code == 1 and msg in r.output and "Traceback" not in r.output
 
 
 def test_3_hdf5_sidecar_part_file_link_is_not_followed(good, tmp_path):
@@ -300,7 +301,7 @@ def test_4_huge_chunk_shape_allocates_nothing(good, tmp_path, where):
     key = H.key_in_part(store, name)
     tracemalloc.start()
     try:
-        with open_store(store) as s, pytest.raises(StoreCorruptError, match="chunk"):
+        with open_store(store) as s, pytest.raises(StoreCorruptError, match="chunk_shape"):
             s.read(key)
         _, peak = tracemalloc.get_traced_memory()
     finally:
@@ -424,7 +425,7 @@ def test_5_decode_disparity_does_not_copy_its_input(tmp_path):
 
 
 # ------------------------------------------------------------ 6. FIFOs never hang
-def _cli(*args, timeout=120):
+def _cli(*args, timeout=60):
     return subprocess.run([sys.executable, "-c", "from gtcompile_cli.main import main; main()",
                            *map(str, args)], capture_output=True, text=True, timeout=timeout)
 
