@@ -545,3 +545,26 @@ def test_good_stores_still_verify(good, fmt):
     tree, store = good[fmt]
     r = run("verify", store, "--sources", tree.root)
     assert r.exit_code == 0, r.output
+
+
+# ------------------------------------------------ the manifest's fast key check
+from hypothesis import given, settings, strategies as st  # noqa: E402
+
+_PIECES = st.sampled_from(["a", "b.pfm", ".", "..", "...", ".x", "", "\\", "\x00", "é", "/"])
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.lists(st.lists(_PIECES, min_size=0, max_size=4).map("/".join), min_size=1,
+                max_size=4))
+def test_fast_key_check_agrees_with_validate_key(keys):
+    """The whole-manifest key scan (store open) against the key rules, key by key."""
+    from gtcompile.store._keys import validate_key
+    from gtcompile.store._store import _keys_ok
+
+    def valid(k):
+        try:
+            validate_key(k)
+            return True
+        except ValueError:
+            return False
+    assert _keys_ok(keys) == all(valid(k) for k in keys)

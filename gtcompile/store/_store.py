@@ -120,17 +120,60 @@ def _check_manifest(state: dict, where) -> None:
         if loc not in ("main", "side"):
             raise StoreCorruptError(f"store {where}: manifest field parts[{name!r}].loc is "
                                     f"{loc!r}, not 'main' or 'side'")
-    for key, v in state["samples"].items():
-        _check_key(key, where, "samples")
-        if (type(v) is not list or len(v) != 2 or type(v[0]) is not str
-                or type(v[1]) is not int or v[1] < 0):
-            raise StoreCorruptError(f"store {where}: manifest field samples[{key!r}] is "
-                                    f"{v!r}, not [part name, slot >= 0]")
-        if v[0] not in parts:
-            raise StoreCorruptError(f"store {where}: manifest field samples[{key!r}] names "
-                                    f"part {v[0]!r}, which manifest field parts does not list")
-    for key in state["failures"]:
-        _check_key(key, where, "failures")
+    samples = state["samples"]
+    if not _samples_ok(samples, parts):  # the slow loop only to name what is wrong
+        for key, v in samples.items():
+            _check_key(key, where, "samples")
+            if (type(v) is not list or len(v) != 2 or type(v[0]) is not str
+                    or type(v[1]) is not int or v[1] < 0):
+                raise StoreCorruptError(f"store {where}: manifest field samples[{key!r}] is "
+                                        f"{v!r}, not [part name, slot >= 0]")
+            if v[0] not in parts:
+                raise StoreCorruptError(f"store {where}: manifest field samples[{key!r}] "
+                                        f"names part {v[0]!r}, which manifest field parts "
+                                        f"does not list")
+    if not _keys_ok(state["failures"]):
+        for key in state["failures"]:
+            _check_key(key, where, "failures")
+
+
+_NUL_TO_SLASH = bytes.maketrans(b"\x00", b"/")
+_DOT_COMPONENT = re.compile(rb"/\.\.?/")
+
+
+def _keys_ok(keys) -> bool:
+    """Whether every key passes :func:`validate_key`, decided by a few byte scans of
+    all keys joined (NUL, which no valid key holds, between them, then turned into
+    ``/``: a bad key is then a ``//``, a backslash or a ``/./`` or ``/../`` of the
+    whole) instead of a Python loop over the keys."""
+    keys = list(keys)
+    if not keys:
+        return True
+    if not all(type(k) is str for k in keys):
+        return False
+    try:
+        b = "\x00".join(keys).encode("utf-8")
+    except UnicodeEncodeError:  # lone surrogates: let validate_key name the key
+        return False
+    if b.count(b"\x00") != len(keys) - 1:
+        return False
+    j = b"/" + b.translate(_NUL_TO_SLASH) + b"/"
+    return (b"//" not in j and b"\\" not in j
+            and (b"/." not in j or _DOT_COMPONENT.search(j) is None))
+
+
+def _samples_ok(samples: dict, parts: dict) -> bool:
+    """Whether every key is valid and every entry is ``[listed part, int slot >= 0]``
+    (whole-column checks; see :func:`_keys_ok`)."""
+    if not samples:
+        return True
+    vals = list(samples.values())
+    if set(map(type, vals)) != {list} or set(map(len, vals)) != {2}:
+        return False
+    names = {v[0] for v in vals}
+    slots = [v[1] for v in vals]
+    return (set(map(type, names)) == {str} and names <= parts.keys()
+            and set(map(type, slots)) == {int} and min(slots) >= 0 and _keys_ok(samples))
 
 
 def _validate_state(state: Any, where, *, for_writing: bool = False,
