@@ -132,7 +132,7 @@ def test_pfm_three_channels_returns_the_first(tmp_path, little):
 
 _finite_or_holes = st.one_of(
     st.floats(-1e6, 1e6, width=32),
-    st.sampled_from([np.nan, np.inf, -np.inf, 0.0, -0.0, 191.99998]),
+    st.sampled_from([np.nan, np.inf, -np.inf, 0.0, -0.0, float(np.float32(191.99998))]),
 )
 
 
