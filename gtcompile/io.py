@@ -29,7 +29,11 @@ Every problem with a file, a missing file included, raises
 that do not parse or do not match the file size, zero sizes, an unsupported PNG
 mode, a decompression bomb. Sizes declared in a header are checked against the
 size of the file *before* anything is allocated, so a hostile header cannot make
-the reader allocate more than the file could hold.
+the reader allocate more than the file could hold, and every format obeys one
+pixel cap (:data:`MAX_PIXELS`, also known as :data:`MAX_PNG_PIXELS`). Decoding
+a map peaks at about the file's bytes plus the float32 map (PFM: twice the map).
+Only regular files are read (judged after following links): a FIFO, a device
+or a socket is refused instead of blocking the reader.
 
 The same holds for a file at an fsspec URL: :func:`read_disparity` fetches it whole
 (one request) and :func:`decode_disparity` decodes the bytes, checking the headers
@@ -192,7 +196,7 @@ def open_regular(path) -> int:
     return fd
 
 
-def _read_local(path: str, suffix: str) -> bytearray:
+def _read_local(path: str, suffix: str) -> memoryview:
     """The bytes of a local disparity file, each read once, after checking what can
     be checked before allocating them: a regular file, no larger than any map
     under the pixel cap holds, and (PFM) a header that fits the file's size."""
@@ -209,21 +213,18 @@ def _read_local(path: str, suffix: str) -> bytearray:
                                     and _sniff(head[:8]) == "PFM"):
                 if head[:2] in (b"PF", b"Pf"):
                     _pfm_header(head, size, path)  # refuses a bad header unallocated
-            data = bytearray(size)
+            buf = np.empty(size, np.uint8)  # not zero-filled: every byte is read into it
             n = len(head)
-            data[:n] = head
-            mv = memoryview(data)
+            buf[:n] = np.frombuffer(head, np.uint8)
+            mv = memoryview(buf)
             while n < size:
                 got = f.readinto(mv[n:])
                 if not got:
                     break
                 n += got
-            del mv
         except OSError as err:  # an I/O error while reading, not a format problem
             raise DisparityReadError(path, f"cannot read: {err.strerror or err}") from None
-    if n < size:  # the file shrank while we read it: decode what is there
-        del data[n:]
-    return data
+    return mv[:n]  # shorter if the file shrank while we read it: decoded as it is
 
 
 def decode_disparity(data, *, name: str) -> np.ndarray:

@@ -494,7 +494,12 @@ class Hdf5Backend:
                 _node(g, "index", where, dataset=True)
                 if codec.kind != "zstd" or int(d.attrs.get("chunk_bytes", -1)) != codec.chunk:
                     return None
-                index = np.asarray(g["index"][()], dtype=np.int64)
+                index = np.asarray(g["index"][()], dtype=np.uint64)
+                if index.ndim != 2 or index.shape[1:] != (2,) or np.any(index >= 2 ** 62) \
+                        or np.any(index[:, 0] + index[:, 1] > d.shape[0]):
+                    raise CorruptData(f"{where}: field index points past the "
+                                      f"{d.shape[0]} bytes of data")
+                index = index.astype(np.int64)
                 out = []
                 for c0, c1 in spans:
                     if not 0 <= c0 <= c1 <= index.shape[0]:

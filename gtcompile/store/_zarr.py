@@ -191,7 +191,10 @@ class ZarrPartReader:
                 raise CorruptData(f"shard index of {self.shard_path} fails its crc32c")
             index = np.frombuffer(raw[:-4], "<u8").reshape(self.n_chunks, 2)
             ok = index[:, 0] != _MAX_U64
-            if np.any(index[ok, 0] + index[ok, 1] > end - size):
+            data_end = np.uint64(end - size)
+            # (each term on its own first: uint64 sums of hostile values wrap around)
+            if (np.any(index[ok, 0] > data_end) or np.any(index[ok, 1] > data_end)
+                    or np.any(index[ok, 0] + index[ok, 1] > data_end)):
                 raise CorruptData(f"shard index of {self.shard_path} points past the data")
             self._index = index
         return self._index
