@@ -128,6 +128,11 @@ def test_2_zarr_internal_folder_link_is_refused(good, tmp_path, folder):
     assert H.victim_intact(victim)
     with pytest.raises(StoreError, match="symbolic link"):
         open_store(store)  # readers refuse it too
+    tree = good["zarr"][0]
+    r = run("build", tree.root, "-o", store, "--dataset", "sceneflow", "--workers", 1,
+            "--quiet")
+    assert_one_line_error(r, str(store / folder), "symbolic link")
+    assert H.victim_intact(victim)
 
 
 def test_2_hdf5_sidecar_link_is_refused(good, tmp_path):
@@ -149,6 +154,16 @@ def test_2_lock_link_is_never_written_through(store, fmt, tmp_path):
         with open_store(store, "a"):
             pass
     assert target.read_text() == "precious"
+
+
+def test_2_lock_fifo_is_refused(store, fmt, tmp_path):
+    lock = store / ".lock" if fmt == "zarr" else tmp_path / "s.h5.lock"
+    if lock.exists():
+        lock.unlink()
+    os.mkfifo(lock)
+    with pytest.raises(StoreError, match="not a regular file"):
+        with open_store(store, "a"):
+            pass
 
 
 def test_2_lock_hard_link_is_never_written_through(store, fmt, tmp_path):
