@@ -184,7 +184,7 @@ class Hdf5FramePartReader(ZarrPartReader):
         except (ValueError, TypeError, OSError) as e:
             raise CorruptData(f"{where}: field {field} is malformed ({e})") from None
         self._nbytes = int(data.shape[0])
-        if np.any(index[:, 0] + index[:, 1] > self._nbytes) or np.any(index[:, 0] >= 2 ** 62):
+        if np.any(index >= 2 ** 62) or np.any(index[:, 0] + index[:, 1] > self._nbytes):
             raise CorruptData(f"{where}: field index points past the {self._nbytes} bytes "
                               f"of data")
         self._base = data.id.get_offset() if self._nbytes else 0
