@@ -17,6 +17,19 @@ PALETTE = [10.0, 13.0, UP, DOWN, 16.0, 16.0, 19.5, 1.0, 4.0, 7.0, 50.0, 53.0, 19
            192.0, 0.0, -2.0, float("nan"), float("inf"), float("-inf")]
 
 
+@pytest.fixture(autouse=True, scope="module")
+def _threads_on_small_maps():
+    """Default calls run on 3 threads even for the small maps of these tests (the
+    kernels otherwise keep maps under 65,536 pixels on one thread, and a 1-core
+    machine would never run the threaded path)."""
+    from gtcompile.cluster import _dbscan
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(_dbscan, "MIN_PIXELS_PER_THREAD", 1)
+        mp.setattr(_dbscan, "default_threads", lambda: 3)
+        yield
+
+
 def assert_matches_oracle(d, window, eps=3.0, min_pts=1, max_disp=192.0, num_threads=None):
     table = gtcompile.window_modes(d, window=window, eps=eps, min_pts=min_pts,
                                    max_disp=max_disp, num_threads=num_threads)
@@ -235,8 +248,8 @@ def test_clean_map_equals_valid_mask(max_disp):
     d[rng.random(d.shape) < 0.05] = np.inf
     d[rng.random(d.shape) < 0.05] = -np.inf
     d[rng.random(d.shape) < 0.05] = 0
-    for serial in (True, False):
-        clean, valid = clean_map(d, np.inf if max_disp is None else max_disp, serial)
+    for threads in (1, 3):
+        clean, valid = clean_map(d, np.inf if max_disp is None else max_disp, threads)
         expect = valid_mask(d, max_disp)
         np.testing.assert_array_equal(valid, expect)
         np.testing.assert_array_equal(clean[expect], d[expect])

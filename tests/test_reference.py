@@ -20,6 +20,19 @@ from naive_reference import reference_oracle, reference_table
 NAN, INF = np.nan, np.inf
 
 
+@pytest.fixture(autouse=True, scope="module")
+def _threads_on_small_maps():
+    """Default calls run on 3 threads even for the small maps of these tests (the
+    kernels otherwise keep maps under 65,536 pixels on one thread, and a 1-core
+    machine would never run the threaded path)."""
+    from gtcompile.cluster import _dbscan
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(_dbscan, "MIN_PIXELS_PER_THREAD", 1)
+        mp.setattr(_dbscan, "default_threads", lambda: 3)
+        yield
+
+
 def run(d, *, serial=False, **kw):
     kw.setdefault("window", (1, 9))
     return gtcompile.window_modes(np.asarray(d, np.float32), semantics="reference",
@@ -291,15 +304,15 @@ def test_table_weights_equal_the_oracles_exact_weights(row, kw):
 def test_window_too_large_for_uint16_counts():
     with pytest.raises(ValueError, match=r"m \* n must be <= 65535"):
         reference_modes(np.ones((1, 1), np.float32), np.ones((1, 1), bool), 1, 65537,
-                        3.0, 1, np.inf, True)
+                        3.0, 1, np.inf, 1)
 
 
 def test_bad_arguments_name_the_parameter():
     z = np.ones((2, 2), np.float32)
     with pytest.raises(ValueError, match="valid must have"):
-        reference_modes(z, np.ones((3, 2), bool), 1, 3, 3.0, 1, 192.0, True)
+        reference_modes(z, np.ones((3, 2), bool), 1, 3, 3.0, 1, 192.0, 1)
     with pytest.raises(ValueError, match="max_disp"):
-        reference_modes(z, z > 0, 1, 3, 3.0, 1, 0.0, True)
+        reference_modes(z, z > 0, 1, 3, 3.0, 1, 0.0, 1)
 
 
 def test_serial_kernel_never_starts_the_thread_pool():

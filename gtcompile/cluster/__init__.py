@@ -8,8 +8,6 @@ Two semantics (see ``docs/algorithm.md``):
 """
 from __future__ import annotations
 
-import contextlib
-
 import numpy as np
 
 from gtcompile.table import ModeTable, TableParams
@@ -43,23 +41,6 @@ def valid_mask(disparity: np.ndarray, max_disp: float | None = 192.0) -> np.ndar
     return ok
 
 
-@contextlib.contextmanager
-def _threads(num_threads: int | None):
-    import numba
-
-    if num_threads is None:
-        yield
-        return
-    if num_threads < 1:
-        raise ValueError(f"num_threads must be >= 1 or None, got {num_threads!r}")
-    old = numba.get_num_threads()
-    numba.set_num_threads(min(int(num_threads), numba.config.NUMBA_NUM_THREADS))
-    try:
-        yield
-    finally:
-        numba.set_num_threads(old)
-
-
 def window_modes(disparity, *, window=(1, 9), eps: float = 3.0, min_pts: int = 1,
                  max_disp: float | None = 192.0, semantics: str = "dbscan",
                  num_threads: int | None = None) -> ModeTable:
@@ -80,8 +61,12 @@ def window_modes(disparity, *, window=(1, 9), eps: float = 3.0, min_pts: int = 1
         Upper bound of valid disparity (exclusive); ``None`` for no bound.
     semantics : {"dbscan", "reference"}
     num_threads : int, optional
-        Numba threads for this call (default: all). ``1`` runs a serial kernel that
-        never starts numba's thread pool (safe in forked DataLoader workers).
+        Threads for this call (default: numba's thread count, see
+        ``numba.set_num_threads``; maps under 65,536 pixels use one). The kernels
+        are serial and nogil; more than one thread runs them on plain Python threads
+        started for the call, never numba's thread pool, so every count is safe in
+        forked DataLoader workers and ``1`` starts no thread at all. Tables do not
+        depend on it.
 
     Returns
     -------
@@ -98,19 +83,23 @@ def window_modes(disparity, *, window=(1, 9), eps: float = 3.0, min_pts: int = 1
         raise ValueError(f"disparity must be numeric, got dtype {d.dtype}")
     d = np.ascontiguousarray(d, dtype=np.float32)
     md = np.inf if params.max_disp is None else params.max_disp
-    serial = num_threads == 1
-    from gtcompile.cluster._dbscan import clean_map, dbscan_modes
+    from gtcompile.cluster._dbscan import clean_map, dbscan_modes, default_threads
 
-    with _threads(None if serial else num_threads):
-        if semantics == "dbscan":
-            valid, index, offsets, mu, count = dbscan_modes(d, md, m, n, params.eps,
-                                                            params.min_pts, serial)
-        else:
-            from gtcompile.cluster._reference import reference_modes
+    if num_threads is None:
+        threads = default_threads()
+    elif isinstance(num_threads, bool) or int(num_threads) < 1:
+        raise ValueError(f"num_threads must be >= 1 or None, got {num_threads!r}")
+    else:
+        threads = int(num_threads)
+    if semantics == "dbscan":
+        valid, index, offsets, mu, count = dbscan_modes(d, md, m, n, params.eps,
+                                                        params.min_pts, threads)
+    else:
+        from gtcompile.cluster._reference import reference_modes
 
-            clean, valid = clean_map(d, md, serial)  # == valid_mask(d, max_disp)
-            # the reference code sees every invalid value as 0
-            zeroed = np.where(valid, d, np.float32(0)).astype(np.float32)
-            index, offsets, mu, count = reference_modes(zeroed, valid, m, n, params.eps,
-                                                        params.min_pts, md, serial)
+        clean, valid = clean_map(d, md, threads)  # == valid_mask(d, max_disp)
+        # the reference code sees every invalid value as 0
+        zeroed = np.where(valid, d, np.float32(0)).astype(np.float32)
+        index, offsets, mu, count = reference_modes(zeroed, valid, m, n, params.eps,
+                                                    params.min_pts, md, threads)
     return ModeTable(valid, index, offsets, mu, count, params, d, check=False)

@@ -5,11 +5,15 @@ Three layers (stumpy style):
 * ``_cluster_window`` — serial worker: cluster one window's valid values exactly as
   ``sklearn.cluster.DBSCAN(eps, min_samples=min_pts)`` labels them in row-major
   window order, and write the centre's modes.
-* ``_rows_serial`` / ``_rows_parallel`` — drivers over a block of rows (``prange``
-  over threads in the parallel one, which take chunks of rows from an atomic
-  counter); each thread has its own scratch, each chunk appends its rows' results
-  to its own region of the block buffers; ``_compact_serial`` /
-  ``_compact_parallel`` copy them into the flat arrays.
+* ``_rows_1d`` / ``_rows_steps`` / ``_rows_general`` — drivers over a block of
+  rows, one per row kind (a build compiles only the one its parameters use). Each
+  call is one thread's share: it takes chunks of rows from an atomic counter, with
+  its own scratch, and each chunk appends its rows' results to its own region of
+  the block buffers; ``_compact`` copies them into the flat arrays. Several threads
+  are plain Python threads calling the same nogil driver (:func:`run_threads`), not
+  ``parallel=True`` kernels: one compiled kernel serves 1 and N threads, there is no
+  numba thread pool to start (or to break in a forked DataLoader worker), and a
+  first run compiles a third of the code it used to.
 * ``dbscan_modes`` — Python wrapper: blocks rows so the buffers stay small,
   concatenates the blocks into the ModeTable flat layout.
 
@@ -42,7 +46,7 @@ import threading
 
 import numpy as np
 import numba
-from numba import njit, prange, types
+from numba import njit, types
 from numba.core import cgutils
 from numba.extending import intrinsic
 
@@ -513,8 +517,8 @@ def _row_1d(d, max_disp, valid, y, ry, n, eps, slot, rowv, flags, spans, agg, id
     with the sliding sorted window of :func:`_slide_span`."""
     c = n // 2
     ns = _row_spans(d, max_disp, valid, y, c, eps, rowv, flags, spans)
-    npix = 0
-    nmode = 0
+    npix = np.int64(0)  # not the literal 0: that would compile _span_modes twice
+    nmode = np.int64(0)
     for s in range(ns):
         npix, nmode = _span_modes(rowv, spans[0, s], spans[1, s], c, eps, slot, npix, nmode,
                                   agg, idx, smin, smax, ssum, scnt, sord, pix_x, pix_k,
@@ -628,8 +632,8 @@ def _row_general(clean, y, ry, m, n, eps, min_pts, slot, colmin, colmax, vals, o
         if np.float64(hi) - np.float64(lo) <= eps:
             continue
         # slow path: the valid values in row-major window order
-        nv = 0
-        ci = 0
+        nv = np.int64(0)  # not literals: each would be a specialisation of its own
+        ci = np.int64(0)
         for yy in range(ya, yb):
             for xx in range(xa, xb):
                 v = clean[yy, xx]
@@ -678,118 +682,143 @@ def _prep_row(d, y, max_disp, clean, valid, c, eps, marks, links, with_marks):
             _link_row(d, y, max_disp, eps, links[y])
 
 
+@njit(cache=True, nogil=True, error_model="numpy", inline="always")
+def _claim(counter, nchunks, chunk, R, W, rowcap, slot):
+    """Take the next chunk of rows from the shared ``counter``: ``(r0, r1)``, or
+    ``(-1, -1)`` when none is left. Sets the chunk's slot cursors."""
+    k = _fetch_add(counter, 0, 1)
+    if k >= nchunks:
+        return -1, -1
+    r0 = k * chunk
+    r1 = min(R, r0 + chunk)
+    slot[0] = r0 * W
+    slot[1] = r0 * rowcap
+    slot[2] = r1 * rowcap
+    return r0, r1
+
+
+@njit(cache=True, nogil=True, error_model="numpy", inline="always")
+def _row_done(counter, nchunks, ry, slot, row_np, row_nm):
+    """After a row: advance the chunk's cursors; False (and no more chunks for any
+    thread) when the row could overflow its region."""
+    if row_np[ry] < 0:
+        _fetch_add(counter, 0, nchunks)
+        return False
+    slot[0] += row_np[ry]
+    slot[1] += row_nm[ry]
+    return True
+
+
+# The row-pass drivers, one per row kind, so that a build compiles only the kind its
+# parameters use (numba compiles every function a kernel can reach, taken branch or
+# not). Each is one thread's share of a block of rows, with its own scratch (a few
+# hundred bytes, and a few row buffers of W values that stay in L1): the thread
+# takes chunks of ``chunk`` rows from the shared ``counter`` until none is left, so a
+# thread that the OS holds back (another process on its core) leaves its share to
+# the others. Chunk ``k`` appends its rows' kept pixels and modes to its own region
+# of the block buffers (``rowcap`` mode slots per row of the chunk, shared by its
+# rows), so what it writes is contiguous; ``row_pb``/``row_mb`` say where each row's
+# part starts. A row that could overflow the region sets ``row_np = -1`` and ends
+# the pass for every thread: the caller redoes the block with more room. Serial and
+# threaded runs call the same compiled driver (threads: one call per thread, nogil).
 @njit(cache=True, nogil=True, error_model="numpy")
-def _one_row(d, max_disp, clean, valid, marks, links, prep, y, y0blk, m, n, eps, min_pts,
-             slot, f8, i8, f4, vals, core, flags, spans, agg, idx, pix_x, pix_k, mu_buf,
-             cnt_buf, row_np, row_nm):
-    ry = y - y0blk
-    if prep and min_pts <= 1:
-        # 1-row windows read only their own row: clean it and visit its edge spans
-        _row_1d(d, max_disp, valid, y, ry, n, eps, slot, f4[0], flags, spans, agg, idx,
-                f8[0], f8[1], f8[2], i8[0], i8[1], pix_x, pix_k, mu_buf, cnt_buf, row_np,
-                row_nm)
-        return
-    if prep:  # 1-row windows read only their own row: prepare it here
-        _prep_row(d, y, max_disp, clean, valid, n // 2, eps, marks, links, False)
-    if min_pts <= 1:
-        _row_steps(clean, marks, links, y, ry, m, n, eps, slot, f8[0], f8[1], f8[2], i8[0],
-                   i8[1], pix_x, pix_k, mu_buf, cnt_buf, row_np, row_nm)
-    else:
-        _row_general(clean, y, ry, m, n, eps, min_pts, slot, f4[0], f4[1], vals, i8[0],
-                     i8[1], core, i8[2], i8[3], f8[3], pix_x, pix_k, mu_buf, cnt_buf, row_np,
-                     row_nm)
+def _rows_1d(d, max_disp, valid, y0, y1, n, eps, rowcap, pix_x, pix_k, mu_buf, cnt_buf,
+             row_np, row_nm, row_pb, row_mb, chunk, counter):
+    """1-row windows, min_pts = 1 (the paper's SceneFlow setting): :func:`_row_1d`."""
+    W = d.shape[1]
+    R = y1 - y0
+    nchunks = (R + chunk - 1) // chunk
+    slot = np.empty(3, np.int64)  # next pixel slot, next mode slot, end of mode slots
+    f8 = np.empty((3, n), np.float64)
+    i8 = np.empty((2, n), np.int64)
+    rowv = np.empty(W, np.float32)
+    flags = np.empty((W + 7) // 8 * 8, np.uint8)
+    spans = np.empty((2, W), np.int64)
+    agg = np.empty((6, W), np.float64)
+    idx = np.empty((5, W), np.int64)
+    while True:
+        r0, r1 = _claim(counter, nchunks, chunk, R, W, rowcap, slot)
+        if r0 < 0:
+            return
+        for ry in range(r0, r1):
+            row_pb[ry] = slot[0]
+            row_mb[ry] = slot[1]
+            _row_1d(d, max_disp, valid, y0 + ry, ry, n, eps, slot, rowv, flags, spans, agg,
+                    idx, f8[0], f8[1], f8[2], i8[0], i8[1], pix_x, pix_k, mu_buf, cnt_buf,
+                    row_np, row_nm)
+            if not _row_done(counter, nchunks, ry, slot, row_np, row_nm):
+                return
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def _rows_worker(d, max_disp, clean, valid, marks, links, prep, y0, y1, m, n, eps, min_pts,
-                 rowcap, pix_x, pix_k, mu_buf, cnt_buf, row_np, row_nm, row_pb, row_mb,
-                 chunk, counter):
-    """One thread's share of a block of rows, with one set of scratch (a few hundred
-    bytes, and a few row buffers of W values that stay in L1).
+def _rows_steps(clean, marks, links, y0, y1, m, n, eps, rowcap, pix_x, pix_k, mu_buf,
+                cnt_buf, row_np, row_nm, row_pb, row_mb, chunk, counter):
+    """Taller windows, min_pts = 1 (rows prepared first): :func:`_row_steps`."""
+    W = clean.shape[1]
+    cap = m * n
+    R = y1 - y0
+    nchunks = (R + chunk - 1) // chunk
+    slot = np.empty(3, np.int64)
+    f8 = np.empty((3, cap), np.float64)
+    i8 = np.empty((2, cap), np.int64)
+    while True:
+        r0, r1 = _claim(counter, nchunks, chunk, R, W, rowcap, slot)
+        if r0 < 0:
+            return
+        for ry in range(r0, r1):
+            row_pb[ry] = slot[0]
+            row_mb[ry] = slot[1]
+            _row_steps(clean, marks, links, y0 + ry, ry, m, n, eps, slot, f8[0], f8[1],
+                       f8[2], i8[0], i8[1], pix_x, pix_k, mu_buf, cnt_buf, row_np, row_nm)
+            if not _row_done(counter, nchunks, ry, slot, row_np, row_nm):
+                return
 
-    The thread takes chunks of ``chunk`` rows from the shared ``counter`` until none
-    is left, so a thread that the OS holds back (another process on its core) leaves
-    its share to the others. Chunk ``k`` appends its rows' kept pixels and modes to its
-    own region of the block buffers (``rowcap`` mode slots per row of the chunk,
-    shared by its rows), so what it writes is contiguous; ``row_pb``/``row_mb`` say
-    where each row's part starts. A row that could overflow the region sets
-    ``row_np = -1`` and ends the pass for every thread: the caller redoes the block
-    with more room."""
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _rows_general(d, max_disp, clean, valid, marks, links, prep, with_marks, y0, y1, m, n,
+                  eps, min_pts, rowcap, pix_x, pix_k, mu_buf, cnt_buf, row_np, row_nm, row_pb,
+                  row_mb, chunk, counter):
+    """Any window, min_pts > 1: :func:`_row_general`. ``prep``: 1-row windows read
+    only their own row, which is prepared here (``with_marks`` is False: an argument,
+    not a constant, so that ``_prep_row`` keeps the one specialisation the prepare
+    pass uses)."""
     W = d.shape[1]
     cap = m * n
     R = y1 - y0
     nchunks = (R + chunk - 1) // chunk
-    slot = np.empty(3, np.int64)  # next pixel slot, next mode slot, end of mode slots
-    f8 = np.empty((4, cap), np.float64)
+    slot = np.empty(3, np.int64)
+    f8 = np.empty(cap, np.float64)
     i8 = np.empty((4, cap), np.int64)
     f4 = np.empty((2, W), np.float32)
     vals = np.empty(cap, np.float32)
     core = np.empty(cap, np.bool_)
-    flags = np.empty((W + 7) // 8 * 8, np.uint8)
-    spans = np.empty((2, W), np.int64)
-    w1 = W if m == 1 else 0  # run tables of the 1-row slow path
-    agg = np.empty((6, w1), np.float64)
-    idx = np.empty((5, w1), np.int64)
     while True:
-        k = _fetch_add(counter, 0, 1)
-        if k >= nchunks:
+        r0, r1 = _claim(counter, nchunks, chunk, R, W, rowcap, slot)
+        if r0 < 0:
             return
-        r0 = k * chunk
-        r1 = min(R, r0 + chunk)
-        slot[0] = r0 * W
-        slot[1] = r0 * rowcap
-        slot[2] = r1 * rowcap
         for ry in range(r0, r1):
             row_pb[ry] = slot[0]
             row_mb[ry] = slot[1]
-            _one_row(d, max_disp, clean, valid, marks, links, prep, y0 + ry, y0, m, n, eps,
-                     min_pts, slot, f8, i8, f4, vals, core, flags, spans, agg, idx, pix_x,
-                     pix_k, mu_buf, cnt_buf, row_np, row_nm)
-            if row_np[ry] < 0:
-                _fetch_add(counter, 0, nchunks)  # no more chunks for anyone
+            y = y0 + ry
+            if prep:
+                _prep_row(d, y, max_disp, clean, valid, n // 2, eps, marks, links, with_marks)
+            _row_general(clean, y, ry, m, n, eps, min_pts, slot, f4[0], f4[1], vals, i8[0],
+                         i8[1], core, i8[2], i8[3], f8, pix_x, pix_k, mu_buf, cnt_buf, row_np,
+                         row_nm)
+            if not _row_done(counter, nchunks, ry, slot, row_np, row_nm):
                 return
-            slot[0] += row_np[ry]
-            slot[1] += row_nm[ry]
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def _rows_serial(d, max_disp, clean, valid, marks, links, prep, y0, y1, m, n, eps, min_pts,
-                 rowcap, pix_x, pix_k, mu_buf, cnt_buf, row_np, row_nm, row_pb, row_mb,
-                 chunk, S=1):
-    counter = np.zeros(1, np.int64)
-    _rows_worker(d, max_disp, clean, valid, marks, links, prep, y0, y1, m, n, eps, min_pts,
-                 rowcap, pix_x, pix_k, mu_buf, cnt_buf, row_np, row_nm, row_pb, row_mb,
-                 y1 - y0, counter)
-
-
-@njit(cache=True, nogil=True, error_model="numpy", parallel=True)
-def _rows_parallel(d, max_disp, clean, valid, marks, links, prep, y0, y1, m, n, eps,
-                   min_pts, rowcap, pix_x, pix_k, mu_buf, cnt_buf, row_np, row_nm, row_pb,
-                   row_mb, chunk, S):
-    # one worker per thread; they share the chunks of rows dynamically (edge windows
-    # cluster unevenly between rows, and another process may hold a core back)
-    counter = np.zeros(1, np.int64)
-    for t in prange(S):
-        _rows_worker(d, max_disp, clean, valid, marks, links, prep, y0, y1, m, n, eps,
-                     min_pts, rowcap, pix_x, pix_k, mu_buf, cnt_buf, row_np, row_nm, row_pb,
-                     row_mb, chunk, counter)
-
-
-@njit(cache=True, nogil=True, error_model="numpy")
-def _prep_serial(d, max_disp, clean, valid, c, eps, marks, links, with_marks):
-    for y in range(d.shape[0]):
-        _prep_row(d, y, max_disp, clean, valid, c, eps, marks, links, with_marks)
-
-
-@njit(cache=True, nogil=True, error_model="numpy", parallel=True)
-def _prep_parallel(d, max_disp, clean, valid, c, eps, marks, links, with_marks):
-    for y in prange(d.shape[0]):
+def _prep_rows(d, max_disp, clean, valid, c, eps, marks, links, with_marks, y0, y1):
+    for y in range(y0, y1):
         _prep_row(d, y, max_disp, clean, valid, c, eps, marks, links, with_marks)
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def _compact_alloc(row_np, row_nm):
-    """Where each row's pixels and modes start in the flat arrays, and the arrays."""
+def _compact(y0, W, pix_x, pix_k, mu_buf, cnt_buf, row_np, row_nm, row_pb, row_mb):
+    """The block buffers' rows copied into the flat arrays (one pass; it moves a few
+    hundred KiB, which one thread does faster than a pool starts)."""
     R = row_np.shape[0]
     pstart = np.empty(R + 1, np.int64)
     mstart = np.empty(R + 1, np.int64)
@@ -805,14 +834,7 @@ def _compact_alloc(row_np, row_nm):
     offsets[P] = M
     mu = np.empty(M, np.float32)
     cnt = np.empty(M, np.uint16)
-    return pstart, mstart, index, offsets, mu, cnt
-
-
-@njit(cache=True, nogil=True, error_model="numpy")
-def _compact_rows(t, S, y0, W, pix_x, pix_k, mu_buf, cnt_buf, row_np, row_nm, row_pb,
-                  row_mb, pstart, mstart, index, offsets, mu, cnt):
-    """Copy rows ``t, t + S, ...`` of the block buffers into the flat arrays."""
-    for ry in range(t, row_np.shape[0], S):
+    for ry in range(R):
         p = pstart[ry]
         q = mstart[ry]
         yw = (y0 + ry) * W
@@ -823,28 +845,53 @@ def _compact_rows(t, S, y0, W, pix_x, pix_k, mu_buf, cnt_buf, row_np, row_nm, ro
             q += pix_k[pb + i]
         q = mstart[ry]
         base = row_mb[ry]
-        k = row_nm[ry]
-        mu[q:q + k] = mu_buf[base:base + k]
-        cnt[q:q + k] = cnt_buf[base:base + k]
-
-
-@njit(cache=True, nogil=True, error_model="numpy")
-def _compact_serial(y0, W, pix_x, pix_k, mu_buf, cnt_buf, row_np, row_nm, row_pb, row_mb,
-                    S=1):
-    pstart, mstart, index, offsets, mu, cnt = _compact_alloc(row_np, row_nm)
-    _compact_rows(0, 1, y0, W, pix_x, pix_k, mu_buf, cnt_buf, row_np, row_nm, row_pb, row_mb,
-                  pstart, mstart, index, offsets, mu, cnt)
+        for j in range(row_nm[ry]):  # a loop, not a slice copy: no shape-check code
+            mu[q + j] = mu_buf[base + j]
+            cnt[q + j] = cnt_buf[base + j]
     return index, offsets, mu, cnt
 
 
-@njit(cache=True, nogil=True, error_model="numpy", parallel=True)
-def _compact_parallel(y0, W, pix_x, pix_k, mu_buf, cnt_buf, row_np, row_nm, row_pb, row_mb,
-                      S):
-    pstart, mstart, index, offsets, mu, cnt = _compact_alloc(row_np, row_nm)
-    for t in prange(S):
-        _compact_rows(t, S, y0, W, pix_x, pix_k, mu_buf, cnt_buf, row_np, row_nm, row_pb,
-                      row_mb, pstart, mstart, index, offsets, mu, cnt)
-    return index, offsets, mu, cnt
+def run_threads(threads: int, fn, args_of) -> None:
+    """``fn(*args_of(t))`` for ``t = 0..threads-1``: on the calling thread alone for 1,
+    else on ``threads - 1`` new threads plus the calling one (the kernels release the
+    GIL). Plain threads, started per call and joined before it returns: no pool that a
+    fork could leave dead, no numba threading layer, and the same compiled kernel
+    as the serial path. The first error is re-raised."""
+    if threads <= 1:
+        fn(*args_of(0))
+        return
+    errors: list = []
+
+    def run(t):
+        try:
+            fn(*args_of(t))
+        except BaseException as e:  # noqa: BLE001 - re-raised below
+            errors.append(e)
+
+    helpers = [threading.Thread(target=run, args=(t,), daemon=True) for t in range(1, threads)]
+    for h in helpers:
+        h.start()
+    run(0)
+    for h in helpers:
+        h.join()
+    if errors:
+        raise errors[0]
+
+
+#: Below this many pixels a map is clustered on one thread whatever was asked:
+#: starting threads would cost more than they save.
+MIN_PIXELS_PER_THREAD = 1 << 16
+
+
+def default_threads() -> int:
+    """Threads a call with ``num_threads=None`` uses: numba's thread count
+    (``numba.set_num_threads`` once numba's pool is up, else ``NUMBA_NUM_THREADS``),
+    read without starting numba's pool."""
+    from numba.np.ufunc import parallel
+
+    if getattr(parallel, "_is_initialized", False):
+        return max(1, numba.get_num_threads())
+    return max(1, int(numba.config.NUMBA_NUM_THREADS))
 
 
 def _scratch(name: str, size: int, dtype) -> np.ndarray:
@@ -859,8 +906,13 @@ def _scratch(name: str, size: int, dtype) -> np.ndarray:
     return buf[:size]
 
 
+def _row_ranges(H: int, parts: int) -> list[tuple[int, int]]:
+    step = max(1, -(-H // max(1, parts)))
+    return [(a, min(H, a + step)) for a in range(0, H, step)] or [(0, 0)]
+
+
 def dbscan_modes(d: np.ndarray, max_disp: float, m: int, n: int, eps: float,
-                 min_pts: int, serial: bool = False):
+                 min_pts: int, threads: int = 1):
     """Valid mask and flat mode arrays of the ``"dbscan"`` semantics.
 
     Parameters
@@ -869,7 +921,7 @@ def dbscan_modes(d: np.ndarray, max_disp: float, m: int, n: int, eps: float,
     max_disp : valid disparities are finite, > 0 and < max_disp (``inf``: no bound).
     m, n : odd window height and width.
     eps, min_pts : DBSCAN parameters.
-    serial : run the serial drivers (never start numba's thread pool).
+    threads : threads to run the row pass on (1: the calling thread only).
 
     Returns
     -------
@@ -879,25 +931,27 @@ def dbscan_modes(d: np.ndarray, max_disp: float, m: int, n: int, eps: float,
     H, W = d.shape
     cap = m * n
     md = np.float32(max_disp)
+    eps = float(eps)
+    min_pts = int(min_pts)
+    S = max(1, min(int(threads), H * W // MIN_PIXELS_PER_THREAD))
+    one_d = m == 1 and min_pts <= 1
     with_marks = min_pts <= 1 and m > 1  # 1-row windows find their spans in the row pass
     valid = np.empty((H, W), np.bool_)
     # 1-row windows with min_pts = 1 clean each row into a per-thread row buffer
-    full = not (m == 1 and min_pts <= 1)
-    clean = _scratch("clean", H * W if full else 0, np.float32).reshape(
-        (H, W) if full else (0, 0))
+    clean = _scratch("clean", 0 if one_d else H * W, np.float32).reshape(
+        (0, 0) if one_d else (H, W))
     marks = _scratch("marks", H * W if with_marks else 0, np.uint8).reshape(
         (H, W) if with_marks else (0, 0))
-    # 1-row windows prepare each row inside the row pass (one parallel region);
-    # taller windows read their neighbours' rows, so those are prepared first
+    # 1-row windows prepare each row inside the row pass; taller windows read their
+    # neighbours' rows, so those are prepared first
     prep = m == 1
-    nl = H if (with_marks and m > 1) else 0
+    nl = H if with_marks else 0
     links = _scratch("links", nl * (W + 1), np.int32).reshape(nl, W + 1)
     if not prep and H:
-        (_prep_serial if serial else _prep_parallel)(d, md, clean, valid, n // 2, float(eps),
-                                                     marks, links, with_marks)
-    drive, compact = ((_rows_serial, _compact_serial) if serial
-                      else (_rows_parallel, _compact_parallel))
-    S = 1 if serial else max(1, numba.get_num_threads())
+        ranges = _row_ranges(H, S)
+        run_threads(len(ranges), _prep_rows,
+                    lambda t: (d, md, clean, valid, n // 2, eps, marks, links, with_marks)
+                    + ranges[t])
     # Each row brings `rowcap` mode slots to its chunk's region: a few modes per pixel
     # on average is far more than real maps need; a row that could overflow the region
     # flags itself and its block is redone with room for every pixel to have `cap`
@@ -917,13 +971,22 @@ def dbscan_modes(d: np.ndarray, max_disp: float, m: int, n: int, eps: float,
             row_nm = np.zeros(R, np.int64)
             row_pb = np.empty(R, np.int64)
             row_mb = np.empty(R, np.int64)
-            drive(d, md, clean, valid, marks, links, prep, y0, y1, m, n, float(eps),
-                  int(min_pts), rowcap, pix_x, pix_k, mu_buf, cnt_buf, row_np, row_nm, row_pb,
-                  row_mb, _CHUNK_ROWS, S)
+            counter = np.zeros(1, np.int64)
+            out = (pix_x, pix_k, mu_buf, cnt_buf, row_np, row_nm, row_pb, row_mb,
+                   _CHUNK_ROWS, counter)
+            if one_d:
+                fn, args = _rows_1d, (d, md, valid, y0, y1, n, eps, rowcap) + out
+            elif min_pts <= 1:
+                fn, args = _rows_steps, (clean, marks, links, y0, y1, m, n, eps, rowcap) + out
+            else:
+                fn, args = _rows_general, (d, md, clean, valid, marks, links, prep,
+                                           with_marks, y0, y1, m, n, eps, min_pts,
+                                           rowcap) + out
+            run_threads(min(S, -(-R // _CHUNK_ROWS)), fn, lambda t: args)
             if row_np.min() >= 0:
                 break
-        parts.append(compact(y0, W, pix_x, pix_k, mu_buf, cnt_buf, row_np, row_nm, row_pb,
-                             row_mb, S))
+        parts.append(_compact(y0, W, pix_x, pix_k, mu_buf, cnt_buf, row_np, row_nm, row_pb,
+                              row_mb))
         y0 = y1
     if not parts:  # H == 0
         index, offsets = np.zeros(0, np.int64), np.zeros(1, np.int64)
@@ -950,23 +1013,13 @@ def _clean_rows(d, max_disp, clean, valid, y0, y1):
             clean[y, x] = v if ok else nan
 
 
-@njit(cache=True, nogil=True, error_model="numpy", parallel=True)
-def _clean_parallel(d, max_disp, clean, valid):
-    H = d.shape[0]
-    nb = 16
-    step = (H + nb - 1) // nb
-    for b in prange(nb):
-        _clean_rows(d, max_disp, clean, valid, b * step, min(H, (b + 1) * step))
-
-
-def clean_map(d: np.ndarray, max_disp: float, serial: bool = False):
+def clean_map(d: np.ndarray, max_disp: float, threads: int = 1):
     """``(clean, valid)``: float32 map with NaN at invalid pixels, and the mask of
     valid ones (finite, > 0, < max_disp; ``max_disp = inf`` keeps all finite)."""
     H, W = d.shape
     clean = np.empty((H, W), np.float32)
     valid = np.empty((H, W), np.bool_)
-    if serial:
-        _clean_rows(d, np.float32(max_disp), clean, valid, 0, H)
-    else:
-        _clean_parallel(d, np.float32(max_disp), clean, valid)
+    md = np.float32(max_disp)
+    ranges = _row_ranges(H, max(1, min(int(threads), H * W // MIN_PIXELS_PER_THREAD)))
+    run_threads(len(ranges), _clean_rows, lambda t: (d, md, clean, valid) + ranges[t])
     return clean, valid

@@ -30,9 +30,10 @@ Three layers (stumpy style):
   whose values all lie inside the centre's starting and growth intervals from its
   min/max without calling the worker (the proof is in ``_row``), and writes K of
   every pixel plus the kept pixels' modes to the row's own buffer slots;
-* ``_block_serial`` / ``_block_parallel`` — drivers over a block of rows
-  (``prange`` in the parallel one). Every row writes only its own slots, so serial
-  and parallel output are bit-identical;
+* ``_block_rows`` — driver over a range of rows of a block; several threads run
+  disjoint ranges (plain threads, :func:`gtcompile.cluster._dbscan.run_threads`).
+  Every row writes only its own slots, so any thread count gives bit-identical
+  output;
 * ``reference_modes`` — Python wrapper: checks, reflect index maps, blocks of
   rows sized so the buffers stay small, compaction into the flat layout.
 
@@ -42,7 +43,9 @@ exactly as written.
 from __future__ import annotations
 
 import numpy as np
-from numba import njit, prange
+from numba import njit
+
+from gtcompile.cluster import _dbscan
 
 __all__ = ["reference_modes", "reflect_index"]
 
@@ -251,25 +254,18 @@ def _row(zeroed, valid, rmap, cmap, y, m, n, eps, cap, min_pts, kk_row, mu_row, 
     return at
 
 
-@njit(cache=True, error_model="numpy")
-def _block_serial(zeroed, valid, rmap, cmap, y0, m, n, eps, cap, min_pts, kk, buf_mu,
-                  buf_cnt, row_tot):
-    for r in range(row_tot.shape[0]):
+@njit(cache=True, nogil=True, error_model="numpy")
+def _block_rows(zeroed, valid, rmap, cmap, y0, m, n, eps, cap, min_pts, kk, buf_mu,
+                buf_cnt, row_tot, r0, r1):
+    """Rows ``y0 + r0 .. y0 + r1`` of a block (every row writes only its own slots, so
+    threads may run disjoint ranges of one block at once)."""
+    for r in range(r0, r1):
         y = y0 + r
         row_tot[r] = _row(zeroed, valid, rmap, cmap, y, m, n, eps, cap, min_pts, kk[y],
                           buf_mu[r], buf_cnt[r])
 
 
-@njit(cache=True, parallel=True, error_model="numpy")
-def _block_parallel(zeroed, valid, rmap, cmap, y0, m, n, eps, cap, min_pts, kk, buf_mu,
-                    buf_cnt, row_tot):
-    for r in prange(row_tot.shape[0]):
-        y = y0 + r
-        row_tot[r] = _row(zeroed, valid, rmap, cmap, y, m, n, eps, cap, min_pts, kk[y],
-                          buf_mu[r], buf_cnt[r])
-
-
-def reference_modes(zeroed, valid, m, n, eps, min_pts, max_disp, serial):
+def reference_modes(zeroed, valid, m, n, eps, min_pts, max_disp, threads=1):
     """Mode table (flat layout) of one map under the ``"reference"`` semantics.
 
     Parameters
@@ -289,9 +285,10 @@ def reference_modes(zeroed, valid, m, n, eps, min_pts, max_disp, serial):
     max_disp : float
         Upper bound of valid disparity (``np.inf`` for none); values ``>= max_disp -
         1`` never join a cluster.
-    serial : bool
-        True: plain ``@njit`` drivers that never start numba's thread pool.
-        False: ``prange`` over rows. Both give bit-identical output.
+    threads : int
+        Threads to run each block of rows on (1: the calling thread only; more: plain
+        threads calling the same nogil kernel, never numba's thread pool). Any
+        count gives bit-identical output.
 
     Returns
     -------
@@ -335,7 +332,7 @@ def reference_modes(zeroed, valid, m, n, eps, min_pts, max_disp, serial):
     eps32 = np.float32(eps)
     cap = np.float32(max_disp - 1.0)  # as the reference code's clamp(max=maxdisp-1)
     kk = np.empty((H, W), np.int32)
-    block = _block_serial if serial else _block_parallel
+    S = max(1, min(int(threads), H * W // _dbscan.MIN_PIXELS_PER_THREAD))
     slots = W * m * n  # a row's worst case: every pixel kept with m * n modes
     rows_per_block = max(1, min(H, _BLOCK_SLOTS // slots))
     buf_mu = np.empty((rows_per_block, slots), np.float32)
@@ -344,8 +341,10 @@ def reference_modes(zeroed, valid, m, n, eps, min_pts, max_disp, serial):
     for y0 in range(0, H, rows_per_block):
         nr = min(rows_per_block, H - y0)
         row_tot = np.zeros(nr, np.int64)
-        block(zeroed, valid, rmap, cmap, y0, m, n, eps32, cap, min_pts, kk,
-              buf_mu, buf_cnt, row_tot)
+        step = -(-nr // S)
+        _dbscan.run_threads(-(-nr // step), _block_rows,
+                    lambda t: (zeroed, valid, rmap, cmap, y0, m, n, eps32, cap, min_pts, kk,
+                               buf_mu, buf_cnt, row_tot, t * step, min(nr, (t + 1) * step)))
         used = np.arange(slots)[None, :] < row_tot[:, None]  # row-major = row order
         mus.append(buf_mu[:nr][used])
         cnts.append(buf_cnt[:nr][used])
