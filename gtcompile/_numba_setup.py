@@ -29,3 +29,171 @@ def configure() -> None:
             # environment, so choose the layer programmatically (allowed until the
             # first parallel launch)
             numba.config.THREADING_LAYER = "workqueue"
+
+
+# ------------------------------------------------------------------ first run
+#: What a build says (once) while it compiles the kernels into an empty cache.
+COMPILING_MESSAGE = "compiling kernels, first run only"
+_ready: set = set()  # kernel sets this process has checked or compiled
+
+
+def _build_kernels(params, *, store: bool = True) -> list:
+    """The top-level kernels a build with ``params`` runs (the callees are inside
+    their compiled code): the row driver of its window kind, the compaction, and
+    (``store``) the segment encoder."""
+    m, n = params.window
+    if params.semantics == "dbscan":
+        from gtcompile.cluster import _dbscan as k
+
+        if m == 1 and params.min_pts <= 1:
+            out = [k._rows_1d]
+        elif params.min_pts <= 1:
+            out = [k._prep_rows, k._rows_steps]
+        else:
+            out = ([] if m == 1 else [k._prep_rows]) + [k._rows_general]
+        out.append(k._compact)
+    else:
+        from gtcompile.cluster import _dbscan as k
+        from gtcompile.cluster import _reference as r
+
+        out = [k._clean_rows, r._block_rows]
+    if store:
+        from gtcompile.store import _kernels as s
+
+        out.append(s._encode_bands)
+    return out
+
+
+def _cached(dispatcher) -> bool:
+    """The on-disk cache holds a fresh compiled version of ``dispatcher`` (reads its
+    small index file; numba's own check of the source stamp decides 'fresh')."""
+    cache = getattr(dispatcher, "_cache", None)
+    index = getattr(cache, "_cache_file", None)
+    try:
+        return bool(index._load_index())
+    except Exception:  # noqa: BLE001 - no cache (NullCache), unreadable index: compile
+        return False
+
+
+def kernels_cold(params, *, store: bool = True) -> bool:
+    """True when a build with ``params`` would compile kernels (the cache lacks one)."""
+    return not all(_cached(k) for k in _build_kernels(params, store=store))
+
+
+def _exercise(params, *, store: bool) -> None:
+    """Call the kernels of ``params`` on a tiny map: compiles exactly the
+    specialisations a build uses (the types do not depend on the map's size)."""
+    import numpy as np
+
+    from gtcompile.cluster import window_modes
+
+    d = np.full((6, 24), 10.0, np.float32)
+    d[:, 12:] = 30.0          # a depth edge: edge windows take every slow path
+    d[2, 3] = np.nan          # a hole
+    t = window_modes(d, window=params.window, eps=params.eps, min_pts=params.min_pts,
+                     max_disp=params.max_disp, semantics=params.semantics, num_threads=1)
+    if store:
+        from gtcompile.store._codec import encode_table
+
+        encode_table(t)
+
+
+def _lock_path(params, store: bool) -> str | None:
+    for k in _build_kernels(params, store=store):
+        path = getattr(getattr(k, "_cache", None), "_cache_path", None)
+        if path:
+            return os.path.join(os.path.dirname(path), ".gtcompile-compile.lock")
+    return None
+
+
+def _machine_lock(path: str | None):
+    """An exclusive ``flock`` on ``path`` (a context manager; no lock where none can
+    be taken): processes of one machine sharing a cache compile one after the
+    other, and the later ones then load what the first compiled."""
+    import contextlib
+
+    @contextlib.contextmanager
+    def held():
+        f = None
+        if path is not None:
+            try:
+                import fcntl
+
+                os.makedirs(os.path.dirname(path), exist_ok=True)
+                f = open(path, "a")
+                fcntl.flock(f, fcntl.LOCK_EX)
+            except (OSError, ImportError):
+                if f is not None:
+                    f.close()
+                f = None
+        try:
+            yield
+        finally:
+            if f is not None:
+                f.close()  # releases the lock
+
+    return held()
+
+
+def _helper() -> "object | None":
+    """Compile the store's encoder in a second process while this one compiles the
+    clustering kernels (numba compiles one function at a time per process); None
+    on a single core or where no process can be started."""
+    import subprocess
+    import sys
+
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        cores = os.cpu_count() or 1
+    if cores < 2:
+        return None
+    code = ("import numpy as np\n"  # a hand-made table: no clustering kernel here
+            "from gtcompile.table import ModeTable, TableParams\n"
+            "from gtcompile.store._codec import encode_table\n"
+            "t = ModeTable(np.ones((2, 4), bool), np.array([1]), np.array([0, 2]),\n"
+            "              np.array([10, 30], np.float32), np.array([5, 4], np.uint16),\n"
+            "              TableParams(), None, check=False)\n"
+            "encode_table(t)\n")
+    try:
+        return subprocess.Popen([sys.executable, "-c", code], stdin=subprocess.DEVNULL,
+                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    except OSError:
+        return None
+
+
+def ensure_kernels(params, *, store: bool = True, notify=None) -> bool:
+    """Make sure the kernels a build with ``params`` runs are compiled and cached,
+    before the build starts its workers: once per machine (the cache is shared,
+    and an exclusive lock beside it makes concurrent processes wait for the first
+    one instead of all compiling), never once per worker thread or process. When
+    the cache lacks them, ``notify`` (if given) gets :data:`COMPILING_MESSAGE` once.
+    Returns True when this call compiled (or waited for) kernels.
+
+    Checking costs a stat and a small unpickle per kernel (numba is imported, which
+    a build that clusters needs anyway); after the first check in a process it is
+    free.
+    """
+    key = (params.window, params.min_pts, params.semantics, bool(store))
+    if key in _ready:
+        return False
+    if not kernels_cold(params, store=store):
+        _ready.add(key)
+        return False
+    if notify is not None:
+        notify(COMPILING_MESSAGE)
+    with _machine_lock(_lock_path(params, store)):
+        # another process may have compiled them while this one waited
+        helper = None
+        if store:
+            from gtcompile.store import _kernels
+
+            if not _cached(_kernels._encode_bands):
+                helper = _helper()
+        _exercise(params, store=False)
+        if helper is not None:
+            helper.wait()
+        if store:
+            _exercise(params, store=True)  # loads what the helper cached (or compiles)
+    _ready.add(key)
+    return True

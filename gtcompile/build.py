@@ -1028,6 +1028,11 @@ def build(root, store, *, dataset: str | None = None, window=(1, 9), eps: float 
     except OSError as e:
         raise _store_oserror(e, plan.store) from None
 
+    if todo:
+        # once per machine, before the workers start: they all run these kernels
+        from gtcompile._numba_setup import ensure_kernels
+
+        ensure_kernels(params, notify=notify)
     changed_keys = {s.key for s in plan.changed}
     runner = _Runner(todo, params, root=plan.root, workers=workers, options=options,
                      codec=writer.codec)

@@ -158,6 +158,14 @@ def _tune_malloc() -> None:
     mallopt(m_trim_threshold, MALLOC_TRIM_THRESHOLD)
 
 
+def _is_local(scheduler) -> bool:
+    """A scheduler whose workers run on this machine: a cluster object started here
+    (``LocalCluster``), or an address on the loopback interface."""
+    if isinstance(scheduler, str):
+        return _host(scheduler) in ("127.0.0.1", "localhost", "::1", "[::1]")
+    return type(scheduler).__name__ == "LocalCluster"
+
+
 def _host(address: str) -> str:
     """``"tcp://10.0.0.5:4321"`` -> ``"10.0.0.5"``."""
     rest = address.split("://", 1)[-1]
@@ -203,6 +211,11 @@ def run_batch(batch: int, todo: Sequence, params: TableParams, *, root: str, sto
     from gtcompile.store import chunk_codec, write_part
 
     _tune_malloc()
+    from gtcompile._numba_setup import ensure_kernels
+
+    # a worker whose machine's cache lacks the kernels compiles them; the workers of
+    # one machine take turns (a lock beside the cache), so the later ones load them
+    ensure_kernels(params)
     t0 = time.perf_counter()
     threads = _numba_threads(host_threads) if num_threads is None else int(num_threads)
     codec = chunk_codec(format)  # each table is compressed as soon as it is computed:
@@ -421,6 +434,12 @@ def build_dask(root, store, *, scheduler=None, batch_size: int | None = None,
 
     options = gb._options(plan, split=split, views=views, kitti_gt=kitti_gt, pattern=pattern,
                           list_file=list_file, column=column)
+    if todo and (scheduler is None or _is_local(scheduler)):
+        # the workers share this machine's kernel cache: compile into it once, here,
+        # before they start (each worker then loads, none compiles)
+        from gtcompile._numba_setup import ensure_kernels
+
+        ensure_kernels(params, notify=_note)
     session = _DaskSession(scheduler, workers=workers) if todo else None
     try:
         try:
