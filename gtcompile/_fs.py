@@ -24,7 +24,8 @@ from typing import Iterator
 from gtcompile.errors import DatasetLayoutError, DisparityReadError
 
 __all__ = ["is_url", "split_root", "RemoteTree", "remote_stamp", "source_stamp",
-           "read_source", "source_sha256", "url_fs", "join"]
+           "read_source", "source_sha256", "source_hash", "hash_bytes", "recorded_hash",
+           "same_content", "HASH_ALGORITHM", "url_fs", "join"]
 
 #: Protocols whose URLs are local paths.
 LOCAL_PROTOCOLS = ("file", "local")
@@ -217,14 +218,47 @@ def read_source(url: str) -> bytes:
         raise DisparityReadError(url, f"cannot read: {e}") from None
 
 
-def source_sha256(path, data: bytes | None = None) -> str:
-    """Hex sha256 of a source's bytes (``data`` if already read; a local path is
-    hashed in 1 MiB chunks, a URL read with :func:`read_source`)."""
+#: Content hash of the sources this version records (provenance ``hash_algorithm``
+#: and ``hash``): XXH3-128, ~40 GB/s on one core here, against 1.5 GB/s for SHA-256
+#: and 3.4 GB/s for BLAKE3 (benchmarks/bench_build.py prints it). Change detection
+#: guards against accidents (an edited, re-exported or truncated file), not against
+#: an adversary who controls the sources anyway; 128 bits keep accidental
+#: collisions out of reach.
+HASH_ALGORITHM = "xxh3-128"
+#: Algorithms a recorded content hash may use: format 3.0 stores recorded sha256.
+HASH_ALGORITHMS = ("xxh3-128", "sha256")
+
+
+def _hasher(algorithm: str):
+    if algorithm == "xxh3-128":
+        import xxhash
+
+        return xxhash.xxh3_128()
+    if algorithm == "sha256":
+        return hashlib.sha256()
+    raise ValueError(f"unknown content hash algorithm {algorithm!r} (known: "
+                     f"{', '.join(HASH_ALGORITHMS)})")
+
+
+def hash_bytes(data, algorithm: str = HASH_ALGORITHM) -> str:
+    """Hex content hash of ``data`` (bytes or any buffer; not copied)."""
+    if algorithm == "xxh3-128":
+        import xxhash
+
+        return xxhash.xxh3_128_hexdigest(data)
+    h = _hasher(algorithm)
+    h.update(data)
+    return h.hexdigest()
+
+
+def source_hash(path, data=None, algorithm: str = HASH_ALGORITHM) -> str:
+    """Hex content hash of a source's bytes (``data`` if already read; a local path
+    is hashed in 1 MiB chunks, a URL read with :func:`read_source`)."""
     if data is not None:
-        return hashlib.sha256(data).hexdigest()
+        return hash_bytes(data, algorithm)
     if is_url(path):
-        return hashlib.sha256(read_source(path)).hexdigest()
-    h = hashlib.sha256()
+        return hash_bytes(read_source(path), algorithm)
+    h = _hasher(algorithm)
     with open(path, "rb") as f:
         while True:
             chunk = f.read(_HASH_CHUNK)
@@ -232,6 +266,38 @@ def source_sha256(path, data: bytes | None = None) -> str:
                 break
             h.update(chunk)
     return h.hexdigest()
+
+
+def source_sha256(path, data: bytes | None = None) -> str:
+    """Hex sha256 of a source's bytes (what format 3.0 recorded; see
+    :func:`source_hash`)."""
+    return source_hash(path, data, "sha256")
+
+
+def recorded_hash(provenance) -> tuple[str, str] | None:
+    """``(algorithm, hex)`` of the content hash a provenance record holds: the
+    ``hash_algorithm``/``hash`` pair this version writes, or the ``sha256`` of a
+    format 3.0 record; None when it holds none (or an algorithm this version does
+    not know, which then never matches)."""
+    if not isinstance(provenance, dict):
+        return None
+    alg, value = provenance.get("hash_algorithm"), provenance.get("hash")
+    if isinstance(alg, str) and isinstance(value, str) and alg in HASH_ALGORITHMS:
+        return alg, value
+    value = provenance.get("sha256")
+    if isinstance(value, str):
+        return "sha256", value
+    return None
+
+
+def same_content(path, provenance) -> bool | None:
+    """Whether the source at ``path`` still has the content hash its provenance
+    records, computed with the recorded algorithm (a 3.0 record is checked with
+    SHA-256); None when the record holds no usable hash. Raises what reading does."""
+    rec = recorded_hash(provenance)
+    if rec is None:
+        return None
+    return source_hash(path, algorithm=rec[0]) == rec[1]
 
 
 # ---------------------------------------------------------------------------- tree

@@ -12,9 +12,11 @@
    modification time and ETag/generation the listing reports (no request per file;
    see ``docs/datasets.md``); each is then read with one GET, for hash and table.
 2. **Process** the new and changed samples with :func:`process_sample`, a pure
-   function of ``(sample, params)`` (so any executor can run it): it hashes the
-   source (sha256), and for a changed sample whose content hash equals the stored
-   one returns a provenance refresh only; otherwise it loads the disparity, clusters
+   function of ``(sample, params)`` (so any executor can run it): it reads the
+   source once, hashes those bytes (XXH3-128, :data:`gtcompile._fs.HASH_ALGORITHM`),
+   and for a changed sample whose content hash equals the stored one (checked with
+   the stored record's algorithm: SHA-256 in format 3.0 stores) returns a
+   provenance refresh only; otherwise it loads the disparity, clusters
    it with :func:`gtcompile.window_modes` and (in a build) encodes and compresses
    the table for the store. Samples run on ``workers`` *threads* of the calling
    process, each running numba's serial kernels (the kernels, file reads, hashing
@@ -40,7 +42,6 @@ import collections
 import dataclasses
 import datetime
 import errno
-import hashlib
 import logging
 import os
 import time
@@ -278,7 +279,8 @@ class SampleResult:
         The table encoded and compressed for a store (``process_sample(codec=...)``),
         ready for :meth:`StoreWriter.put_encoded`; None otherwise.
     provenance : dict or None
-        Source key/path, size, mtime_ns, sha256, gtcompile version, built_at (UTC
+        Source key/path, size, mtime_ns, hash_algorithm and hash (the content
+        hash, ``"xxh3-128"``), gtcompile version, built_at (UTC
         ISO), params and sample fields; None on failure.
     error : str or None
         ``"<path>: <reason>"`` when the sample could not be read or clustered.
@@ -334,9 +336,9 @@ def _failure(sample, exc: BaseException) -> SampleResult:
 _READ_WHOLE = 256 << 20
 
 
-def process_sample(sample, params: TableParams, *, root=None, expect_sha256: str | None = None,
+def process_sample(sample, params: TableParams, *, root=None, expect_hash=None,
                    num_threads: int | None = None, options: dict | None = None,
-                   codec=None) -> SampleResult:
+                   codec=None, expect_sha256: str | None = None) -> SampleResult:
     """Read, hash and cluster one sample. Pure (no store access); never raises for a
     broken source, which comes back as ``SampleResult.error``.
 
@@ -346,9 +348,14 @@ def process_sample(sample, params: TableParams, *, root=None, expect_sha256: str
     params : TableParams
     root : path, optional
         Dataset root; the provenance records the source relative to it.
+    expect_hash : (algorithm, hex), optional
+        The stored content hash of a source whose size/mtime changed
+        (:func:`gtcompile._fs.recorded_hash` of its provenance). If the file still
+        hashes to it (with that algorithm: a format 3.0 record is SHA-256), no
+        clustering is done (``refreshed=True``) and the provenance is rewritten with
+        this version's hash.
     expect_sha256 : str, optional
-        The stored content hash of a source whose size/mtime changed. If the file
-        still hashes to it, no clustering is done (``refreshed=True``).
+        Same as ``expect_hash=("sha256", expect_sha256)`` (the 0.3 spelling).
     num_threads : int, optional
         Numba threads for :func:`gtcompile.window_modes` (None: all).
     options : dict, optional
@@ -362,9 +369,14 @@ def process_sample(sample, params: TableParams, *, root=None, expect_sha256: str
     -------
     SampleResult
     """
+    from gtcompile._fs import HASH_ALGORITHM, hash_bytes, source_hash
+
     t0 = time.perf_counter()
     path = os.fspath(sample.path)
+    if expect_hash is None and expect_sha256 is not None:
+        expect_hash = ("sha256", expect_sha256)
     data = None
+    old = None  # the source hashed with the algorithm of an older record
     if _is_url(path):  # a source at a URL: stamp, then one GET for hash and decoding
         from gtcompile._fs import read_source, source_stamp
         try:
@@ -373,26 +385,36 @@ def process_sample(sample, params: TableParams, *, root=None, expect_sha256: str
         except (OSError, GtcompileError) as e:
             return _failure(sample, e)
         size, mtime_ns = stamp["size"], stamp["mtime_ns"]
-        sha = hashlib.sha256(data).hexdigest()
     else:
         try:
             st = os.stat(path)
-            if st.st_size <= _READ_WHOLE:  # read once, for the hash and the decoding
+            if st.st_size <= _READ_WHOLE:  # read once: hashed and decoded from these bytes
                 with open(path, "rb") as f:
                     data = f.read()
-                sha = hashlib.sha256(data).hexdigest()
             else:
-                sha = file_sha256(path)
-        except OSError as e:
+                digest = source_hash(path)
+                if expect_hash is not None and expect_hash[0] != HASH_ALGORITHM:
+                    old = source_hash(path, algorithm=expect_hash[0])
+        except (OSError, ValueError) as e:
             return _failure(sample, e)
         size, mtime_ns, stamp = int(st.st_size), int(st.st_mtime_ns), None
+    if data is not None:
+        digest = hash_bytes(data)
+        if expect_hash is not None and expect_hash[0] != HASH_ALGORITHM:
+            try:
+                old = hash_bytes(data, expect_hash[0])
+            except ValueError:
+                old = None
+    if expect_hash is not None and expect_hash[0] == HASH_ALGORITHM:
+        old = digest
     prov = {
         "key": sample.key,
         "source": _relpath(path, root) if root is not None else path,
         "root": None if root is None else _root_text(root),
         "size": size,
         "mtime_ns": mtime_ns,
-        "sha256": sha,
+        "hash_algorithm": HASH_ALGORITHM,
+        "hash": digest,
         "gtcompile_version": _version(),
         "built_at": _utc_now(),
         "params": params.to_dict(),
@@ -401,7 +423,7 @@ def process_sample(sample, params: TableParams, *, root=None, expect_sha256: str
     }
     if stamp is not None and stamp.get("etag") is not None:
         prov["etag"] = stamp["etag"]
-    if expect_sha256 is not None and sha == expect_sha256:
+    if expect_hash is not None and old == expect_hash[1]:
         return SampleResult(key=sample.key, path=path, provenance=prov, refreshed=True,
                             seconds=time.perf_counter() - t0)
     from gtcompile.cluster import window_modes
@@ -440,7 +462,12 @@ def process_sample(sample, params: TableParams, *, root=None, expect_sha256: str
 @dataclasses.dataclass
 class _Todo:
     sample: Any
-    expect_sha256: str | None  # set for changed samples whose old hash is known
+    expect_hash: tuple | None  # (algorithm, hex) of changed samples whose old hash is known
+
+    @property
+    def expect_sha256(self) -> str | None:  # the 0.3 attribute
+        h = self.expect_hash
+        return h[1] if h is not None and h[0] == "sha256" else None
     changed: bool
 
 
@@ -466,9 +493,9 @@ class BuildPlan:
     other : int
         Store samples outside this selection whose source still exists (another
         split, view, ...): left alone, never pruned.
-    old_sha256 : dict
-        Stored content hash of each changed sample (to skip re-clustering a file
-        that was only touched).
+    old_hash : dict
+        Stored content hash ``(algorithm, hex)`` of each changed sample (to skip
+        re-clustering a file that was only touched; a format 3.0 record is SHA-256).
     sparse : bool
         Some sample has sparse ground truth (KITTI).
     """
@@ -486,13 +513,13 @@ class BuildPlan:
     store_exists: bool = False
     store_params: TableParams | None = None
     overwrite: bool = False
-    old_sha256: dict = dataclasses.field(default_factory=dict, repr=False)
+    old_hash: dict = dataclasses.field(default_factory=dict, repr=False)
     sparse: bool = False
 
     @property
     def todo(self) -> list[_Todo]:
         out = [_Todo(s, None, False) for s in self.new]
-        out += [_Todo(s, self.old_sha256.get(s.key), True) for s in self.changed]
+        out += [_Todo(s, self.old_hash.get(s.key), True) for s in self.changed]
         out.sort(key=lambda t: t.sample.key)
         return out
 
@@ -522,7 +549,7 @@ def plan_build(root, store, *, dataset: str | None = None, params: TableParams |
     BuildError
         The store exists with other parameters and ``overwrite`` is False.
     """
-    from gtcompile._fs import same_stamp
+    from gtcompile._fs import recorded_hash, same_stamp
     from gtcompile.datasets import _discover, _tree_for
 
     params = params or TableParams()
@@ -593,8 +620,9 @@ def plan_build(root, store, *, dataset: str | None = None, params: TableParams |
             plan.up_to_date.append(s.key)
         else:
             plan.changed.append(s)
-            if same_source and p.get("sha256"):
-                plan.old_sha256[s.key] = p["sha256"]
+            rec = recorded_hash(p) if same_source else None
+            if rec is not None:
+                plan.old_hash[s.key] = rec
     for k, p in prov_all.items():
         if k in seen:
             continue
@@ -794,7 +822,7 @@ class _Runner:
                 if t is None:
                     return
                 pending.append(ex.submit(process_sample, t.sample, self.params, root=self.root,
-                                         expect_sha256=t.expect_sha256,
+                                         expect_hash=t.expect_hash,
                                          num_threads=self.threads, options=self.options,
                                          codec=self.codec))
 

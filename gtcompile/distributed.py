@@ -222,7 +222,7 @@ def run_batch(batch: int, todo: Sequence, params: TableParams, *, root: str, sto
     # a batch holds its samples' compressed chunks, not their tables
     results = []
     for t in todo:
-        r = process_sample(t.sample, params, root=root, expect_sha256=t.expect_sha256,
+        r = process_sample(t.sample, params, root=root, expect_hash=t.expect_hash,
                            num_threads=threads, options=options, codec=codec)
         results.append(r)
         if stop_at_error and r.error is not None:

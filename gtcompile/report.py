@@ -240,7 +240,8 @@ def verify_store(path, *, sources=None, recluster: int = 3) -> VerifyReport:
         Dataset root the store was built from (a local path, or an fsspec URL as
         ``gtcompile build`` takes it). Every sample's source must exist with the
         recorded size and mtime (at a URL: the stamp ``fs.info`` gives, see
-        ``docs/datasets.md``), or else the recorded sha256; sources the
+        ``docs/datasets.md``), or else the recorded content hash (with its
+        algorithm: XXH3-128, or SHA-256 in a format 3.0 store); sources the
         layout finds that the store lacks are reported; ``recluster`` samples are
         re-clustered and compared table for table.
     recluster : int
@@ -297,7 +298,7 @@ def verify_store(path, *, sources=None, recluster: int = 3) -> VerifyReport:
                 if _fs.same_stamp(p, stamp):
                     continue
                 try:
-                    same = _fs.source_sha256(src) == p.get("sha256")
+                    same = bool(_fs.same_content(src, p))  # with the recorded algorithm
                 except OSError as e:
                     rep.problems.append(f"{k}: cannot read source {src} ({e.strerror or e})")
                     continue

@@ -32,7 +32,7 @@ import numpy as np
 __all__ = ["ModeTable", "TableParams", "FORMAT_VERSION", "SEMANTICS", "concat_ranges"]
 
 #: Version of the table layout (and of the on-disk format that stores it).
-FORMAT_VERSION = "3.0"
+FORMAT_VERSION = "4.0"
 #: The two weight/clustering semantics (see docs/algorithm.md).
 SEMANTICS = ("dbscan", "reference")
 

@@ -15,6 +15,7 @@ import textwrap
 
 import numpy as np
 import pytest
+import xxhash
 
 import gtcompile
 gbuild = importlib.import_module("gtcompile.build")  # the module (gtcompile.build is the function)
@@ -122,7 +123,8 @@ def test_build_equals_oracle_and_records_provenance(sf, tmp_path, fmt, whole, mo
         st = os.stat(path)
         assert p["source"] == k
         assert (p["size"], p["mtime_ns"]) == (st.st_size, st.st_mtime_ns)
-        assert p["sha256"] == hashlib.sha256(path.read_bytes()).hexdigest()
+        assert p["hash_algorithm"] == "xxh3-128" and "sha256" not in p
+        assert p["hash"] == xxhash.xxh3_128_hexdigest(path.read_bytes())
         assert p["gtcompile_version"] == gtcompile.__version__
         assert p["params"] == TableParams().to_dict()
         when = datetime.datetime.fromisoformat(p["built_at"])
@@ -197,10 +199,15 @@ def test_process_sample_is_pure_and_picklable(sf):
     assert r2.ok and r2.table is not None and r2.table.disparity is None
     assert same_table(r2.table, oracle_tables(sf.root)[s.key])
     again = gbuild.process_sample(s, p, root=sf.root)
-    assert same_table(again.table, r.table) and again.provenance["sha256"] == r.provenance["sha256"]
+    assert same_table(again.table, r.table) and again.provenance["hash"] == r.provenance["hash"]
     # a matching content hash short-cuts to a provenance refresh
-    ref = gbuild.process_sample(s, p, root=sf.root, expect_sha256=r.provenance["sha256"])
+    ref = gbuild.process_sample(s, p, root=sf.root, expect_hash=("xxh3-128", r.provenance["hash"]))
     assert ref.refreshed and ref.table is None
+    # so does a format 3.0 record (sha256), and the refresh records this version's hash
+    sha = hashlib.sha256(open(s.path, "rb").read()).hexdigest()
+    ref = gbuild.process_sample(s, p, root=sf.root, expect_hash=("sha256", sha))
+    assert ref.refreshed and ref.provenance["hash"] == r.provenance["hash"]
+    assert not gbuild.process_sample(s, p, root=sf.root, expect_hash=("sha256", "0" * 64)).refreshed
 
 
 # ------------------------------------------------------------ reruns and changes
@@ -259,7 +266,7 @@ def test_changed_touched_and_removed_sources(sf, tmp_path, monkeypatch):
     assert removed in got  # kept until --prune
     prov = provenance(store)
     assert prov[touched]["mtime_ns"] == os.stat(sf.path(touched)).st_mtime_ns
-    assert prov[changed]["sha256"] == hashlib.sha256(sf.path(changed).read_bytes()).hexdigest()
+    assert prov[changed]["hash"] == xxhash.xxh3_128_hexdigest(sf.path(changed).read_bytes())
 
     s = _build(sf, store, prune=True)
     assert s.pruned == [removed] and s.missing == [] and s.skipped == 7
@@ -309,7 +316,7 @@ def test_same_tables_whatever_the_worker_count(sf, tmp_path):
     for k in ta:
         assert same_table(ta[k], tb[k]), k
     pa, pb = provenance(a), provenance(b)
-    assert {k: p["sha256"] for k, p in pa.items()} == {k: p["sha256"] for k, p in pb.items()}
+    assert {k: p["hash"] for k, p in pa.items()} == {k: p["hash"] for k, p in pb.items()}
 
 
 def test_dry_run_writes_nothing(sf, tmp_path):

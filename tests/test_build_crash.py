@@ -134,7 +134,7 @@ def test_kill9_repeatedly_then_resume(tmp_path, fmt, workers):
                 raise AssertionError(f"store unreadable after kill {kills}: {e!r}") from e
             for k, t in got.items():  # every committed sample is complete and right
                 assert _same(t, ref_tables[k]), (kills, k)
-                assert prov[k]["sha256"] == ref_prov[k]["sha256"]
+                assert prov[k]["hash"] == ref_prov[k]["hash"]
             grew += len(got) > seen
             seen = len(got)
             history.append((round(time.monotonic() - t_start, 2), seen))
@@ -148,7 +148,7 @@ def test_kill9_repeatedly_then_resume(tmp_path, fmt, workers):
         assert sorted(got) == sorted(ref_tables)
         for k in ref_tables:
             assert _same(got[k], ref_tables[k]), k
-            assert prov[k]["sha256"] == ref_prov[k]["sha256"]
+            assert prov[k]["hash"] == ref_prov[k]["hash"]
     finally:
         for p in procs:  # orphaned workers of killed builds
             try:

@@ -5,12 +5,12 @@ into URLs with the local build, and the lease lock that replaces flock on object
 storage is checked for exclusion, expiry and take-over."""
 from __future__ import annotations
 
-import hashlib
 import os
 import uuid
 
 import numpy as np
 import pytest
+import xxhash
 
 fsspec = pytest.importorskip("fsspec")
 
@@ -338,8 +338,8 @@ def test_local_build_into_a_memory_store_and_resume(mem, tmp_path):
     with open_store(url) as r:  # rebuilt: the new map's table and file hash
         new = gtcompile.io.read_disparity(tree.path(key))
         assert r.read(key, disparity=new) == gtcompile.window_modes(new)
-        assert r.provenance(key)["sha256"] == hashlib.sha256(
-            tree.path(key).read_bytes()).hexdigest()
+        assert r.provenance(key)["hash"] == xxhash.xxh3_128_hexdigest(
+            tree.path(key).read_bytes())
         old_parts = set(r._state["parts"])
     # --overwrite with other parameters: a new store in place, the old parts deleted
     s = build(tree.root, url, dataset="sceneflow", workers=1, window=(1, 5), overwrite=True)

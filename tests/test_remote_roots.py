@@ -294,7 +294,7 @@ def test_build_from_a_url_equals_the_local_build(mem, tmp_path, suffix):
         for k in r.keys():
             p, q = r.provenance(k), ref.provenance(k)
             assert p["root"] == url and p["source"] == q["source"] == k
-            assert p["sha256"] == q["sha256"] and p["size"] == q["size"]
+            assert p["hash"] == q["hash"] and p["size"] == q["size"]
             assert isinstance(p["mtime_ns"], int)
     again = build(url, remote, workers=2, window=(3, 9))  # idempotent: nothing to do
     assert (again.built, again.rebuilt, again.refreshed, again.skipped) == (0, 0, 0, 3)

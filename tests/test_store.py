@@ -544,7 +544,8 @@ def _rewrite_manifest(path: Path, fmt: str, edit) -> None:
 
 def test_newer_major_refused_newer_minor_read(spath, fmt):
     major = int(FORMAT_VERSION.split(".")[0])
-    minor7, older, newer = f"{major}.7", f"{major - 1}.0", f"{major + 1}.0"
+    # 3.x is still read (tests/test_hashing.py); 2.0 is older than this gtcompile reads
+    minor7, older, newer = f"{major}.7", f"{major - 2}.0", f"{major + 1}.0"
     t = random_table(np.random.default_rng(9), 5, 6)
     with open_store(spath, "a", params=PARAMS) as w:
         w.put("a", t, {})
@@ -925,7 +926,7 @@ def test_info(spath, fmt):
         w.record_failure("b", "bad")
     with open_store(spath) as s:
         info = s.info()
-    assert info["backend"] == fmt and info["format_version"] == FORMAT_VERSION == "3.0"
+    assert info["backend"] == fmt and info["format_version"] == FORMAT_VERSION == "4.0"
     assert info["params"] == PARAMS.to_dict() and info["samples"] == 1 and info["failures"] == 1
     assert info["bytes_on_disk"] > 0 and info["created"] <= info["updated"]
     import gtcompile

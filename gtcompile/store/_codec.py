@@ -55,7 +55,8 @@ import numpy as np
 from gtcompile.table import ModeTable, TableParams
 
 __all__ = ["SampleMeta", "CorruptData", "BAND_ROWS", "encode_table", "decode_table",
-           "decode_num_modes", "sample_checksum", "segment_checksum", "band_directory",
+           "decode_num_modes", "sample_checksum", "segment_checksum", "checksum_algorithm",
+           "CHECKSUM_ALGORITHM", "band_directory",
            "field_bytes", "fill_mode1"]
 
 #: Rows per band of the segments this version writes (a crop decodes the bands its
@@ -117,16 +118,43 @@ def _width(maxval: int) -> int:
     return 0 if maxval <= 15 else 1 if maxval <= 0xFF else 2 if maxval <= 0xFFFF else 4
 
 
-def segment_checksum(segment, meta: SampleMeta) -> str:
-    """Checksum of a sample's segment (what :meth:`Store.verify` compares): BLAKE2b,
-    128 bit, hex, over ``b"gtcompile-segment-v3"``, the band directory (``bh``, then
-    ``band_off`` and ``band_rest`` as little-endian int64) and the segment's bytes."""
-    h = hashlib.blake2b(b"gtcompile-segment-v3", digest_size=16)
-    h.update(np.asarray([meta.bh], "<i8").tobytes())
-    h.update(np.asarray(meta.band_off, "<i8").tobytes())
-    h.update(np.asarray(meta.band_rest, "<i8").tobytes())
-    h.update(memoryview(np.ascontiguousarray(segment, np.uint8)))
-    return h.hexdigest()
+#: Checksum this version writes: XXH3-128, recorded as ``"xxh3-128:<32 hex>"``.
+CHECKSUM_ALGORITHM = "xxh3-128"
+
+
+def checksum_algorithm(recorded: str) -> str:
+    """The algorithm of a recorded checksum: ``"xxh3-128"`` for ``"xxh3-128:<hex>"``
+    (format 4), ``"blake2b-128"`` for a bare 32-digit hex value (format 3.0)."""
+    if isinstance(recorded, str):
+        if recorded.startswith("xxh3-128:"):
+            return "xxh3-128"
+        if len(recorded) == 32 and all(c in "0123456789abcdef" for c in recorded):
+            return "blake2b-128"
+    raise CorruptData(f"unknown checksum {str(recorded)[:40]!r}")
+
+
+def segment_checksum(segment, meta: SampleMeta, algorithm: str = CHECKSUM_ALGORITHM) -> str:
+    """Checksum of a sample's segment (what :meth:`Store.verify` compares) over a
+    domain tag, the band directory (``bh``, then ``band_off`` and ``band_rest`` as
+    little-endian int64) and the segment's bytes: ``"xxh3-128:<hex>"`` (XXH3-128,
+    tag ``b"gtcompile-segment-v4"``), or with ``algorithm="blake2b-128"`` the bare
+    hex BLAKE2b-128 (tag ``b"gtcompile-segment-v3"``) that format 3.0 recorded."""
+    parts = (np.asarray([meta.bh], "<i8").tobytes(), np.asarray(meta.band_off, "<i8").tobytes(),
+             np.asarray(meta.band_rest, "<i8").tobytes(),
+             memoryview(np.ascontiguousarray(segment, np.uint8)))
+    if algorithm == "blake2b-128":
+        h = hashlib.blake2b(b"gtcompile-segment-v3", digest_size=16)
+        for b in parts:
+            h.update(b)
+        return h.hexdigest()
+    if algorithm != CHECKSUM_ALGORITHM:
+        raise ValueError(f"unknown checksum algorithm {algorithm!r}")
+    import xxhash
+
+    h = xxhash.xxh3_128(b"gtcompile-segment-v4")
+    for b in parts:
+        h.update(b)
+    return "xxh3-128:" + h.hexdigest()
 
 
 def sample_checksum(table: ModeTable) -> str:

@@ -145,6 +145,12 @@ def now_iso() -> str:
     return _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="milliseconds")
 
 
+#: Older majors this version still reads and writes to: 3.x (its SHA-256 source
+#: hashes and BLAKE2b segment checksums are checked with those algorithms; the
+#: first commit into a 3.0 store makes its manifest 4.0).
+READABLE_OLDER_MAJORS = {3: 0}  # major: the newest minor of it this version knows
+
+
 def check_version(version, what: str, *, for_writing: bool = False) -> None:
     """Refuse a newer major version (and, for writing, a newer minor one)."""
     try:
@@ -155,10 +161,11 @@ def check_version(version, what: str, *, for_writing: bool = False) -> None:
     if major > my_major:
         raise StoreFormatError(f"{what} has format {version}; this gtcompile reads "
                                f"{my_major}.x; upgrade gtcompile")
-    if major < my_major:
+    if major < my_major and major not in READABLE_OLDER_MAJORS:
         raise StoreFormatError(f"{what} has format {version}, older than this gtcompile "
                                f"reads ({my_major}.x); rebuild it")
-    if for_writing and minor > my_minor:
+    known = my_minor if major == my_major else READABLE_OLDER_MAJORS[major]
+    if for_writing and minor > known:
         raise StoreFormatError(f"{what} has format {version}; this gtcompile writes "
                                f"{FORMAT_VERSION} and would lose what {version} adds; "
                                f"upgrade gtcompile to write to it (reading works)")

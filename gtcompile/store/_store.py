@@ -31,7 +31,7 @@ import numpy as np
 from gtcompile.errors import StoreCorruptError, StoreError, StoreFormatError
 from gtcompile.cluster import valid_mask
 from gtcompile.store._codec import (CorruptData, _clip_crop, decode_num_modes, decode_table,
-                                    fill_mode1, segment_checksum)
+                                    fill_mode1, segment_checksum, checksum_algorithm)
 from gtcompile.store._hdf5 import Hdf5Backend
 from gtcompile.store._keys import validate_key, validate_part_id
 from gtcompile.store._parts import (ZSTD_LEVEL, ChunkCodec, EncodedSample,
@@ -489,8 +489,9 @@ class Store:
             sm = meta.samples[slot]
             off = meta.offset[slot]
             seg = reader.read([(off, off + sm.nbytes)], self._scratch)[0]
-            got = segment_checksum(seg, sm)
-            if got != meta.checksum[slot]:
+            want = meta.checksum[slot]  # checked with the algorithm it was made with
+            got = segment_checksum(seg, sm, checksum_algorithm(want))
+            if got != want:
                 raise CorruptData(f"checksum mismatch: stored {meta.checksum[slot]}, the "
                                   f"data give {got}")
             try:
@@ -746,6 +747,8 @@ class StoreWriter(Store):
         state["generation"] = int(old["generation"]) + 1
         state["updated"] = now
         state["gtcompile_version"] = _version()
+        state["format_version"] = FORMAT_VERSION  # a 3.0 store becomes 4.0 (its 3.0
+        # parts stay readable: they record their own version and checksum algorithm)
         self._backend.commit(state, _dumps)
         self._set_state(state)
         for name in dead:
