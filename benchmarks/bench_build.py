@@ -1,44 +1,52 @@
-"""Build throughput, store size and crop reads, against the targets (not a test).
+"""What a build costs beyond reading and clustering (issue 12), in one run (not a test).
 
-Run ``python benchmarks/bench_build.py [--n 500] [--quick]``. In one run it measures:
+Run ``python benchmarks/bench_build.py [--quick]``. Maps are 540x960
+``sceneflow_like`` PFMs (2 MB each) cached under ``--cache``. It measures, in this
+order, on whatever else the machine is doing (each figure is a ratio of two things
+timed in the same run, so the machine's speed cancels):
 
-* the bare pipeline: read + ``window_modes`` per map, one process, all threads;
-* the full build (``gtcompile.build``) with 1 and 2 workers, Zarr and HDF5;
-* store size in bytes per pixel, against a naive dense cache (float16
-  ``K_max x 2 x H x W`` per image in a compressed ``.npz``);
-* crop reads (288x576 crop tables, median ms) from both backends against loading
-  the dense cache of one image, in alternating rounds (the machine's load moves);
-* the CLI: 240 maps built by a ``gtcompile build`` subprocess (wall time, start-up
-  included), then the no-op rebuild of the complete store;
+1. **bare pipeline**: CPU per map of ``read_disparity`` + ``window_modes(num_threads=1)``
+   (one thread), and its maps/s on as many threads as cores (one map per thread);
+2. **per-map CPU split** of ``process_sample`` (read, hash, decode, cluster, encode,
+   checksum, compress), from a profile of the library call over the small set;
+3. **CLI builds** (``gtcompile build``, a subprocess, warm kernel cache) of the small
+   and the big set with ``--workers 1``: *marginal* CPU per map = (CPU of the big
+   build - CPU of the small one) / (maps between them), so start-up cancels, divided
+   by the bare pipeline's CPU per map (target <= 1.75x); and the same two builds with
+   ``--workers 2``: marginal maps/s divided by the bare pipeline's (target >= 0.6);
+4. **first run**: ``gtcompile sample DIR`` and the README's SceneFlow build, with
+   ``NUMBA_CACHE_DIR`` at an empty folder, against the same build warm (target
+   <= 4x), and whether the build printed "compiling kernels, first run only"; and
+   ``import gtcompile`` + the first ``window_modes`` with an empty cache (<= 5 s);
+5. **hashing share** of the build's marginal CPU per map (the build's algorithm on
+   each map's bytes, timed alone);
+6. ``gtcompile verify --sources`` over the verify set with every source touched
+   (new mtime, same bytes: each one is hashed) minus the same with none touched:
+   hashing CPU per GB of sources.
 
-and prints the ratios, the targets and an extrapolation to 40,000 maps. Maps are
-540x960 ``sceneflow_like`` PFMs with different seeds, cached under ``--cache``.
-
-Every rate is printed with the CPU time per map next to it (this process's threads,
-or the CLI child's): on a shared, loaded machine the wall-time ratios move with the
-load, the CPU times much less. ``--workers`` picks the worker counts to time.
-``--executor dask`` times the Dask executor against the local one instead
-(``benchmarks/bench_dask.py``).
+Every CLI figure is CPU from ``getrusage(RUSAGE_CHILDREN)`` unless it says wall.
+``--quick``: 20/60/100 maps (a few minutes on a 2-core machine); default 40/160/500.
 """
 from __future__ import annotations
 
 import argparse
+import cProfile
 import os
+import pstats
 import resource
 import shutil
-import statistics
 import subprocess
 import sys
 import tempfile
 import time
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
 H, W = 540, 960
-CROP = (288, 576)
 
 
-def log(msg: str) -> None:
+def log(msg: str = "") -> None:
     print(msg, flush=True)
 
 
@@ -48,9 +56,7 @@ def make_maps(cache: str, n: int) -> list[str]:
 
     d = os.path.join(cache, f"maps-{H}x{W}")
     os.makedirs(d, exist_ok=True)
-    paths = []
-    t0 = time.perf_counter()
-    made = 0
+    paths, made, t0 = [], 0, time.perf_counter()
     for i in range(n):
         p = os.path.join(d, f"{i:05d}.pfm")
         if not os.path.exists(p):
@@ -62,126 +68,204 @@ def make_maps(cache: str, n: int) -> list[str]:
     return paths
 
 
-def bare_pipeline(paths) -> float:
-    import gtcompile
-    from gtcompile.io import read_disparity
-
-    gtcompile.window_modes(read_disparity(paths[0]))  # compile / load the cache
-    c0, t0 = time.process_time(), time.perf_counter()
-    for p in paths:
-        gtcompile.window_modes(read_disparity(p))
-    cpu = (time.process_time() - c0) / len(paths) * 1e3
-    return len(paths) / (time.perf_counter() - t0), cpu
-
-
-def list_root(paths, n, where) -> tuple[str, str]:
-    """A dataset root holding the first ``n`` maps (symlinks) for the glob layout."""
+def root_of(paths, n, where) -> str:
+    """A glob-layout root holding the first ``n`` maps (hard links: no symlink for
+    the discovery to refuse, no copy)."""
     root = os.path.join(where, f"root{n}")
     os.makedirs(root, exist_ok=True)
     for p in paths[:n]:
         q = os.path.join(root, os.path.basename(p))
         if not os.path.exists(q):
-            os.symlink(os.path.abspath(p), q)
-    return root, "*.pfm"
+            try:
+                os.link(p, q)
+            except OSError:
+                shutil.copy2(p, q)
+    return root
 
 
-def full_build(root, pattern, store, workers) -> tuple[float, float, object]:
-    """(maps/s wall, CPU ms per map, summary)."""
-    from gtcompile.build import build
-
-    shutil.rmtree(store, ignore_errors=True)
-    if os.path.isfile(store):
-        os.remove(store)
-    c0, t0 = time.process_time(), time.perf_counter()
-    s = build(root, store, dataset="glob", pattern=pattern, workers=workers)
+def cli(args, env=None) -> tuple[float, float, str]:
+    """(wall s, CPU s, stderr) of ``gtcompile ARGS`` in a subprocess (``-m`` so that a
+    PYTHONPATH pointing at another checkout is honoured)."""
+    r0 = resource.getrusage(resource.RUSAGE_CHILDREN)
+    t0 = time.perf_counter()
+    p = subprocess.run([sys.executable, "-m", "gtcompile_cli.main"] + list(args),
+                       capture_output=True, text=True, env=env)
     dt = time.perf_counter() - t0
-    return s.built / dt, (time.process_time() - c0) / max(s.built, 1) * 1e3, s
+    r1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+    if p.returncode not in (0, 1) or (p.returncode == 1 and "verify" not in args):
+        raise SystemExit(f"gtcompile {' '.join(args)} failed:\n{p.stderr[-2000:]}")
+    return dt, (r1.ru_utime - r0.ru_utime) + (r1.ru_stime - r0.ru_stime), p.stderr
 
 
-def dense_cache(paths, where, count: int = 5) -> tuple[float, list, int]:
-    """(bytes per pixel, files, K_max) of the naive per-image dense cache of the first
-    ``count`` maps."""
+def cli_build(root, store, workers, env=None) -> tuple[float, float, str]:
+    shutil.rmtree(store, ignore_errors=True)
+    return cli(["build", root, "-o", store, "--dataset", "glob", "--pattern", "*.pfm",
+                "--workers", str(workers), "-q"], env=env)
+
+
+# ------------------------------------------------------------------- bare pipeline
+def bare_cpu(paths) -> float:
+    """CPU ms per map of read_disparity + window_modes(num_threads=1), one thread."""
     import gtcompile
     from gtcompile.io import read_disparity
 
-    sizes, files, kmax = [], [], 0
-    for i, p in enumerate(paths[:count]):
-        t = gtcompile.window_modes(read_disparity(p))
-        dense = t.to_dense()
-        kmax = max(kmax, t.kmax)
-        arr = np.stack([dense["mu"], dense["weight"]], axis=0).astype(np.float16)
-        arr = np.moveaxis(arr, 3, 0)  # (K, 2, H, W)
-        f = os.path.join(where, f"dense{i}.npz")
-        np.savez_compressed(f, targets=arr)
-        sizes.append(os.path.getsize(f) / (H * W))
-        files.append(f)
-    return float(np.mean(sizes)), files, kmax
+    gtcompile.window_modes(read_disparity(paths[0]), num_threads=1)  # cache load
+    c0 = time.process_time()
+    for p in paths:
+        gtcompile.window_modes(read_disparity(p), num_threads=1)
+    return (time.process_time() - c0) / len(paths) * 1e3
 
 
-def dense_loads(files) -> list[float]:
-    """Wall ms of loading each dense cache file once (``z["targets"]`` reads and
-    inflates the whole member into an array; nothing more is timed)."""
-    out = []
-    for f in files:
+def bare_rate(paths, threads: int) -> float:
+    """maps/s of read + window_modes(num_threads=1) on ``threads`` threads."""
+    import gtcompile
+    from gtcompile.io import read_disparity
+
+    def one(p):
+        gtcompile.window_modes(read_disparity(p), num_threads=1)
+
+    with ThreadPoolExecutor(threads) as ex:
+        list(ex.map(one, paths[:threads]))
         t0 = time.perf_counter()
-        with np.load(f) as z:
-            a = z["targets"]
-        out.append((time.perf_counter() - t0) * 1000)
-        assert a.ndim == 4
-    return out
+        list(ex.map(one, paths))
+    return len(paths) / (time.perf_counter() - t0)
 
 
-def crop_reads(store, keys, reps: int, rng) -> tuple[list, list]:
-    """Wall and CPU ms of ``reps`` random crops' tables (random keys and offsets)."""
-    from gtcompile.store import open_store
+# ---------------------------------------------------------------------- CPU split
+SPLIT = [  # (label, [builtin-name substrings or (file, function)]); cumulative CPU summed
+    ("read file", ["'read' of '_io.BufferedReader'"]),
+    ("hash source", ["openssl_sha256", "xxh3_128_hexdigest"]),
+    ("decode", [("datasets.py", "load_disparity")]),
+    ("cluster", [("__init__.py", "window_modes")]),
+    ("encode", [("_codec.py", "encode_table")]),
+    ("checksum", [("_codec.py", "segment_checksum")]),
+    ("compress", [("_parts.py", "encode")]),
+]
 
-    s = open_store(store, mode="r")
-    times, cpus = [], []
+
+def _matches(key, pats) -> bool:
+    file, _line, fn = key
+    for p in pats:
+        if isinstance(p, str):
+            if file == "~" and p in fn:
+                return True
+        elif os.path.basename(file) == p[0] and fn == p[1]:
+            return True
+    return False
+
+
+def cpu_split(paths, fmt="zarr") -> tuple[float, list]:
+    """(ms per map of process_sample, [(label, ms per map)]) from a profile of the
+    library call (1 thread): where a map's CPU goes."""
+    from gtcompile.build import process_sample
+    from gtcompile.datasets import discover
+    from gtcompile.store import chunk_codec
+    from gtcompile.table import TableParams
+
+    root = os.path.dirname(paths[0])
+    names = {os.path.basename(p) for p in paths}
+    samples = [s for s in discover(root, "glob", pattern="*.pfm")
+               if os.path.basename(os.fspath(s.path)) in names]
+    params, codec = TableParams(), chunk_codec(fmt)
+    process_sample(samples[0], params, root=root, num_threads=1, codec=codec)
+    prof = cProfile.Profile(time.process_time)  # CPU, not wall: the machine is shared
+    c0 = time.process_time()
+    prof.enable()
+    for s in samples:
+        r = process_sample(s, params, root=root, num_threads=1, codec=codec)
+        assert r.ok, r.error
+    prof.disable()
+    total = (time.process_time() - c0) / len(samples) * 1e3
+    st = pstats.Stats(prof)
+    rows = []
+    for label, pats in SPLIT:
+        ms = 0.0
+        for key, (_cc, _nc, _tt, ct, _callers) in st.stats.items():
+            if _matches(key, pats):
+                ms += ct
+        rows.append((label, ms / len(samples) * 1e3))
+    return total, rows
+
+
+# ------------------------------------------------------------------------ helpers
+def hash_cpu(paths) -> tuple[str, float]:
+    """(algorithm, CPU ms per map) of the build's content hash over the maps' bytes."""
     try:
-        for k in keys[:5]:  # open handles, warm the allocator after other work
-            s.read(k, crop=(0, CROP[0], 0, CROP[1]))
-        for _ in range(reps):
-            k = keys[int(rng.integers(len(keys)))]
-            y0 = int(rng.integers(0, H - CROP[0] + 1))
-            x0 = int(rng.integers(0, W - CROP[1] + 1))
-            c0, t0 = time.process_time(), time.perf_counter()
-            t = s.read(k, crop=(y0, y0 + CROP[0], x0, x0 + CROP[1]))
-            times.append((time.perf_counter() - t0) * 1000)
-            cpus.append((time.process_time() - c0) * 1000)
-            assert t.shape == CROP
+        from gtcompile._fs import HASH_ALGORITHM, hash_bytes
+    except ImportError:  # gtcompile 0.3: sha256
+        import hashlib
+
+        HASH_ALGORITHM = "sha256"
+
+        def hash_bytes(b):
+            return hashlib.sha256(b).hexdigest()
+    blobs = [open(p, "rb").read() for p in paths[:40]]
+    c0 = time.process_time()
+    for _ in range(3):
+        for b in blobs:
+            hash_bytes(b)
+    return HASH_ALGORITHM, (time.process_time() - c0) / (3 * len(blobs)) * 1e3
+
+
+def first_call_cold() -> tuple[float, float]:
+    """(wall, CPU) s of ``import gtcompile`` + the first window_modes (1x9, all
+    threads, a SceneFlow-size map) in a fresh process with an empty kernel cache.
+    The map is loaded from a .npy made beforehand, so nothing else is counted."""
+    with tempfile.TemporaryDirectory(prefix="gtc-cold-") as cache:
+        from gtcompile.synthetic import sceneflow_like
+
+        npy = os.path.join(cache, "map.npy")
+        np.save(npy, sceneflow_like(H, W, seed=0))
+        code = ("import time, resource; t = time.perf_counter()\n"
+                "import numpy as np, gtcompile\n"
+                f"d = np.load({npy!r})\n"
+                "gtcompile.window_modes(d, window=(1, 9), eps=3)\n"
+                "r = resource.getrusage(resource.RUSAGE_SELF)\n"
+                "print(time.perf_counter() - t, r.ru_utime + r.ru_stime)\n")
+        out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                             env=dict(os.environ, NUMBA_CACHE_DIR=cache), check=True)
+    wall, cpu = (float(v) for v in out.stdout.split())
+    return wall, cpu
+
+
+def sample_cold_warm(where) -> tuple[float, float, float, float, bool]:
+    """The README's SceneFlow build of the bundled sample: (cold wall, warm wall,
+    cold CPU, warm CPU, printed the compiling line)."""
+    sample = os.path.join(where, "sample")
+    cli(["sample", sample])
+    store = os.path.join(where, "sample.zarr")
+    args = ["build", os.path.join(sample, "sceneflow"), "-o", store, "--dataset", "sceneflow",
+            "--window", "1x9", "--eps", "3"]
+    with tempfile.TemporaryDirectory(prefix="gtc-cold-") as cache:
+        env = dict(os.environ, NUMBA_CACHE_DIR=cache)
+        shutil.rmtree(store, ignore_errors=True)
+        cold, cold_cpu, err = cli(args, env=env)
+        said = "compiling kernels, first run only" in err
+        warm = warm_cpu = float("inf")
+        for _ in range(2):  # the better of two warm runs
+            shutil.rmtree(store, ignore_errors=True)
+            w, c, _ = cli(args, env=env)
+            warm, warm_cpu = min(warm, w), min(warm_cpu, c)
+    return cold, warm, cold_cpu, warm_cpu, said
+
+
+def verify_hashing(paths, where) -> tuple[float, float, float]:
+    """(hashing CPU s per GB, CPU s untouched, CPU s all touched) of ``verify --sources``."""
+    root = root_of(paths, len(paths), where)
+    store = os.path.join(where, "verify.zarr")
+    cli_build(root, store, 2)
+    files = sorted(os.path.join(root, f) for f in os.listdir(root))
+    gb = sum(os.path.getsize(f) for f in files) / 1e9
+    stamps = {f: os.stat(f) for f in files}
+    _w, plain, _ = cli(["verify", store, "--sources", root])
+    try:
+        for f, st in stamps.items():
+            os.utime(f, ns=(st.st_atime_ns, st.st_mtime_ns + 1_000_000_000))
+        _w, touched, _ = cli(["verify", store, "--sources", root])
     finally:
-        s.close()
-    return times, cpus
-
-
-def crops_vs_dense(stores: dict, keys, files, rounds: int = 6, reps: int = 40):
-    """Crop reads of every store and dense-cache loads in alternating rounds (so that
-    the machine's load, which moves, falls on both): ``({fmt: (median wall ms, median
-    CPU ms)}, median dense load ms)``."""
-    rng = np.random.default_rng(0)
-    wall = {fmt: [] for fmt in stores}
-    cpu = {fmt: [] for fmt in stores}
-    dense: list = []
-    dense_loads(files)  # page cache
-    for _ in range(rounds):
-        dense += dense_loads(files)
-        for fmt, store in stores.items():
-            w, c = crop_reads(store, keys, reps, rng)
-            wall[fmt] += w
-            cpu[fmt] += c
-    return ({fmt: (statistics.median(wall[fmt]), statistics.median(cpu[fmt])) for fmt in stores},
-            statistics.median(dense))
-
-
-def cli(args, **kw):
-    exe = os.path.join(os.path.dirname(sys.executable), "gtcompile")
-    cmd = [exe] if os.path.exists(exe) else [sys.executable, "-m", "gtcompile_cli.main"]
-    r0 = resource.getrusage(resource.RUSAGE_CHILDREN)
-    t0 = time.perf_counter()
-    subprocess.run(cmd + list(args), check=True, **kw)
-    dt = time.perf_counter() - t0
-    r1 = resource.getrusage(resource.RUSAGE_CHILDREN)
-    return dt, (r1.ru_utime - r0.ru_utime) + (r1.ru_stime - r0.ru_stime)
+        for f, st in stamps.items():
+            os.utime(f, ns=(st.st_atime_ns, st.st_mtime_ns))
+    return (touched - plain) / gb, plain, touched
 
 
 def verdict(ok: bool) -> str:
@@ -190,86 +274,84 @@ def verdict(ok: bool) -> str:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--n", type=int, default=500, help="maps to build (>= 500 for the report)")
-    ap.add_argument("--quick", action="store_true", help="60 maps, CLI run of 60: a smoke run")
+    ap.add_argument("--quick", action="store_true", help="20/60/100 maps: a few minutes")
+    ap.add_argument("--small", type=int, help="maps of the small build (default 40)")
+    ap.add_argument("--big", type=int, help="maps of the big build (default 160)")
+    ap.add_argument("--verify", type=int, help="maps of the verify run (default 500)")
     ap.add_argument("--cache", default=os.path.join("bench-out", "cache"),
                     help="where the synthetic maps are kept between runs")
-    ap.add_argument("--workers", default="1,2", help="worker counts to time (comma list)")
-    ap.add_argument("--executor", choices=["local", "dask"], default="local",
-                    help="dask: time the Dask executor against the local one instead "
-                         "(benchmarks/bench_dask.py, default 200 maps)")
     args = ap.parse_args(argv)
-    if args.executor == "dask":
-        sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-        from bench_dask import run as run_dask
+    small = args.small or (20 if args.quick else 40)
+    big = args.big or (60 if args.quick else 160)
+    nver = args.verify or (100 if args.quick else 500)
+    import gtcompile
 
-        n = 40 if args.quick else (args.n if "--n" in (argv or sys.argv) else 200)
-        run_dask(n, args.cache, workers=tuple(int(w) for w in args.workers.split(",")))
-        return 0
-    n = 60 if args.quick else args.n
-    n_cli = min(240, n) if not args.quick else 60
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
-    log(f"bench_build: {n} maps of {H}x{W}, {cores} cores")
-    paths = make_maps(args.cache, max(n, n_cli))
+    log(f"bench_build: gtcompile {gtcompile.__version__} ({os.path.dirname(gtcompile.__file__)}),"
+        f" {cores} cores, maps {H}x{W}; small {small}, big {big}, verify {nver}")
+    paths = make_maps(args.cache, max(big, nver))
     work = tempfile.mkdtemp(prefix="gtc-bench-", dir=os.path.dirname(args.cache) or None)
     try:
-        root, pattern = list_root(paths, n, work)
-        bare, bare_cpu = bare_pipeline(paths[:n])
-        log(f"bare pipeline (read + window_modes, 1 process, all threads): {bare:.1f} maps/s "
-            f"({bare_cpu:.1f} ms CPU/map)")
-        results = {}
-        counts = [int(w) for w in args.workers.split(",")]
-        for fmt, suffix in (("zarr", ".zarr"), ("hdf5", ".h5")):
-            for workers in counts:
-                store = os.path.join(work, f"b{workers}{suffix}")
-                rate, cpu, s = full_build(root, pattern, store, workers)
-                results[(fmt, workers)] = (rate, s, store)
-                log(f"full build {fmt:<4} workers={workers}: {rate:6.1f} maps/s "
-                    f"({rate / bare:.0%} of bare), {cpu:.1f} ms CPU/map "
-                    f"({bare_cpu / cpu:.0%} of bare's CPU efficiency), "
-                    f"{s.bytes_on_disk / s.pixels:.3f} bytes/px")
-        best = max(r[0] for r in results.values())
-        dense_bpp, files, kmax = dense_cache(paths, work)
-        keys = sorted(os.path.basename(p) for p in paths[:n])
-        timed, dense_ms = crops_vs_dense({fmt: results[(fmt, counts[0])][2]
-                                          for fmt in ("zarr", "hdf5")}, keys, files)
-        log(f"dense cache (float16 K_max x 2 x H x W, npz): {dense_bpp:.3f} bytes/px, "
-            f"load {dense_ms:.1f} ms median (K_max={kmax})")
-        crops = {}
-        for fmt in ("zarr", "hdf5"):
-            crops[fmt], ccpu = timed[fmt]
-            log(f"crop read {CROP[0]}x{CROP[1]} {fmt:<4}: {crops[fmt]:.2f} ms median "
-                f"({ccpu:.2f} ms CPU; {dense_ms / crops[fmt]:.0f}x faster than the dense load)")
-        # CLI: n_cli maps in a subprocess, start-up included, then the no-op rebuild
-        croot, cpat = list_root(paths, n_cli, work)
-        cstore = os.path.join(work, "cli.zarr")
-        t, t_cpu = cli(["build", croot, "-o", cstore, "--dataset", "glob", "--pattern", cpat,
-                        "-q"])
-        cli_rate = n_cli / t
-        log(f"CLI build of {n_cli} maps: {t:.2f} s wall = {cli_rate:.1f} maps/s "
-            f"({t_cpu:.2f} s CPU)")
-        t_noop, _ = cli(["build", croot, "-o", cstore, "--dataset", "glob", "--pattern", cpat,
-                         "-q"])
-        log(f"CLI no-op rebuild: {t_noop:.2f} s (limit max(3 s, 0.3 x {t:.1f} s) = "
-            f"{max(3.0, 0.3 * t):.2f} s)")
+        bc = bare_cpu(paths[:big])
+        br = bare_rate(paths[:big], cores)
+        log(f"bare pipeline: {bc:.1f} ms CPU/map (1 thread); {br:.1f} maps/s on {cores} threads")
+        total, rows = cpu_split(paths[:small])
+        log(f"process_sample CPU split ({small} maps, 1 thread, profiled): {total:.1f} ms/map")
+        for label, ms in rows:
+            log(f"  {label:<12} {ms:6.2f} ms")
+        log(f"  {'other':<12} {total - sum(ms for _, ms in rows):6.2f} ms")
 
-        zs, hs = results[("zarr", counts[0])][1], results[("hdf5", counts[0])][1]
-        zbpp, hbpp = zs.bytes_on_disk / zs.pixels, hs.bytes_on_disk / hs.pixels
-        log("")
-        log("targets")
-        log(f"  full build >= 60% of bare        : best {best:.1f} / {bare:.1f} maps/s = "
-            f"{best / bare:.0%}  {verdict(best >= 0.6 * bare)}")
-        log(f"  CLI {n_cli} maps >= 60 maps/s        : {cli_rate:.1f}  {verdict(cli_rate >= 60)}")
-        log(f"  <= 0.3 bytes/px, < dense cache   : zarr {zbpp:.3f}, hdf5 {hbpp:.3f}, dense "
-            f"{dense_bpp:.3f}  {verdict(max(zbpp, hbpp) <= 0.3 and max(zbpp, hbpp) < dense_bpp)}")
-        worst = max(crops.values())
-        log(f"  crop read <= 2 ms, >= 20x dense  : zarr {crops['zarr']:.2f} ms, hdf5 "
-            f"{crops['hdf5']:.2f} ms, {dense_ms / worst:.0f}x  "
-            f"{verdict(worst <= 2.0 and dense_ms / worst >= 20)}")
-        log(f"  no-op rebuild                    : {t_noop:.2f} s  "
-            f"{verdict(t_noop <= max(3.0, 0.3 * t))}")
-        log(f"  40,000 maps at the best rate     : {40000 / best / 60:.1f} min "
-            f"({40000 * H * W * max(zbpp, hbpp) / 2**30:.2f} GiB)")
+        rs, rb = root_of(paths, small, work), root_of(paths, big, work)
+        st = os.path.join(work, "b.zarr")
+        runs = {}
+        for workers in (1, 2):
+            for n, root in ((small, rs), (big, rb)):
+                runs[(workers, n)] = cli_build(root, st, workers)[:2]
+            (ws, cs), (wb, cb) = runs[(workers, small)], runs[(workers, big)]
+            log(f"CLI build --workers {workers}: {small} maps {ws:.2f} s wall {cs:.2f} s CPU; "
+                f"{big} maps {wb:.2f} s wall {cb:.2f} s CPU")
+        t_noop, c_noop, _ = cli(["build", rb, "-o", st, "--dataset", "glob", "--pattern",
+                                 "*.pfm", "-q"])
+        log(f"CLI no-op rebuild of the {big}-map store: {t_noop:.2f} s wall, {c_noop:.2f} s CPU")
+        (ws1, cs1), (wb1, cb1) = runs[(1, small)], runs[(1, big)]
+        marg_cpu = (cb1 - cs1) / (big - small) * 1e3
+        (ws2, _), (wb2, _) = runs[(2, small)], runs[(2, big)]
+        marg_rate = (big - small) / max(wb2 - ws2, 1e-9)
+        plain_rate = big / wb2
+
+        cold, warm, cold_cpu, warm_cpu, said = sample_cold_warm(work)
+        log(f"sample build (4 maps): empty kernel cache {cold:.2f} s wall ({cold_cpu:.2f} s CPU),"
+            f" warm {warm:.2f} s wall ({warm_cpu:.2f} s CPU); compiling line printed: {said}")
+        fw, fc = first_call_cold()
+        log(f"import gtcompile + first window_modes, empty cache: {fw:.2f} s wall, {fc:.2f} s CPU")
+        alg, hms = hash_cpu(paths)
+        log(f"content hash {alg}: {hms:.3f} ms CPU per 2 MB map")
+        per_gb, vplain, vtouched = verify_hashing(paths[:nver], work)
+        log(f"verify --sources, {nver} maps: {vplain:.2f} s CPU untouched, {vtouched:.2f} s CPU "
+            f"all touched -> hashing {per_gb:.2f} s CPU per GB")
+
+        log()
+        log("targets (ratios of figures measured in this run)")
+        r1 = marg_cpu / bc
+        log(f"  marginal CLI CPU/map (1 worker) / bare : {marg_cpu:.1f} / {bc:.1f} ms = "
+            f"{r1:.2f}x (<= 1.75)  {verdict(r1 <= 1.75)}")
+        r2 = marg_rate / br
+        log(f"  2-worker CLI maps/s / bare             : {marg_rate:.1f} / {br:.1f} = {r2:.2f} "
+            f"(>= 0.6)  {verdict(r2 >= 0.6)}   [start-up included: {plain_rate:.1f} maps/s = "
+            f"{plain_rate / br:.2f}]")
+        r3 = cold / warm
+        log(f"  sample build cold / warm (wall)        : {cold:.2f} / {warm:.2f} s = {r3:.1f}x "
+            f"(<= 4)  {verdict(r3 <= 4)}   [CPU: {cold_cpu / warm_cpu:.1f}x]")
+        log(f"  import + first window_modes, cold      : {fw:.2f} s wall (<= 5)  {verdict(fw <= 5)}"
+            f"   [CPU {fc:.2f} s]")
+        log(f"  compiling line on a cold build         : {verdict(said)}")
+        log(f"  CLI start-up (no-op rebuild)           : {c_noop:.2f} s CPU (<= 0.5)  "
+            f"{verdict(c_noop <= 0.5)}")
+        log(f"  hashing share of the build's CPU       : {hms:.2f} / {marg_cpu:.1f} ms = "
+            f"{hms / marg_cpu:.1%}")
+        log(f"  verify --sources hashing               : {per_gb:.2f} s CPU per GB")
+        log(f"  information: bare {bc:.1f} ms CPU/map, CLI 1 worker {marg_cpu:.1f} ms CPU/map, "
+            f"CLI 2 workers {marg_rate:.1f} maps/s")
     finally:
         shutil.rmtree(work, ignore_errors=True)
     return 0
