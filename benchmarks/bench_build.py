@@ -249,8 +249,13 @@ def sample_cold_warm(where) -> tuple[float, float, float, float, bool]:
     return cold, warm, cold_cpu, warm_cpu, said
 
 
-def verify_hashing(paths, where) -> tuple[float, float, float]:
-    """(hashing CPU s per GB, CPU s untouched, CPU s all touched) of ``verify --sources``."""
+def verify_hashing(paths, where) -> tuple[float, float, float, float]:
+    """``verify --sources`` over ``paths`` with every source touched (new mtime, same
+    bytes, so each is read and hashed): (hashing CPU s per GB: the content-hash
+    calls, file reads included, from a CPU-clock profile of the library's
+    verify_store; CLI CPU s untouched; CLI CPU s touched; GB)."""
+    from gtcompile.report import verify_store
+
     root = root_of(paths, len(paths), where)
     store = os.path.join(where, "verify.zarr")
     cli_build(root, store, 2)
@@ -262,10 +267,18 @@ def verify_hashing(paths, where) -> tuple[float, float, float]:
         for f, st in stamps.items():
             os.utime(f, ns=(st.st_atime_ns, st.st_mtime_ns + 1_000_000_000))
         _w, touched, _ = cli(["verify", store, "--sources", root])
+        prof = cProfile.Profile(time.process_time)
+        prof.enable()
+        rep = verify_store(store, sources=root, recluster=0)
+        prof.disable()
+        assert rep.ok and rep.sources_touched == len(files), rep.problems[:3]
     finally:
         for f, st in stamps.items():
             os.utime(f, ns=(st.st_atime_ns, st.st_mtime_ns))
-    return (touched - plain) / gb, plain, touched
+    pats = [("_fs.py", "source_hash"), ("_fs.py", "source_sha256")]
+    st = pstats.Stats(prof).stats
+    hashing = max(ct for key, (_cc, _nc, _tt, ct, _c) in st.items() if _matches(key, pats))
+    return hashing / gb, plain, touched, gb
 
 
 def verdict(ok: bool) -> str:
@@ -326,9 +339,10 @@ def main(argv=None) -> int:
         log(f"import gtcompile + first window_modes, empty cache: {fw:.2f} s wall, {fc:.2f} s CPU")
         alg, hms = hash_cpu(paths)
         log(f"content hash {alg}: {hms:.3f} ms CPU per 2 MB map")
-        per_gb, vplain, vtouched = verify_hashing(paths[:nver], work)
-        log(f"verify --sources, {nver} maps: {vplain:.2f} s CPU untouched, {vtouched:.2f} s CPU "
-            f"all touched -> hashing {per_gb:.2f} s CPU per GB")
+        per_gb, vplain, vtouched, gb = verify_hashing(paths[:nver], work)
+        log(f"verify --sources, {nver} maps ({gb:.2f} GB): CLI {vplain:.2f} s CPU untouched, "
+            f"{vtouched:.2f} s CPU all touched; content hashing (reads included) "
+            f"{per_gb:.2f} s CPU per GB")
 
         log()
         log("targets (ratios of figures measured in this run)")
@@ -349,7 +363,8 @@ def main(argv=None) -> int:
             f"{verdict(c_noop <= 0.5)}")
         log(f"  hashing share of the build's CPU       : {hms:.2f} / {marg_cpu:.1f} ms = "
             f"{hms / marg_cpu:.1%}")
-        log(f"  verify --sources hashing               : {per_gb:.2f} s CPU per GB")
+        log(f"  verify --sources hashing               : {per_gb:.2f} s CPU per GB (reads "
+            f"included; the hash alone {hms / 1e3 / (os.path.getsize(paths[0]) / 1e9):.3f} s/GB)")
         log(f"  information: bare {bc:.1f} ms CPU/map, CLI 1 worker {marg_cpu:.1f} ms CPU/map, "
             f"CLI 2 workers {marg_rate:.1f} maps/s")
     finally:

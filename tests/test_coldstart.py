@@ -1,0 +1,143 @@
+"""First run with an empty kernel cache (issue 12): the CLI says it is compiling,
+a build compiles only the kernels (and specialisations) its parameters use, once
+per machine however many processes start at the same time, and a warm cache is
+detected as warm. Timings are benchmarks (benchmarks/bench_build.py), not tests."""
+from __future__ import annotations
+
+import os
+import pickle
+import subprocess
+import sys
+import textwrap
+
+import pytest
+
+MESSAGE = "compiling kernels, first run only"
+
+
+def _cli(args, cache, **kw):
+    env = dict(os.environ, NUMBA_CACHE_DIR=str(cache))
+    return subprocess.run([sys.executable, "-m", "gtcompile_cli.main"] + list(args),
+                          capture_output=True, text=True, env=env, timeout=600, **kw)
+
+
+def _cache_files(cache) -> dict[str, list[str]]:
+    """{kernel qualname: its cache files}, from the numba cache folder."""
+    out: dict[str, list[str]] = {}
+    for dirpath, _dirs, files in os.walk(cache):
+        for f in files:
+            if f.endswith((".nbi", ".nbc")):
+                out.setdefault(f.split("-")[0], []).append(os.path.join(dirpath, f))
+    return out
+
+
+def _index_entries(nbi: str) -> int:
+    """Compiled versions a numba index file lists (numba's format: a pickled
+    version, then a pickle of (source stamp, {key: file name}))."""
+    with open(nbi, "rb") as f:
+        pickle.load(f)
+        _stamp, overloads = pickle.loads(f.read())
+    return len(overloads)
+
+
+@pytest.fixture(scope="module")
+def cold_build(tmp_path_factory):
+    """The README's SceneFlow build of the bundled sample, into an empty cache, then
+    the same build again (warm)."""
+    tmp = tmp_path_factory.mktemp("cold")
+    cache = tmp / "numba-cache"
+    cache.mkdir()
+    r = _cli(["sample", str(tmp / "sample")], cache)
+    assert r.returncode == 0, r.stderr
+    args = ["build", str(tmp / "sample" / "sceneflow"), "-o", str(tmp / "s.zarr"),
+            "--dataset", "sceneflow", "--window", "1x9", "--eps", "3"]
+    first = _cli(args, cache)
+    assert first.returncode == 0, first.stderr
+    files = _cache_files(cache)
+    (tmp / "s.zarr").rename(tmp / "first.zarr")
+    second = _cli(args, cache)
+    assert second.returncode == 0, second.stderr
+    return first, second, files, cache
+
+
+def test_cold_build_says_so_once_warm_build_does_not(cold_build):
+    first, second, _files, _cache = cold_build
+    assert first.stderr.count(MESSAGE) == 1
+    assert first.stderr.splitlines()[0] == MESSAGE  # before any progress line
+    assert MESSAGE not in second.stderr and MESSAGE not in second.stdout
+
+
+def test_cold_build_compiles_only_what_a_1x9_build_uses(cold_build):
+    _first, _second, files, _cache = cold_build
+    names = {k.split(".")[-1] for k in files}
+    assert {"_rows_1d", "_row_1d", "_span_modes", "_compact", "_encode_bands"} <= names
+    # the other row kinds, the general DBSCAN and the decoders are never compiled
+    assert not names & {"_rows_steps", "_rows_general", "_row_general", "_row_steps",
+                        "_cluster_window", "_prep_rows", "_block_rows", "_decode_bands"}
+    for k, paths in files.items():  # one specialisation each
+        (nbi,) = [p for p in paths if p.endswith(".nbi")]
+        assert _index_entries(nbi) == 1, k
+
+
+def test_warm_cache_is_detected_cheaply(cold_build):
+    _first, _second, _files, cache = cold_build
+    code = textwrap.dedent("""
+        from gtcompile import _numba_setup as ns
+        from gtcompile.table import TableParams
+        print(ns.kernels_cold(TableParams(window=(1, 9), eps=3.0)),
+              ns.kernels_cold(TableParams(window=(3, 9), eps=3.0)),
+              ns.kernels_cold(TableParams(window=(1, 9), eps=3.0, min_pts=2)))
+    """)
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         env=dict(os.environ, NUMBA_CACHE_DIR=str(cache)), timeout=300)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split()[:3] == ["False", "True", "True"]
+
+
+def test_processes_of_one_machine_compile_once(tmp_path):
+    """Three processes start at once on an empty cache: one compiles the clustering
+    kernels, the others wait for it and load them (numba's compile events count
+    what each process compiled)."""
+    code = textwrap.dedent("""
+        import sys
+        from numba.core import event
+        compiled = []
+        class L(event.Listener):
+            def on_start(self, ev):
+                compiled.append(ev.data["dispatcher"].py_func.__name__)
+            def on_end(self, ev):
+                pass
+        event.register("numba:compile", L())
+        from gtcompile import _numba_setup as ns
+        from gtcompile.table import TableParams
+        did = ns.ensure_kernels(TableParams(window=(1, 5), eps=2.0), store=False)
+        print(int("_rows_1d" in compiled), int(did))
+    """)
+    env = dict(os.environ, NUMBA_CACHE_DIR=str(tmp_path))
+    procs = [subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE,
+                              stderr=subprocess.PIPE, text=True, env=env) for _ in range(3)]
+    outs = [p.communicate(timeout=600) for p in procs]
+    assert all(p.returncode == 0 for p in procs), [o[1][-500:] for o in outs]
+    got = [tuple(int(v) for v in o[0].split()) for o in outs]
+    assert sum(c for c, _ in got) == 1, got  # compiled in exactly one process
+    assert all(did == 1 for _c, did in got)  # every one found the cache cold and waited
+
+
+def test_threads_do_not_change_tables_and_start_no_numba_pool():
+    """Any thread count gives the same table; none starts numba's thread pool (so a
+    forked DataLoader worker can cluster with any count)."""
+    code = textwrap.dedent("""
+        import numpy as np, gtcompile
+        from numba.np.ufunc import parallel
+        from gtcompile.synthetic import sceneflow_like
+        d = sceneflow_like(300, 480, seed=3)
+        ts = [gtcompile.window_modes(d, window=w, num_threads=t)
+              for w in [(1, 9), (3, 9)] for t in (1, 2, 3, None)]
+        assert all(a == b for a, b in zip(ts[:4], ts[1:4])) and all(
+            a == b for a, b in zip(ts[4:], ts[5:]))
+        print(parallel._is_initialized)
+    """)
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         timeout=600)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "False"
