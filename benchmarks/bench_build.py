@@ -25,7 +25,9 @@ timed in the same run, so the machine's speed cancels):
    hashing CPU per GB of sources.
 
 Every CLI figure is CPU from ``getrusage(RUSAGE_CHILDREN)`` unless it says wall.
-``--quick``: 20/60/100 maps (a few minutes on a 2-core machine); default 40/160/500.
+``--quick``: 20/80/100 maps (a few minutes on a 2-core machine); default 40/160/500.
+The CLI builds run ``--rounds`` times (default 3), interleaved with the bare
+pipeline's rate, and each figure keeps its best round.
 """
 from __future__ import annotations
 
@@ -287,15 +289,16 @@ def verdict(ok: bool) -> str:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--quick", action="store_true", help="20/60/100 maps: a few minutes")
+    ap.add_argument("--quick", action="store_true", help="20/80/100 maps: a few minutes")
     ap.add_argument("--small", type=int, help="maps of the small build (default 40)")
     ap.add_argument("--big", type=int, help="maps of the big build (default 160)")
     ap.add_argument("--verify", type=int, help="maps of the verify run (default 500)")
+    ap.add_argument("--rounds", type=int, default=3, help="rounds of the CLI builds")
     ap.add_argument("--cache", default=os.path.join("bench-out", "cache"),
                     help="where the synthetic maps are kept between runs")
     args = ap.parse_args(argv)
     small = args.small or (20 if args.quick else 40)
-    big = args.big or (60 if args.quick else 160)
+    big = args.big or (80 if args.quick else 160)
     nver = args.verify or (100 if args.quick else 500)
     import gtcompile
 
@@ -306,8 +309,7 @@ def main(argv=None) -> int:
     work = tempfile.mkdtemp(prefix="gtc-bench-", dir=os.path.dirname(args.cache) or None)
     try:
         bc = bare_cpu(paths[:big])
-        br = bare_rate(paths[:big], cores)
-        log(f"bare pipeline: {bc:.1f} ms CPU/map (1 thread); {br:.1f} maps/s on {cores} threads")
+        log(f"bare pipeline: {bc:.1f} ms CPU/map (1 thread, {big} maps)")
         total, rows = cpu_split(paths[:small])
         log(f"process_sample CPU split ({small} maps, 1 thread, profiled): {total:.1f} ms/map")
         for label, ms in rows:
@@ -316,16 +318,30 @@ def main(argv=None) -> int:
 
         rs, rb = root_of(paths, small, work), root_of(paths, big, work)
         st = os.path.join(work, "b.zarr")
-        runs = {}
+        # rounds interleave the CLI builds with the bare pipeline's rate; each figure
+        # keeps its best round (the load of a shared machine comes and goes)
+        runs: dict = {}
+        br = 0.0
+        for rnd in range(args.rounds):
+            br = max(br, bare_rate(paths[:big], cores))
+            for workers in (1, 2):
+                for n, root in ((small, rs), (big, rb)):
+                    w, c, _ = cli_build(root, st, workers)
+                    ow, oc = runs.get((workers, n), (float("inf"), float("inf")))
+                    runs[(workers, n)] = (min(ow, w), min(oc, c))
         for workers in (1, 2):
-            for n, root in ((small, rs), (big, rb)):
-                runs[(workers, n)] = cli_build(root, st, workers)[:2]
             (ws, cs), (wb, cb) = runs[(workers, small)], runs[(workers, big)]
-            log(f"CLI build --workers {workers}: {small} maps {ws:.2f} s wall {cs:.2f} s CPU; "
-                f"{big} maps {wb:.2f} s wall {cb:.2f} s CPU")
-        t_noop, c_noop, _ = cli(["build", rb, "-o", st, "--dataset", "glob", "--pattern",
-                                 "*.pfm", "-q"])
-        log(f"CLI no-op rebuild of the {big}-map store: {t_noop:.2f} s wall, {c_noop:.2f} s CPU")
+            log(f"CLI build --workers {workers} (best of {args.rounds}): {small} maps {ws:.2f} s "
+                f"wall {cs:.2f} s CPU; {big} maps {wb:.2f} s wall {cb:.2f} s CPU")
+        log(f"bare pipeline on {cores} threads (best of {args.rounds}, interleaved): "
+            f"{br:.1f} maps/s")
+        t_noop = c_noop = float("inf")
+        for _ in range(3):
+            w, c, _ = cli(["build", rb, "-o", st, "--dataset", "glob", "--pattern", "*.pfm",
+                           "-q"])
+            t_noop, c_noop = min(t_noop, w), min(c_noop, c)
+        log(f"CLI no-op rebuild of the {big}-map store (best of 3): {t_noop:.2f} s wall, "
+            f"{c_noop:.2f} s CPU")
         (ws1, cs1), (wb1, cb1) = runs[(1, small)], runs[(1, big)]
         marg_cpu = (cb1 - cs1) / (big - small) * 1e3
         (ws2, _), (wb2, _) = runs[(2, small)], runs[(2, big)]

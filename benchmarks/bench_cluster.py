@@ -142,7 +142,11 @@ def main(argv=None):
     first = time.perf_counter() - t
     print(f"first call in this process (compile or cache load): {first:.2f} s")
     print(f"fresh process, import + first calls (cached):        {cold_import_time():.2f} s")
-    print(f"numba threading layer: {numba.threading_layer()}, cores: {os.cpu_count()}")
+    try:  # gtcompile's kernels start no numba pool; the baseline's prange does
+        layer = numba.threading_layer()
+    except ValueError:
+        layer = "not started (gtcompile runs its nogil kernels on plain threads)"
+    print(f"numba threading layer: {layer}, cores: {os.cpu_count()}")
     print()
     hdr = f"{'map':24s} {'window':6s} {'thr':>3s} {'baseline Mpx/s':>15s} " \
           f"{'window_modes Mpx/s':>19s} {'ratio':>6s} {'target':>7s} {'kept':>6s}"
