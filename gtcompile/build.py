@@ -21,8 +21,11 @@
    the table for the store. Samples run on ``workers`` *threads* of the calling
    process, each running numba's serial kernels (the kernels, file reads, hashing
    and most of the encoding release the GIL), so there is no worker start-up, no
-   pickling and no second copy of numba; one worker runs the kernels with all of
-   numba's threads instead. At most ``2 * workers + 2`` samples are in flight, and
+   pickling and no second copy of numba; one worker runs each map's kernels on
+   numba's thread count of plain threads instead. Before the workers start, the
+   kernels the parameters need are compiled into numba's cache if it lacks them
+   (:func:`gtcompile._numba_setup.ensure_kernels`: once per machine, announced
+   through ``notify``). At most ``2 * workers + 2`` samples are in flight, and
    results are written in plan (key) order.
 3. **Write**: the calling process is the store's only writer (on a thread of its
    own, so committing overlaps the clustering; it only writes the compressed chunks
@@ -790,7 +793,7 @@ class _Runner:
     More than one worker: each thread runs numba's serial kernels (``num_threads=1``:
     nogil, no thread pool), so the workers together keep every core busy and the
     reading, hashing and encoding of one sample overlap the clustering of another.
-    One worker: the kernels use all of numba's threads, on one worker thread.
+    One worker: each map's kernels run on numba's thread count of plain threads.
     """
 
     def __init__(self, todo: Sequence[_Todo], params: TableParams, *, root: str,
@@ -962,7 +965,7 @@ def build(root, store, *, dataset: str | None = None, window=(1, 9), eps: float 
         Store backend (default from the suffix).
     workers : int, optional
         Worker threads, each running the serial kernels (one sample at a time per
-        thread); 1 runs the kernels with all of numba's threads. Default: all cores.
+        thread); 1 runs each map on numba's thread count. Default: all cores.
         Tables do not depend on it.
     keep_going : bool
         Record broken sources as failures in the store and build the rest (the
@@ -991,8 +994,9 @@ def build(root, store, *, dataset: str | None = None, window=(1, 9), eps: float 
         ``executor="dask"``: samples per task (and per part); default about four
         tasks per worker thread.
     notify : callable, optional
-        Called with informational messages (``executor="dask"``: the cluster size
-        and the dashboard link).
+        Called with informational messages: ``"compiling kernels, first run only"``
+        when numba's cache lacks the build's kernels (once, before the samples
+        start); ``executor="dask"``: the cluster size and the dashboard link.
 
     Returns
     -------
