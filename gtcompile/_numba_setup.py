@@ -135,10 +135,36 @@ def _machine_lock(path: str | None):
     return held()
 
 
-def _helper() -> "object | None":
-    """Compile the store's encoder in a second process while this one compiles the
-    clustering kernels (numba compiles one function at a time per process); None
-    on a single core or where no process can be started."""
+#: What the helper process runs to compile ``_span_modes`` (the biggest kernel of the
+#: 1-row path, ~2 s) with exactly the argument types ``_row_1d`` passes it, on
+#: arguments that make it return at once (an empty span).
+_SPAN_CODE = """\
+import numpy as np
+from gtcompile.cluster import _dbscan as k
+W = 8
+f8 = np.zeros((3, W))
+i8 = np.zeros((2, W), np.int64)
+k._span_modes(np.zeros(W, np.float32), 1, 0, 0, 3.0, np.zeros(3, np.int64), np.int64(0),
+              np.int64(0), np.zeros((6, W)), np.zeros((5, W), np.int64), f8[0], f8[1], f8[2],
+              i8[0], i8[1], np.zeros(W, np.int32), np.zeros(W, np.int32),
+              np.zeros(W, np.float32), np.zeros(W, np.uint16))
+"""
+#: ... and the store's encoder, on a hand-made table (no clustering kernel).
+_ENCODER_CODE = """\
+import numpy as np
+from gtcompile.table import ModeTable, TableParams
+from gtcompile.store._codec import encode_table
+encode_table(ModeTable(np.ones((2, 4), bool), np.array([1]), np.array([0, 2]),
+                       np.array([10, 30], np.float32), np.array([5, 4], np.uint16),
+                       TableParams(), None, check=False))
+"""
+
+
+def _helper(span: bool, encoder: bool) -> "object | None":
+    """A second process that compiles ``_span_modes`` (then prints a line) and/or the
+    store's encoder into the cache while this one compiles the other kernels (numba
+    compiles one function at a time per process); None on a single core or where no
+    process can be started."""
     import subprocess
     import sys
 
@@ -146,20 +172,31 @@ def _helper() -> "object | None":
         cores = len(os.sched_getaffinity(0))
     except (AttributeError, OSError):
         cores = os.cpu_count() or 1
-    if cores < 2:
+    if cores < 2 or not (span or encoder):
         return None
-    code = ("import numpy as np\n"  # a hand-made table: no clustering kernel here
-            "from gtcompile.table import ModeTable, TableParams\n"
-            "from gtcompile.store._codec import encode_table\n"
-            "t = ModeTable(np.ones((2, 4), bool), np.array([1]), np.array([0, 2]),\n"
-            "              np.array([10, 30], np.float32), np.array([5, 4], np.uint16),\n"
-            "              TableParams(), None, check=False)\n"
-            "encode_table(t)\n")
+    code = (_SPAN_CODE if span else "") + "print('span', flush=True)\n" + (
+        _ENCODER_CODE if encoder else "")
     try:
         return subprocess.Popen([sys.executable, "-c", code], stdin=subprocess.DEVNULL,
-                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                                stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
     except OSError:
         return None
+
+
+def _compile_row_spans_and_compact() -> None:
+    """Compile ``_row_spans`` and ``_compact`` with the types the 1-row path uses
+    (on a one-row map), while the helper compiles ``_span_modes``."""
+    import numpy as np
+
+    from gtcompile.cluster import _dbscan as k
+
+    W = 8
+    k._row_spans(np.ones((1, W), np.float32), np.float32(192.0), np.empty((1, W), np.bool_),
+                 0, 1, 3.0, np.empty(W, np.float32), np.empty(W, np.uint8),
+                 np.empty((2, W), np.int64))
+    z = np.zeros(1, np.int64)
+    k._compact(0, W, np.empty(W, np.int32), np.empty(W, np.int32), np.empty(W, np.float32),
+               np.empty(W, np.uint16), z, z.copy(), z.copy(), z.copy())
 
 
 def ensure_kernels(params, *, store: bool = True, notify=None) -> bool:
@@ -184,15 +221,22 @@ def ensure_kernels(params, *, store: bool = True, notify=None) -> bool:
         notify(COMPILING_MESSAGE)
     with _machine_lock(_lock_path(params, store)):
         # another process may have compiled them while this one waited
-        helper = None
+        from gtcompile.cluster import _dbscan
+
+        one_d = (params.semantics == "dbscan" and params.window[0] == 1
+                 and params.min_pts <= 1 and not _cached(_dbscan._rows_1d))
+        encoder = False
         if store:
             from gtcompile.store import _kernels
 
-            if not _cached(_kernels._encode_bands):
-                helper = _helper()
-        _exercise(params, store=False)
+            encoder = not _cached(_kernels._encode_bands)
+        helper = _helper(one_d and not _cached(_dbscan._span_modes), encoder)
+        if helper is not None and one_d:
+            _compile_row_spans_and_compact()
+            helper.stdout.readline()  # _span_modes is in the cache (or the helper died)
+        _exercise(params, store=False)  # the drivers; loads what the helper cached
         if helper is not None:
-            helper.wait()
+            helper.communicate()
         if store:
             _exercise(params, store=True)  # loads what the helper cached (or compiles)
     _ready.add(key)

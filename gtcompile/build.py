@@ -443,7 +443,9 @@ def process_sample(sample, params: TableParams, *, root=None, expect_hash=None,
         return _failure(sample, e)
     over = 0
     if params.max_disp is not None:  # finite values >= max_disp (NaN compares False)
-        over = int(np.count_nonzero(d >= params.max_disp) - np.count_nonzero(d == np.inf))
+        over = int(np.count_nonzero(d >= params.max_disp))
+        if over:  # a second pass over the map only where some value is that large
+            over -= int(np.count_nonzero(d == np.inf))
     valid = int(np.count_nonzero(table.valid))
     kk = np.bincount(np.minimum(table.k, 4), minlength=5) if table.num_kept else np.zeros(5, int)
     multi = (int(kk[2]), int(kk[3]), int(kk[4]))
