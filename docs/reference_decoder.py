@@ -35,7 +35,7 @@ __all__ = ["open_store", "RefStore", "decode_segment", "segment_checksum",
 
 #: What a table read without its ground truth holds as every mode-1 mean (§5).
 MODE1_NAN = np.uint32(0x7FC00000)
-_READS = ("3",)  # major versions this decoder reads (§1)
+_READS = ("3", "4")  # major versions this decoder reads (§1); they differ only in hashes
 
 
 class FormatError(ValueError):
@@ -53,16 +53,31 @@ def decode_bands_column(entry) -> tuple[int, np.ndarray, np.ndarray]:
 
 
 # ----------------------------------------------------------------- §5 checksum
-def segment_checksum(seg: bytes, bh: int, band_off: np.ndarray, band_rest: np.ndarray) -> str:
-    """BLAKE2b-128 hex over ``b"gtcompile-segment-v3"``, ``bh``, ``band_off`` and
-    ``band_rest`` as little-endian int64, then the segment's bytes (§5)."""
-    h = hashlib.blake2b(digest_size=16)
-    h.update(b"gtcompile-segment-v3")
+def segment_checksum(seg: bytes, bh: int, band_off: np.ndarray, band_rest: np.ndarray,
+                     kind: str = "xxh3-128") -> str:
+    """The checksum column's value (§5) over ``bh``, ``band_off`` and ``band_rest`` as
+    little-endian int64, then the segment's bytes: ``"xxh3-128:"`` + hex XXH3-128 with
+    the tag ``b"gtcompile-segment-v4"`` (format 4), or with ``kind="blake2b-128"`` the
+    bare hex BLAKE2b-128 with the tag ``b"gtcompile-segment-v3"`` (format 3)."""
+    if kind == "blake2b-128":
+        h = hashlib.blake2b(digest_size=16)
+        h.update(b"gtcompile-segment-v3")
+    else:
+        import xxhash
+
+        h = xxhash.xxh3_128()
+        h.update(b"gtcompile-segment-v4")
     h.update(np.array([bh], "<i8").tobytes())
     h.update(np.asarray(band_off, "<i8").tobytes())
     h.update(np.asarray(band_rest, "<i8").tobytes())
     h.update(bytes(seg))
-    return h.hexdigest()
+    return h.hexdigest() if kind == "blake2b-128" else "xxh3-128:" + h.hexdigest()
+
+
+def checksum_kind(value: str) -> str:
+    """Which algorithm a checksum column value names (§5): a bare 32-digit hex value
+    is format 3's BLAKE2b-128."""
+    return value.split(":", 1)[0] if ":" in value else "blake2b-128"
 
 
 # ----------------------------------------------------------------- §5 segment
@@ -327,7 +342,8 @@ class RefStore:
         c = self.sample_columns(key)
         seg = self.part_bytes(c["part"], int(c["offset"]), int(c["offset"]) + int(c["nbytes"]))
         bands = decode_bands_column(c["bands"])
-        if verify and segment_checksum(seg, *bands) != c["checksum"]:
+        if verify and segment_checksum(seg, *bands, kind=checksum_kind(c["checksum"])) \
+                != c["checksum"]:
             raise FormatError(f"{key}: checksum mismatch")
         t = decode_segment(seg, c["shape"], c["n_kept"], c["n_modes"], c["widths"], bands,
                            disparity)

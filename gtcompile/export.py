@@ -51,7 +51,6 @@ followed through a symbolic link. Sources are read only inside the dataset root.
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
 import os
 import secrets
@@ -219,14 +218,17 @@ def _dataset_of(prov: dict) -> str | None:
 
 def _load_source(key: str, prov: dict, root: str, remote: bool, store) -> np.ndarray:
     """The ground truth of ``key`` under ``root`` with the layout's convention, after
-    checking it is the file the store was built from (sha256)."""
+    checking it is the file the store was built from (the content hash its provenance
+    records, with the algorithm it names)."""
     from gtcompile import _fs
     from gtcompile.datasets import LAYOUTS, Sample, load_disparity
 
+    rec = _fs.recorded_hash(prov)
+    alg = rec[0] if rec is not None else _fs.HASH_ALGORITHM
     if remote:
         path = _fs.join(root, key)
         data = _fs.read_source(path)
-        sha = hashlib.sha256(data).hexdigest()
+        digest = _fs.hash_bytes(data, alg)
     else:
         path = os.path.join(root, *key.split("/"))
         real, real_root = os.path.realpath(path), os.path.realpath(root)
@@ -237,18 +239,17 @@ def _load_source(key: str, prov: dict, root: str, remote: bool, store) -> np.nda
         try:
             size = os.stat(path).st_size
             if size <= _READ_WHOLE:
-                with open(path, "rb") as f:
+                with open(_fs.open_regular(path), "rb") as f:  # never a FIFO or device
                     data = f.read()
-                sha = hashlib.sha256(data).hexdigest()
+                digest = _fs.hash_bytes(data, alg)
             else:
-                data, sha = None, _fs.source_sha256(path)
+                data, digest = None, _fs.source_hash(path, algorithm=alg)
         except FileNotFoundError:
             raise ExportError(f"{path}: source of {key!r} is missing under --sources "
                               f"{root} (is it the root the store was built from?)") from None
         except OSError as e:
             raise ExportError(f"{path}: cannot read ({e.strerror or e})") from None
-    want = prov.get("sha256")
-    if want is not None and sha != want:
+    if rec is not None and digest != rec[1]:
         raise ExportError(f"{path}: source of {key!r} changed since store {store} was "
                           f"built (content hash differs); rebuild the store first")
     dataset = _dataset_of(prov)
@@ -481,7 +482,8 @@ def export(store, out, *, sources, format: str = "zarr", overwrite: bool = False
         todo = []
         for k in keys:
             p = prov_all.get(k) or {}
-            want = {"key": k, "sha256": p.get("sha256"), "shape": list(reader.shape(k)),
+            rec = _fs.recorded_hash(p)  # a list, as the JSON it is compared with holds
+            want = {"key": k, "hash": list(rec) if rec else None, "shape": list(reader.shape(k)),
                     "params": params, "kmax": kmax}
             have = w.sample_meta(k)
             if have is not None and have.get("complete") is True and all(

@@ -56,7 +56,6 @@ import math
 import os
 import posixpath
 import re
-import stat
 import struct
 import tempfile
 import threading
@@ -66,6 +65,7 @@ from pathlib import Path
 
 import numpy as np
 
+from gtcompile._fs import open_regular
 from gtcompile.errors import DisparityReadError
 
 __all__ = [
@@ -152,48 +152,6 @@ def read_disparity(path) -> np.ndarray:
     suffix = Path(path).suffix.lower()
     data = _read_local(path, suffix)
     return _decode(data, len(data), bytes(data[:8]), suffix, path)
-
-
-def _file_kind(mode: int) -> str:
-    for test, what in ((stat.S_ISFIFO, "a FIFO"), (stat.S_ISCHR, "a character device"),
-                       (stat.S_ISBLK, "a block device"), (stat.S_ISSOCK, "a socket")):
-        if test(mode):
-            return what
-    return f"not a regular file (mode {stat.filemode(mode)})"
-
-
-def open_regular(path) -> int:
-    """A read-only descriptor of ``path`` if it is a regular file, judged after
-    following links (a dataset tree's links are followed), else
-    :class:`DisparityReadError`: a FIFO, a device or a socket is never opened for
-    reading (it could block forever or never end)."""
-    try:
-        st = os.stat(path)
-    except FileNotFoundError:
-        raise DisparityReadError(path, "no such file") from None
-    except OSError as err:
-        raise DisparityReadError(path, f"cannot open: {err.strerror or err}") from None
-    if stat.S_ISDIR(st.st_mode):
-        raise DisparityReadError(path, "is a directory, not a disparity file")
-    if not stat.S_ISREG(st.st_mode):
-        raise DisparityReadError(path, f"is {_file_kind(st.st_mode)}, not a regular file; "
-                                       f"only regular files are read")
-    try:  # non-blocking: if a FIFO replaced the file since the stat, open cannot hang
-        fd = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0)
-                     | getattr(os, "O_CLOEXEC", 0))
-    except FileNotFoundError:
-        raise DisparityReadError(path, "no such file") from None
-    except IsADirectoryError:
-        raise DisparityReadError(path, "is a directory, not a disparity file") from None
-    except OSError as err:
-        raise DisparityReadError(path, f"cannot open: {err.strerror or err}") from None
-    st = os.fstat(fd)
-    if not stat.S_ISREG(st.st_mode):
-        os.close(fd)
-        raise DisparityReadError(path, f"is {_file_kind(st.st_mode)}, not a regular file; "
-                                       f"only regular files are read")
-    os.set_blocking(fd, True)
-    return fd
 
 
 def _read_local(path: str, suffix: str) -> memoryview:

@@ -7,7 +7,6 @@ stores are opened read-only.
 from __future__ import annotations
 
 import collections
-import hashlib
 import dataclasses
 import os
 import time
@@ -247,7 +246,8 @@ def verify_store(path, *, sources=None, recluster: int = 3) -> VerifyReport:
         Dataset root the store was built from (a local path, or an fsspec URL as
         ``gtcompile build`` takes it). Every sample's source must exist with the
         recorded size and mtime (at a URL: the stamp ``fs.info`` gives, see
-        ``docs/datasets.md``), or else the recorded sha256; sources the
+        ``docs/datasets.md``), or else the recorded content hash (with its
+        algorithm: XXH3-128, or SHA-256 in a format 3.0 store); sources the
         layout finds that the store lacks are reported; ``recluster`` samples are
         re-clustered and compared table for table.
     recluster : int
@@ -310,7 +310,7 @@ def verify_store(path, *, sources=None, recluster: int = 3) -> VerifyReport:
                 if _fs.same_stamp(p, stamp):
                     continue
                 try:
-                    same = _source_sha256(src, remote) == p.get("sha256")
+                    same = bool(_fs.same_content(src, p))  # with the recorded algorithm
                 except OSError as e:
                     rep.problems.append(f"{k}: cannot read source {src} ({e.strerror or e})")
                     continue
@@ -338,26 +338,6 @@ def verify_store(path, *, sources=None, recluster: int = 3) -> VerifyReport:
         _close(store)
     rep.elapsed = time.perf_counter() - t0
     return rep
-
-
-def _source_sha256(src: str, remote: bool) -> str:
-    """sha256 of a source: a local one only if it is a regular file (after following
-    links, as dataset trees do), opened non-blocking, so that a FIFO or a device in
-    its place is reported instead of hanging ``verify --sources``."""
-    from gtcompile import _fs
-
-    if remote:
-        return _fs.source_sha256(src)
-    from gtcompile.io import open_regular
-
-    h = hashlib.sha256()
-    with open(open_regular(src), "rb") as f:
-        while True:
-            chunk = f.read(1 << 20)
-            if not chunk:
-                break
-            h.update(chunk)
-    return h.hexdigest()
 
 
 def _tables_equal(a: ModeTable, b: ModeTable) -> bool:
