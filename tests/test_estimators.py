@@ -1,4 +1,5 @@
-"""Disparity estimators against the loop references in naive_training."""
+"""Disparity estimators against the plain-Python oracles in naive_estimators
+(more cases for sme and the authors' DME: test_estimators_oracle.py)."""
 from __future__ import annotations
 
 import numpy as np
@@ -6,7 +7,7 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-import naive_training as naive  # noqa: E402
+import naive_estimators as naive  # noqa: E402
 from gtcompile.torch import dme, sme, soft_argmax  # noqa: E402
 
 pytestmark = pytest.mark.torch

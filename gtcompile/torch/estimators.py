@@ -190,16 +190,28 @@ def dme(p: torch.Tensor, *, variant: str = "paper") -> torch.Tensor:
     it is among the tied ones, else the tied mode of lowest ``d``. Its probabilities
     are renormalised and their expectation returned.
 
-    ``variant="reference"`` (the authors' code): modes are found on a copy blurred
-    along D (box filter of width 5, zero padding; sums). ``peak`` = argmax of the
-    blurred values (first index); ``r`` = the last index before the first strict
-    increase right of the peak; ``l`` = the last index at or left of the peak whose
-    blurred value is strictly below its left neighbour (index 0 counts). If
-    ``|2 peak - l - r| >= 3`` the mode is ``[peak - q, peak + q]`` with
-    ``q = min(r - peak, peak - l)``, else ``[l, r]``. A second mode is found the
-    same way after zeroing the first in the blurred copy; the one holding more raw
-    probability wins (ties: the first), and the raw probabilities are renormalised
-    over it.
+    ``variant="reference"`` (the authors' dominant-modal estimator, ADL's
+    ``disparity_estimator.py``): modes are found on a copy of ``p`` blurred along D,
+    ``bl(d) = p(d-2) + ... + p(d+2)`` with zero padding. (The authors divide by 5; the
+    scale changes no comparison in exact arithmetic, and a sum of values on a common
+    binary grid is exact, so on such inputs every tie below is a true tie.) A mode of
+    a blurred vector ``v`` is found as follows:
+
+    * ``peak`` = argmax of ``v``, the **first** index on ties (as ``torch.argmax``);
+    * ``r`` = the last index before the first strict increase right of the peak
+      (``D - 1`` if none): ``d + 1`` joins while ``v(d+1) <= v(d)``;
+    * ``l`` = the last index at or left of the peak whose value is strictly below its
+      left neighbour (``0`` if none): ``d - 1`` joins while ``v(d-1) <= v(d)``;
+    * if ``|2 peak - l - r| >= 3`` the mode is ``[peak - q, peak + q]`` with
+      ``q = min(r - peak, peak - l)``, else ``[l, r]``.
+
+    Mode 1 is the mode of ``bl``; ``y = p`` inside mode 1, 0 elsewhere. Mode 2 is the
+    mode of ``bl`` with mode 1's bins set to 0; its interval may reach over those
+    zeroed bins, and ``z = p - y`` (``p`` outside mode 1) restricted to mode 2, so no
+    bin counts in both. ``y`` is kept if ``sum(y) >= sum(z)`` (ties: mode 1), else
+    ``z``; it is renormalised and its expectation returned. (The authors pad the
+    differences with ones, which equals the ``0`` / ``D - 1`` defaults above whenever
+    the blurred means are below 1, i.e. for any ``p`` summing to less than 5.)
 
     Parameters
     ----------
@@ -236,9 +248,11 @@ def dme(p: torch.Tensor, *, variant: str = "paper") -> torch.Tensor:
     lo1, hi1 = _reference_mode(bl)
     in1 = (d >= lo1) & (d <= hi1)
     lo2, hi2 = _reference_mode(torch.where(in1, torch.zeros_like(bl), bl))
-    in2 = (d >= lo2) & (d <= hi2)
+    # mode 2's interval may reach back over mode 1's zeroed bins; the authors' z is
+    # p - y (p outside mode 1) restricted to it, so those bins never count twice
+    in2 = (d >= lo2) & (d <= hi2) & ~in1
     zero = torch.zeros((), dtype=q.dtype, device=q.device)
     m1 = torch.where(in1, q, zero).sum(1, keepdim=True)
     m2 = torch.where(in2, q, zero).sum(1, keepdim=True)
-    inside = torch.where(m2 > m1, in2, in1)
+    inside = torch.where(m1 >= m2, in1, in2)
     return _masked_expectation(q, inside).to(dtype)
