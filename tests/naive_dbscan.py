@@ -1,12 +1,14 @@
 """Slow, obviously-correct oracles of the ``"dbscan"`` semantics and of the paper's
 weights. Independent of the numba kernel: clustering is done by
-``sklearn.cluster.DBSCAN`` itself, one window at a time."""
+``sklearn.cluster.DBSCAN`` itself, one window at a time; the expected table is laid
+out by naive_table (plain Python), not by ``ModeTable``."""
 from __future__ import annotations
 
 import numpy as np
 from sklearn.cluster import DBSCAN
 
-from gtcompile.table import ModeTable, TableParams
+from naive_table import ExpectedTable, expected_table
+from naive_weights import paper_weights, reference_weights  # noqa: F401 (test_table)
 
 
 def is_valid(v, max_disp):
@@ -62,32 +64,10 @@ def oracle_pixels(d, window=(1, 9), eps=3.0, min_pts=1, max_disp=192.0, pixels=N
     return out
 
 
-def oracle_table(d, window=(1, 9), eps=3.0, min_pts=1, max_disp=192.0) -> ModeTable:
+def oracle_table(d, window=(1, 9), eps=3.0, min_pts=1, max_disp=192.0) -> ExpectedTable:
+    """The expected table (plain arrays; compare field by field with the kernel's)."""
     d = np.asarray(d, np.float32)
-    valid = np.vectorize(lambda v: is_valid(v, max_disp))(d) if d.size else np.zeros(d.shape, bool)
-    params = TableParams(window=window, eps=eps, min_pts=min_pts, max_disp=max_disp)
-    return ModeTable.from_pixels(valid, oracle_pixels(d, window, eps, min_pts, max_disp), params)
-
-
-def paper_weights(counts, alpha):
-    """The paper's eq. (weights) with mn replaced by N = sum of cluster sizes."""
-    N = sum(counts)
-    if N == 1:
-        return [1.0]
-    w = []
-    for k, c in enumerate(counts):
-        if k == 0:
-            w.append(alpha + (c - 1) * (1 - alpha) / (N - 1))
-        else:
-            w.append(c * (1 - alpha) / (N - 1))
-    return w
-
-
-def reference_weights(counts, alpha):
-    """The authors' code's weights, literally: see docs/algorithm.md."""
-    M = sum(counts)
-    D = max(M - 1, 1)
-    w = [(1 - alpha) * c / D for c in counts]
-    w[0] += alpha - (1 - alpha) / D
-    s = sum(w)
-    return [v / max(s, 1.0) for v in w]
+    H, W = d.shape
+    valid = np.array([[is_valid(d[y, x], max_disp) for x in range(W)] for y in range(H)],
+                     dtype=bool).reshape(H, W)
+    return expected_table(valid, oracle_pixels(d, window, eps, min_pts, max_disp))

@@ -3,7 +3,8 @@
 It follows docs/algorithm.md ("reference") literally, one pixel at a time, with
 ``np.pad(mode="reflect")`` for the borders, float32 numpy scalars for every
 comparison, and exact fractions for the weights that decide whether a pixel is
-kept. It shares no code with ``gtcompile.cluster._reference``.
+kept. It imports nothing from gtcompile (the expected table is laid out by
+naive_table).
 """
 from __future__ import annotations
 
@@ -11,7 +12,7 @@ from fractions import Fraction
 
 import numpy as np
 
-from gtcompile.table import ModeTable, TableParams
+from naive_table import ExpectedTable, expected_table
 
 F32 = np.float32
 
@@ -113,10 +114,8 @@ def reference_oracle(disparity, *, window=(1, 9), eps=3.0, min_pts=1, max_disp=1
 
 
 def reference_table(disparity, *, window=(1, 9), eps=3.0, min_pts=1,
-                    max_disp=192.0) -> ModeTable:
-    """The oracle's result as a :class:`ModeTable` (compare with ``==`` or field-wise)."""
+                    max_disp=192.0) -> ExpectedTable:
+    """The oracle's result as plain arrays (compare field by field with a table)."""
     d = np.asarray(disparity, dtype=np.float32)
-    params = TableParams(window=window, eps=eps, min_pts=min_pts, max_disp=max_disp,
-                         semantics="reference")
     pix = reference_oracle(d, window=window, eps=eps, min_pts=min_pts, max_disp=max_disp)
-    return ModeTable.from_pixels(_valid(d, max_disp), pix, params, d)
+    return expected_table(_valid(d, max_disp), pix)

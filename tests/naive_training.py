@@ -11,6 +11,8 @@ import math
 
 import numpy as np
 
+from naive_weights import weights as mode_weights
+
 
 # ------------------------------------------------------------------- targets
 def laplacian(mu: float, D: int, b: float) -> list[float]:
@@ -22,7 +24,8 @@ def laplacian(mu: float, D: int, b: float) -> list[float]:
 
 def pixel_modes(table, y: int, x: int, gt: float, alpha: float):
     """``[(mu, w), ...]`` of one valid pixel: the table's modes with their weights, or
-    the single mode ``(gt, 1)`` when the table does not keep the pixel."""
+    the single mode ``(gt, 1)`` when the table does not keep the pixel. Only the
+    table's data arrays are read (index, offsets, mu, count, its semantics)."""
     if table is None:
         return [(gt, 1.0)]
     W = table.shape[1]
@@ -32,8 +35,10 @@ def pixel_modes(table, y: int, x: int, gt: float, alpha: float):
         return [(gt, 1.0)]
     i = int(hits[0])
     a, b = int(table.offsets[i]), int(table.offsets[i + 1])
-    w = table.weights(alpha)
-    return [(float(table.mu[j]), float(w[j])) for j in range(a, b)]
+    # the weights from the counts by the equations (naive_weights), not table.weights;
+    # rounded to float32, the documented dtype of ModeTable.weights that targets use
+    w = mode_weights([int(c) for c in table.count[a:b]], table.params.semantics, alpha)
+    return [(float(table.mu[j]), float(np.float32(w[j - a]))) for j in range(a, b)]
 
 
 def target(gt: np.ndarray, tables, D: int, alpha: float, b: float, mask=None) -> np.ndarray:
