@@ -192,12 +192,15 @@ def test_motorcycle_against_sklearn(motorcycle, window):
             assert len(mu) == 1 and cnt[0] == 0, f"pixel {(y, x)} should be plain"
     # every pixel: number of modes = number of sorted runs split at gaps > eps
     m, n = window
-    pad = np.pad(np.where(t.valid, d, np.nan), ((m // 2,), (n // 2,)), constant_values=np.nan)
+    with np.errstate(invalid="ignore"):  # validity by its definition, not t.valid
+        valid = np.isfinite(d) & (d > 0) & (d < 192.0)
+    np.testing.assert_array_equal(t.valid, valid)
+    pad = np.pad(np.where(valid, d, np.nan), ((m // 2,), (n // 2,)), constant_values=np.nan)
     win = np.lib.stride_tricks.sliding_window_view(pad, (m, n)).reshape(H, W, m * n)
     s = np.sort(win.astype(np.float64), axis=-1)  # NaN sort last
     gaps = np.diff(s, axis=-1) > 3.0
     k = 1 + gaps.sum(-1)
-    expect = np.where(t.valid, np.minimum(k, 255), 0)
+    expect = np.where(valid, np.minimum(k, 255), 0)
     np.testing.assert_array_equal(t.num_modes(), expect)
 
 

@@ -226,7 +226,7 @@ def test_decoders_stay_in_bounds_on_corrupt_segments(tmp_path):
     assert "decoded" in r.stdout
 
 
-def _oracle_segment(table, bh=BAND_ROWS):
+def _oracle_segment(table, bh=16):  # docs/format.md §5: "writers use bh = 16"
     """The segment layout of docs/format.md (format 3: row bands, then the low two
     bytes of the stored means as pairs), field by field with plain numpy (the oracle
     of the numba encoder): ``(segment, (cs, ks, ns), band_off, band_rest)``."""
@@ -290,6 +290,7 @@ def test_numba_encoder_matches_numpy_oracle():
     tables += [random_table(rng, int(rng.integers(0, 30)), int(rng.integers(0, 50)),
                             kept=float(rng.random()), kmax=int(rng.choice([1, 3, 300])),
                             cmax=int(rng.choice([1, 300, 65535]))) for _ in range(40)]
+    assert BAND_ROWS == 16  # the writers' band height that docs/format.md §5 states
     for t in tables:
         for bh in (BAND_ROWS, 1, 7):
             seg, meta = encode_table(t, bh)
