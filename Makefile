@@ -45,3 +45,22 @@ bench: $(STAMP)
 
 clean:
 	rm -rf $(VENV) $(DEMO) .pytest_cache
+
+# Mutation testing (NOT part of `make test`; see docs/testing.md): mutmut over the
+# numeric Python modules, one worker, one module at a time, each mutant checked by
+# the fast tests that cover it ([tool.mutmut] in pyproject.toml). Takes long; the
+# results stay in mutants/ (`$(BIN)/mutmut results`, `$(BIN)/mutmut show NAME`), and
+# a rerun only tests what changed.
+MUTMUT_PIN ?= mutmut==3.10.0
+MUTATION_MODULES ?= gtcompile.torch.estimators gtcompile.targets gtcompile.torch.batch \
+                    gtcompile.table gtcompile.torch.loss
+.PHONY: mutation
+mutation: $(STAMP)
+	$(BIN)/python -m pip install --quiet "$(MUTMUT_PIN)"
+	set -e; for m in $(MUTATION_MODULES); do \
+	    OMP_NUM_THREADS=1 NUMBA_NUM_THREADS=1 $(BIN)/mutmut run --max-children 1 "$$m.*"; \
+	done
+	@$(BIN)/mutmut results --all true | awk '/__mutmut_/ { n = $$1; sub(/:$$/, "", n); \
+	    sub(/\.x(_|\xc7\x81).*/, "", n); st[n, $$2]++; tot[n]++ } \
+	    END { for (m in tot) printf "%-28s %4d mutants: %4d killed, %3d survived, %3d timeout, %3d not checked\n", \
+	    m, tot[m], st[m, "killed"], st[m, "survived"], st[m, "timeout"], st[m, "not"] }'
