@@ -50,6 +50,37 @@ def test_estimators_low_precision_and_non_tensors(name):
     p = torch.from_numpy(rows).view(1, 14, 1, 2).half()
     out = fast(p)
     assert out.dtype == torch.float16 and torch.equal(out, fast(p.float()).half())
+    # D = 256 values on a grid that float16 and bfloat16 hold exactly: computing in
+    # the low precision itself would round the products d * p(d) and the sums
+    rng = np.random.default_rng(3)
+    grid = rng.integers(0, 8, (1, 256, 1, 8)) / 2048.0
+    for low in (torch.float16, torch.bfloat16):
+        p = torch.from_numpy(grid).to(low)
+        assert torch.equal(p.double(), torch.from_numpy(grid))
+        out = fast(p)
+        assert out.dtype == low and torch.equal(out, fast(p.float()).to(low)), low
     # something without a .dtype must meet the TypeError, not an AttributeError
     with pytest.raises(TypeError, match="p must be a torch.Tensor, got list"):
         fast([[[[0.5]]]])
+
+
+@pytest.mark.parametrize("name", list(ESTIMATORS))
+def test_estimators_reject_integers_and_empty_bands(name):
+    fast, _ = ESTIMATORS[name]
+    with pytest.raises(ValueError, match="p must be a floating-point tensor, got torch.int64"):
+        fast(torch.zeros(1, 4, 1, 1, dtype=torch.int64))
+    with pytest.raises(ValueError, match=r"with D >= 1, got \(1, 0, 2, 2\)"):
+        fast(torch.zeros(1, 0, 2, 2))
+    assert fast(torch.zeros(1, 3, 0, 2)).shape == (1, 0, 2)    # no pixels is fine
+
+
+@pytest.mark.parametrize("name", list(ESTIMATORS))
+def test_estimators_gradient_is_finite_at_an_all_zero_pixel(name):
+    # the expectation divides by the mode's mass; where that is 0 the result is 0
+    # and the gradient must stay finite (no 0/0 inside the unselected branch)
+    fast, _ = ESTIMATORS[name]
+    p = torch.zeros(1, 6, 1, 2, dtype=torch.float64)
+    p[0, :, 0, 1] = torch.tensor([0.1, 0.4, 0.2, 0.0, 0.2, 0.1], dtype=torch.float64)
+    p.requires_grad_(True)
+    fast(p).sum().backward()
+    assert torch.isfinite(p.grad).all(), p.grad
