@@ -48,9 +48,10 @@ clean:
 
 # Mutation testing (NOT part of `make test`; see docs/testing.md): mutmut over the
 # numeric Python modules, one worker, one module at a time, each mutant checked by
-# the fast tests that cover it ([tool.mutmut] in pyproject.toml). Takes long; the
-# results stay in mutants/ (`$(BIN)/mutmut results`, `$(BIN)/mutmut show NAME`), and
-# a rerun only tests what changed.
+# the fast tests that cover it ([tool.mutmut] in pyproject.toml). Takes long (hours
+# on 2 shared cores); each module's run re-tests all of its mutants. The results stay
+# in mutants/ (`$(BIN)/mutmut results`, `$(BIN)/mutmut show NAME`); `$(BIN)/mutmut run`
+# without names resumes only the mutants not checked yet.
 MUTMUT_PIN ?= mutmut==3.10.0
 MUTATION_MODULES ?= gtcompile.torch.estimators gtcompile.targets gtcompile.torch.batch \
                     gtcompile.table gtcompile.torch.loss
