@@ -84,3 +84,77 @@ def test_estimators_gradient_is_finite_at_an_all_zero_pixel(name):
     p.requires_grad_(True)
     fast(p).sum().backward()
     assert torch.isfinite(p.grad).all(), p.grad
+
+
+# ---------------------------------------------------------- gtcompile.targets
+def _table_with_modes(H=3, W=4, semantics="dbscan"):
+    from gtcompile import ModeTable, TableParams
+
+    pix = {(1, 2): ([5.0, 9.5], [6, 3]), (2, 0): ([2.0, 7.0], [4, 4])}
+    pix = {k: v for k, v in pix.items() if k[0] < H and k[1] < W}
+    return ModeTable.from_pixels(np.ones((H, W), bool), pix, TableParams(semantics=semantics))
+
+
+def test_laplacian_np_defaults_and_far_centres():
+    from gtcompile.targets import laplacian_np
+
+    np.testing.assert_array_equal(laplacian_np([2.5], 6), laplacian_np([2.5], 6, b=0.8))
+    # max_disp = 1 is one candidate: probability 1
+    np.testing.assert_array_equal(laplacian_np([0.3, 7.0], 1), [[1.0], [1.0]])
+    with pytest.raises(ValueError, match=r"b must be a finite number > 0, got 0\.0"):
+        laplacian_np([1.0], 4, b=0.0)
+    # centres thousands of pixels outside [0, D-1]: the Laplacian of the nearest end,
+    # per centre (no underflow to 0/0 from shifting by the wrong maximum)
+    mu = np.array([[0.0, -5000.0, 3.0], [9000.0, 1.0, -2.0]])
+    got = laplacian_np(mu, 5)
+    assert got.shape == (2, 3, 5)
+    for i in range(2):
+        for j in range(3):
+            c = min(max(mu[i, j], 0.0), 4.0)
+            np.testing.assert_allclose(got[i, j], laplacian_np([c], 5)[0], rtol=1e-12)
+
+
+def test_target_np_argument_paths():
+    from gtcompile.targets import target_distribution_np
+
+    D = 12
+    rng = np.random.default_rng(4)
+    gt = rng.uniform(0.5, D - 0.5, (2, 3, 4))
+    t = _table_with_modes()
+    # a 3-D gt without tables: every map uni-modal, like the 2-D calls
+    both = target_distribution_np(gt, None, max_disp=D)
+    for i in range(2):
+        one = target_distribution_np(gt[i], None, max_disp=D)
+        assert one.dtype == np.float32 and one.shape == (D, 3, 4)
+        np.testing.assert_array_equal(both[i], one)
+    assert target_distribution_np(gt[0], t, max_disp=D).dtype == np.float32
+    # a 0/1 uint8 mask is a mask
+    mask = (rng.random(gt.shape) > 0.3)
+    np.testing.assert_array_equal(target_distribution_np(gt, [t, t], max_disp=D, mask=mask.astype(np.uint8)),
+                                  target_distribution_np(gt, [t, t], max_disp=D, mask=mask))
+    # max_disp = 1 is allowed (no pixel of gt in (0, 1) here: all zero)
+    assert not target_distribution_np(gt, None, max_disp=1).any()
+    with pytest.raises(TypeError, match=r"^a 2-D gt takes one ModeTable \(or None\), got list$"):
+        target_distribution_np(gt[0], [t], max_disp=D)
+    with pytest.raises(TypeError, match=r"^a 3-D gt \(B, H, W\) takes a sequence of B ModeTables, got one table$"):
+        target_distribution_np(gt, t, max_disp=D)
+    with pytest.raises(TypeError, match=r"^tables\[1\] must be a ModeTable or None, got object$"):
+        target_distribution_np(gt, [t, object()], max_disp=D)
+    with pytest.raises(ValueError, match=r"^tables\[0\] has shape \(2, 2\), but gt has shape \(3, 4\)$"):
+        target_distribution_np(gt, [_table_with_modes(2, 2), t], max_disp=D)
+
+
+def test_target_np_fills_mode1_of_a_stored_table_from_gt():
+    # a table read from a store has NaN mode-1 means; the target takes them from gt
+    from gtcompile import ModeTable
+    from gtcompile.targets import target_distribution_np
+
+    gt = np.full((3, 4), 3.0)
+    gt[1, 2], gt[2, 0] = 5.0, 2.0
+    t = _table_with_modes()
+    mu = t.mu.copy()
+    mu[t.offsets[:-1]] = np.nan
+    stored = ModeTable(t.valid, t.index, t.offsets, mu, t.count, t.params)
+    got = target_distribution_np(gt, stored, max_disp=12)
+    assert np.isfinite(got).all()
+    np.testing.assert_array_equal(got, target_distribution_np(gt, t, max_disp=12))
