@@ -158,3 +158,94 @@ def test_target_np_fills_mode1_of_a_stored_table_from_gt():
     got = target_distribution_np(gt, stored, max_disp=12)
     assert np.isfinite(got).all()
     np.testing.assert_array_equal(got, target_distribution_np(gt, t, max_disp=12))
+
+
+# ------------------------------------------------------ gtcompile.torch.batch
+def _batch():
+    from gtcompile.torch.batch import collate_modes
+
+    t = _table_with_modes()                       # 3x4, kept pixels 6 and 8
+    return collate_modes([t, t])                  # index 6, 8, 18, 20; M = 8
+
+
+def _corrupt(**fields):
+    from gtcompile.torch.batch import ModeBatch
+
+    b = _batch()
+    f = {k: getattr(b, k) for k in ("index", "offsets", "mode_pixel", "mu", "count", "valid")}
+    f.update(fields)
+    return ModeBatch(**f, semantics="dbscan", check=True)
+
+
+def test_mode_batch_check_messages():
+    b = _batch()
+    i64 = torch.int64
+    cases = [
+        (dict(valid=b.valid[0]), r"valid must have shape \(B, H, W\), got \(3, 4\)"),
+        (dict(index=b.index.int()), "index, offsets and mode_pixel must be int64 tensors"),
+        (dict(offsets=b.offsets.int()), "index, offsets and mode_pixel must be int64 tensors"),
+        (dict(mode_pixel=b.mode_pixel.int()), "index, offsets and mode_pixel must be int64 tensors"),
+        (dict(mu=b.mu.double()), "mu must be float32, got torch.float64"),
+        (dict(valid=b.valid.to(torch.uint8)), "valid must be bool, got torch.uint8"),
+        (dict(offsets=b.offsets[:-1]), r"offsets must have shape \(P\+1,\) = \(5,\), got \(4,\)"),
+        (dict(mode_pixel=b.mode_pixel[:-1]), r"mode_pixel, mu and count must all have shape \(M,\) = \(8,\)"),
+        (dict(count=b.count[:-1]), r"mode_pixel, mu and count must all have shape \(M,\) = \(8,\)"),
+        (dict(offsets=torch.tensor([1, 2, 4, 6, 8], dtype=i64)), "offsets must run from 0 to M=8"),
+        (dict(offsets=torch.tensor([0, 2, 4, 6, 7], dtype=i64)), "offsets must run from 0 to M=8"),
+        (dict(offsets=torch.tensor([0, 2, 2, 6, 8], dtype=i64)), "every kept pixel must have at least one mode"),
+        (dict(index=torch.tensor([6, 8, 8, 20], dtype=i64)), "index must be strictly ascending"),
+        (dict(index=torch.tensor([-1, 8, 18, 20], dtype=i64)), r"index out of range for shape \(2, 3, 4\)"),
+        (dict(index=torch.tensor([6, 8, 18, 24], dtype=i64)), r"index out of range for shape \(2, 3, 4\)"),
+        (dict(mode_pixel=torch.tensor([0, 0, 1, 1, 2, 3, 3, 3], dtype=i64)), "mode_pixel does not match offsets"),
+    ]
+    for fields, msg in cases:
+        with pytest.raises(ValueError, match=f"^{msg}$"):
+            _corrupt(**fields)
+    # the edges of the valid range pass: pixel 0 and the last pixel of the batch
+    _corrupt(index=torch.tensor([0, 8, 18, 23], dtype=i64))
+
+
+def test_mode_batch_transfers_repr_and_defaults():
+    b = _batch()
+    c = b.cpu()
+    assert c.device.type == "cpu" and torch.equal(c.index, b.index) and c.shape == b.shape
+    assert b.is_pinned() in (True, False) and (b.is_pinned() is False or torch.cuda.is_available())
+    assert repr(b) == "ModeBatch(B=2, 3x4, kept=4, modes=8, semantics='dbscan', device=cpu)"
+    assert torch.equal(b.weights(), b.weights(0.8))
+    assert b.count.dtype == torch.int32 and b.mode_pixel.dtype == torch.int64
+    try:
+        pinned = b.pin_memory()
+    except RuntimeError:          # no accelerator to pin for: nothing more to check
+        return
+    assert pinned.is_pinned() and torch.equal(pinned.mu, b.mu)
+
+
+def test_collate_modes_messages():
+    from gtcompile import ModeTable
+    from gtcompile.torch.batch import collate_modes
+
+    with pytest.raises(ValueError, match="^collate_modes needs at least one table, got an empty sequence$"):
+        collate_modes([])
+    with pytest.raises(TypeError, match=r"^tables\[1\] must be a ModeTable, got int$"):
+        collate_modes([_table_with_modes(), 3])
+    t = _table_with_modes()
+    mu = t.mu.copy()
+    mu[t.offsets[1]] = np.nan                      # the second kept pixel only
+    half_read = ModeTable(t.valid, t.index, t.offsets, mu, t.count, t.params)
+    with pytest.raises(ValueError, match=r"^tables\[1\] has no mode-1 means"):
+        collate_modes([t, half_read])
+
+
+def test_mode_weights_torch_empty_and_messages():
+    from gtcompile.torch.batch import mode_weights_torch
+
+    z = torch.zeros(0, dtype=torch.int32)
+    w = mode_weights_torch(z, torch.zeros(1, dtype=torch.int64), torch.zeros(0, dtype=torch.int64),
+                           "dbscan")
+    assert w.shape == (0,) and w.dtype == torch.float32
+    b = _batch()
+    np.testing.assert_array_equal(
+        mode_weights_torch(b.count, b.offsets, b.mode_pixel, "reference").numpy(),
+        mode_weights_torch(b.count, b.offsets, b.mode_pixel, "reference", alpha=0.8).numpy())
+    with pytest.raises(ValueError, match=r"^semantics must be one of \('dbscan', 'reference'\), got 'paper'$"):
+        mode_weights_torch(b.count, b.offsets, b.mode_pixel, "paper")
