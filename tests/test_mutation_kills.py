@@ -3,6 +3,8 @@
 test checked. Grouped by the module they kill mutants in."""
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 import pytest
 
@@ -213,11 +215,14 @@ def test_mode_batch_transfers_repr_and_defaults():
     assert repr(b) == "ModeBatch(B=2, 3x4, kept=4, modes=8, semantics='dbscan', device=cpu)"
     assert torch.equal(b.weights(), b.weights(0.8))
     assert b.count.dtype == torch.int32 and b.mode_pixel.dtype == torch.int64
-    try:
-        pinned = b.pin_memory()
-    except RuntimeError:          # no accelerator to pin for: nothing more to check
-        return
-    assert pinned.is_pinned() and torch.equal(pinned.mu, b.mu)
+    for args in ((), ("cuda",)):
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", DeprecationWarning)  # the device argument
+                pinned = b.pin_memory(*args)
+        except RuntimeError:      # no accelerator to pin for: torch's own refusal
+            continue
+        assert pinned.is_pinned() and torch.equal(pinned.mu, b.mu)
 
 
 def test_collate_modes_messages():
