@@ -254,3 +254,18 @@ def test_mode_weights_torch_empty_and_messages():
         mode_weights_torch(b.count, b.offsets, b.mode_pixel, "reference", alpha=0.8).numpy())
     with pytest.raises(ValueError, match=r"^semantics must be one of \('dbscan', 'reference'\), got 'paper'$"):
         mode_weights_torch(b.count, b.offsets, b.mode_pixel, "paper")
+
+
+# ------------------------------------------------------------ gtcompile.table
+def test_mode_weights_default_empty_and_message():
+    from gtcompile.table import mode_weights
+
+    count = np.array([6, 3, 4, 4], np.uint16)
+    offsets = np.array([0, 2, 4], np.int64)
+    for sem in ("dbscan", "reference"):
+        np.testing.assert_array_equal(mode_weights(count, offsets, sem),
+                                      mode_weights(count, offsets, sem, alpha=0.8))
+        w = mode_weights(np.zeros(0, np.uint16), np.zeros(1, np.int64), sem)
+        assert w.shape == (0,) and w.dtype == np.float32
+    with pytest.raises(ValueError, match=r"^semantics must be one of \('dbscan', 'reference'\), got 'paper'$"):
+        mode_weights(count, offsets, "paper")
