@@ -39,6 +39,8 @@ def test_example_runs(name):
     assert [s for s, _ in steps] == ["1", "2"], proc.stdout
     assert all(math.isfinite(float(v)) and float(v) > 0 for _, v in steps), proc.stdout
     assert "Traceback" not in proc.stderr
+    if name == "train_minimal.py":  # it also evaluates with the estimators
+        assert "EPE" in proc.stdout and ">3px" in proc.stdout, proc.stdout
 
 
 @pytest.mark.parametrize("name", EXAMPLES)

@@ -10,8 +10,6 @@ from __future__ import annotations
 
 import os
 import pickle
-import subprocess
-import sys
 import warnings
 from pathlib import Path
 
@@ -35,7 +33,6 @@ pytestmark = pytest.mark.torch
 
 SIZE = (48, 96)
 CROP = (24, 40)
-REPO = Path(__file__).resolve().parents[1]
 
 
 # --------------------------------------------------------------------------- fixtures
@@ -491,15 +488,3 @@ def test_read_image_errors(tmp_path):
     (tmp_path / "bad.png").write_bytes(b"not a png")
     with pytest.raises(OSError, match="bad.png cannot be read"):
         read_image(tmp_path / "bad.png")
-
-
-# --------------------------------------------------------------------------- example
-
-
-def test_train_minimal_example_runs(tmp_path):
-    env = dict(os.environ, PYTHONPATH=str(REPO))
-    res = subprocess.run([sys.executable, str(REPO / "examples" / "train_minimal.py"),
-                          "--steps", "2", "--workdir", str(tmp_path)],
-                         capture_output=True, text=True, timeout=240, env=env)
-    assert res.returncode == 0, res.stdout + res.stderr
-    assert "step 2/2" in res.stdout and "EPE" in res.stdout and ">3px" in res.stdout
