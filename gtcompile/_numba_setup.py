@@ -136,7 +136,7 @@ def _machine_lock(path: str | None):
 
 
 #: What the helper process runs to compile ``_span_modes`` (the biggest kernel of the
-#: 1-row path, ~2 s) with exactly the argument types ``_row_1d`` passes it, on
+#: 1-row path, ~2 s) with exactly the argument types ``_rows_1d`` passes it, on
 #: arguments that make it return at once (an empty span).
 _SPAN_CODE = """\
 import numpy as np
@@ -191,12 +191,13 @@ def _compile_row_spans_and_compact() -> None:
     from gtcompile.cluster import _dbscan as k
 
     W = 8
+    flags = np.empty(W, np.uint8)
     k._row_spans(np.ones((1, W), np.float32), np.float32(192.0), np.empty((1, W), np.bool_),
-                 0, 1, 3.0, np.empty(W, np.float32), np.empty(W, np.uint8),
+                 0, 1, 3.0, np.empty(W, np.float32), flags, flags.view(np.uint64),
                  np.empty((2, W), np.int64))
     z = np.zeros(1, np.int64)
-    k._compact(0, W, np.empty(W, np.int32), np.empty(W, np.int32), np.empty(W, np.float32),
-               np.empty(W, np.uint16), z, z.copy(), z.copy(), z.copy())
+    k._compacted(0, W, np.empty(W, np.int32), np.empty(W, np.int32), np.empty(W, np.float32),
+                 np.empty(W, np.uint16), z, z.copy(), z.copy(), z.copy())
 
 
 def ensure_kernels(params, *, store: bool = True, notify=None) -> bool:

@@ -462,12 +462,14 @@ def _add_step(spans, ns, a, b):
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def _row_spans(d, max_disp, valid, y, c, eps, rowv, flags, spans):
+def _row_spans(d, max_disp, valid, y, c, eps, rowv, flags, words, spans):
     """Clean row ``y`` into ``rowv`` (NaN at invalid pixels) and the valid mask, and
     return the number of *edge spans*: merged intervals ``spans[:, s]`` of the
     centres whose window holds a step > eps between consecutive valid values. A bad
     step from valid column ``p`` to the next valid column ``j`` lies inside the
-    windows of the centres ``j - c .. p + c``."""
+    windows of the centres ``j - c .. p + c``. ``words`` is ``flags`` seen as uint64
+    (made by the caller: a ``.view`` in the kernel is a compiled function of its
+    own)."""
     W = d.shape[1]
     nan = np.float32(np.nan)
     ninv = 0
@@ -487,7 +489,6 @@ def _row_spans(d, max_disp, valid, y, c, eps, rowv, flags, spans):
         nw = (W + 7) // 8
         for j in range(W, nw * 8):
             flags[j] = 0
-        words = flags[:nw * 8].view(np.uint64)
         for k in range(nw):
             if words[k] != 0:
                 for j in range(8 * k, 8 * k + 8):
@@ -506,28 +507,6 @@ def _row_spans(d, max_disp, valid, y, c, eps, rowv, flags, spans):
         p = j
         pv = fv
     return ns
-
-
-@njit(cache=True, nogil=True, error_model="numpy")
-def _row_1d(d, max_disp, valid, y, ry, n, eps, slot, rowv, flags, spans, agg, idx, smin,
-            smax, ssum, scnt, sord, pix_x, pix_k, mu_buf, cnt_buf, row_np, row_nm):
-    """One row of a 1-row window, min_pts = 1: clean the row into the thread's row
-    buffer ``rowv`` and find its edge spans (:func:`_row_spans`: the step test of
-    :func:`_row_steps`, as intervals of centres); only those centres are clustered,
-    with the sliding sorted window of :func:`_slide_span`."""
-    c = n // 2
-    ns = _row_spans(d, max_disp, valid, y, c, eps, rowv, flags, spans)
-    npix = np.int64(0)  # not the literal 0: that would compile _span_modes twice
-    nmode = np.int64(0)
-    for s in range(ns):
-        npix, nmode = _span_modes(rowv, spans[0, s], spans[1, s], c, eps, slot, npix, nmode,
-                                  agg, idx, smin, smax, ssum, scnt, sord, pix_x, pix_k,
-                                  mu_buf, cnt_buf)
-        if npix < 0:
-            row_np[ry] = -1
-            return
-    row_np[ry] = npix
-    row_nm[ry] = nmode
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
@@ -723,19 +702,20 @@ def _row_done(counter, nchunks, ry, slot, row_np, row_nm):
 # threaded runs call the same compiled driver (threads: one call per thread, nogil).
 @njit(cache=True, nogil=True, error_model="numpy")
 def _rows_1d(d, max_disp, valid, y0, y1, n, eps, rowcap, pix_x, pix_k, mu_buf, cnt_buf,
-             row_np, row_nm, row_pb, row_mb, chunk, counter):
-    """1-row windows, min_pts = 1 (the paper's SceneFlow setting): :func:`_row_1d`."""
+             row_np, row_nm, row_pb, row_mb, chunk, counter, slot, rowv, flags, words, spans,
+             agg, idx, smin, smax, ssum, scnt, sord):
+    """1-row windows, min_pts = 1 (the paper's SceneFlow setting). Per row: clean it
+    into the thread's row buffer ``rowv`` and find its edge spans
+    (:func:`_row_spans`: the step test of :func:`_row_steps`, as intervals of
+    centres); only those centres are clustered (:func:`_span_modes`). The scratch
+    (``slot`` .. ``sord``) is the calling thread's, allocated by the caller: an
+    ``np.empty`` here would compile an allocator per array type, and the row step
+    is written out here, not called, because every jitted function a kernel calls
+    costs a compile of its own plus its code optimised again inside the caller."""
     W = d.shape[1]
+    c = n // 2
     R = y1 - y0
     nchunks = (R + chunk - 1) // chunk
-    slot = np.empty(3, np.int64)  # next pixel slot, next mode slot, end of mode slots
-    f8 = np.empty((3, n), np.float64)
-    i8 = np.empty((2, n), np.int64)
-    rowv = np.empty(W, np.float32)
-    flags = np.empty((W + 7) // 8 * 8, np.uint8)
-    spans = np.empty((2, W), np.int64)
-    agg = np.empty((6, W), np.float64)
-    idx = np.empty((5, W), np.int64)
     while True:
         r0, r1 = _claim(counter, nchunks, chunk, R, W, rowcap, slot)
         if r0 < 0:
@@ -743,9 +723,18 @@ def _rows_1d(d, max_disp, valid, y0, y1, n, eps, rowcap, pix_x, pix_k, mu_buf, c
         for ry in range(r0, r1):
             row_pb[ry] = slot[0]
             row_mb[ry] = slot[1]
-            _row_1d(d, max_disp, valid, y0 + ry, ry, n, eps, slot, rowv, flags, spans, agg,
-                    idx, f8[0], f8[1], f8[2], i8[0], i8[1], pix_x, pix_k, mu_buf, cnt_buf,
-                    row_np, row_nm)
+            ns = _row_spans(d, max_disp, valid, y0 + ry, c, eps, rowv, flags, words, spans)
+            npix = np.int64(0)  # not the literal 0: that would compile _span_modes twice
+            nmode = np.int64(0)
+            for s in range(ns):
+                npix, nmode = _span_modes(rowv, spans[0, s], spans[1, s], c, eps, slot, npix,
+                                          nmode, agg, idx, smin, smax, ssum, scnt, sord,
+                                          pix_x, pix_k, mu_buf, cnt_buf)
+                if npix < 0:
+                    break
+            row_np[ry] = npix  # -1: the row could overflow its region
+            if npix >= 0:
+                row_nm[ry] = nmode
             if not _row_done(counter, nchunks, ry, slot, row_np, row_nm):
                 return
 
@@ -816,39 +805,56 @@ def _prep_rows(d, max_disp, clean, valid, c, eps, marks, links, with_marks, y0, 
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def _compact(y0, W, pix_x, pix_k, mu_buf, cnt_buf, row_np, row_nm, row_pb, row_mb):
-    """The block buffers' rows copied into the flat arrays (one pass; it moves a few
-    hundred KiB, which one thread does faster than a pool starts)."""
+def _compact(y0, W, pix_x, pix_k, mu_buf, cnt_buf, row_np, row_nm, row_pb, row_mb, index,
+             offsets, mu, cnt):
+    """The block buffers' rows copied into the flat arrays ``index`` (P,), ``offsets``
+    (P + 1,), ``mu`` and ``cnt`` (M,), allocated by the caller (P, M: the sums of
+    ``row_np``, ``row_nm``). One pass; it moves a few hundred KiB, which one thread
+    does faster than a pool starts."""
     R = row_np.shape[0]
-    pstart = np.empty(R + 1, np.int64)
-    mstart = np.empty(R + 1, np.int64)
-    pstart[0] = 0
-    mstart[0] = 0
+    p = np.int64(0)
+    q = np.int64(0)
     for ry in range(R):
-        pstart[ry + 1] = pstart[ry] + row_np[ry]
-        mstart[ry + 1] = mstart[ry] + row_nm[ry]
-    P = pstart[R]
-    M = mstart[R]
-    index = np.empty(P, np.int64)
-    offsets = np.empty(P + 1, np.int64)
-    offsets[P] = M
-    mu = np.empty(M, np.float32)
-    cnt = np.empty(M, np.uint16)
-    for ry in range(R):
-        p = pstart[ry]
-        q = mstart[ry]
         yw = (y0 + ry) * W
         pb = row_pb[ry]
+        qr = q
         for i in range(row_np[ry]):
-            index[p + i] = yw + pix_x[pb + i]
-            offsets[p + i] = q
+            index[p] = yw + pix_x[pb + i]
+            offsets[p] = q
             q += pix_k[pb + i]
-        q = mstart[ry]
+            p += 1
         base = row_mb[ry]
         for j in range(row_nm[ry]):  # a loop, not a slice copy: no shape-check code
-            mu[q + j] = mu_buf[base + j]
-            cnt[q + j] = cnt_buf[base + j]
+            mu[qr + j] = mu_buf[base + j]
+            cnt[qr + j] = cnt_buf[base + j]
+        q = qr + row_nm[ry]
+    offsets[p] = q
+
+
+def _compacted(y0, W, pix_x, pix_k, mu_buf, cnt_buf, row_np, row_nm, row_pb, row_mb):
+    """``(index, offsets, mu, count)`` of one block (:func:`_compact`)."""
+    P = int(row_np.sum())
+    M = int(row_nm.sum())
+    index = np.empty(P, np.int64)
+    offsets = np.empty(P + 1, np.int64)
+    mu = np.empty(M, np.float32)
+    cnt = np.empty(M, np.uint16)
+    _compact(y0, W, pix_x, pix_k, mu_buf, cnt_buf, row_np, row_nm, row_pb, row_mb, index,
+             offsets, mu, cnt)
     return index, offsets, mu, cnt
+
+
+def _scratch_1d(W: int, n: int) -> tuple:
+    """The calling thread's scratch of :func:`_rows_1d` (``slot`` .. ``sord``)."""
+    f8 = _scratch("1d_f8", 6 * W + 3 * n, np.float64)
+    i8 = _scratch("1d_i8", 3 + 7 * W + 2 * n, np.int64)
+    nf = (W + 7) // 8 * 8
+    flags = _scratch("1d_flags", nf, np.uint8)
+    return (i8[:3], _scratch("1d_row", W, np.float32), flags, flags.view(np.uint64),
+            i8[3:3 + 2 * W].reshape(2, W), f8[:6 * W].reshape(6, W),
+            i8[3 + 2 * W:3 + 7 * W].reshape(5, W), f8[6 * W:6 * W + n],
+            f8[6 * W + n:6 * W + 2 * n], f8[6 * W + 2 * n:], i8[3 + 7 * W:3 + 7 * W + n],
+            i8[3 + 7 * W + n:])
 
 
 def run_threads(threads: int, fn, args_of) -> None:
@@ -974,7 +980,7 @@ def dbscan_modes(d: np.ndarray, max_disp: float, m: int, n: int, eps: float,
             counter = np.zeros(1, np.int64)
             out = (pix_x, pix_k, mu_buf, cnt_buf, row_np, row_nm, row_pb, row_mb,
                    _CHUNK_ROWS, counter)
-            if one_d:
+            if one_d:  # + each thread's scratch
                 fn, args = _rows_1d, (d, md, valid, y0, y1, n, eps, rowcap) + out
             elif min_pts <= 1:
                 fn, args = _rows_steps, (clean, marks, links, y0, y1, m, n, eps, rowcap) + out
@@ -982,11 +988,12 @@ def dbscan_modes(d: np.ndarray, max_disp: float, m: int, n: int, eps: float,
                 fn, args = _rows_general, (d, md, clean, valid, marks, links, prep,
                                            with_marks, y0, y1, m, n, eps, min_pts,
                                            rowcap) + out
-            run_threads(min(S, -(-R // _CHUNK_ROWS)), fn, lambda t: args)
+            run_threads(min(S, -(-R // _CHUNK_ROWS)), fn,
+                        (lambda t: args + _scratch_1d(W, n)) if one_d else (lambda t: args))
             if row_np.min() >= 0:
                 break
-        parts.append(_compact(y0, W, pix_x, pix_k, mu_buf, cnt_buf, row_np, row_nm, row_pb,
-                              row_mb))
+        parts.append(_compacted(y0, W, pix_x, pix_k, mu_buf, cnt_buf, row_np, row_nm,
+                                row_pb, row_mb))
         y0 = y1
     if not parts:  # H == 0
         index, offsets = np.zeros(0, np.int64), np.zeros(1, np.int64)
