@@ -35,6 +35,7 @@ def configure() -> None:
 #: What a build says (once) while it compiles the kernels into an empty cache.
 COMPILING_MESSAGE = "compiling kernels, first run only"
 _ready: set = set()  # kernel sets this process has checked or compiled
+_busy = None  # threading.local: this thread is inside ensure_kernels (its own calls)
 
 
 def _build_kernels(params, *, store: bool = True) -> list:
@@ -212,14 +213,33 @@ def ensure_kernels(params, *, store: bool = True, notify=None) -> bool:
     a build that clusters needs anyway); after the first check in a process it is
     free.
     """
+    global _busy
     key = (params.window, params.min_pts, params.semantics, bool(store))
     if key in _ready:
+        return False
+    if _busy is None:
+        import threading
+
+        _busy = threading.local()
+    if getattr(_busy, "on", False):  # window_modes called from _exercise below
         return False
     if not kernels_cold(params, store=store):
         _ready.add(key)
         return False
     if notify is not None:
         notify(COMPILING_MESSAGE)
+    _busy.on = True
+    try:
+        _compile_locked(params, store)
+    finally:
+        _busy.on = False
+    _ready.add(key)
+    if store:  # the clustering kernels alone are ready too
+        _ready.add(key[:-1] + (False,))
+    return True
+
+
+def _compile_locked(params, store: bool) -> None:
     with _machine_lock(_lock_path(params, store)):
         # another process may have compiled them while this one waited
         from gtcompile.cluster import _dbscan
@@ -231,8 +251,11 @@ def ensure_kernels(params, *, store: bool = True, notify=None) -> bool:
             from gtcompile.store import _kernels
 
             encoder = not _cached(_kernels._encode_bands)
-        helper = _helper(one_d and not _cached(_dbscan._span_modes), encoder)
-        if helper is not None and one_d:
+        # The helper compiles the encoder (~3 s) while this process compiles the
+        # clustering kernels (~5 s); with no encoder to compile it takes _span_modes.
+        span = one_d and not encoder and not _cached(_dbscan._span_modes)
+        helper = _helper(span, encoder)
+        if helper is not None and span:
             _compile_row_spans_and_compact()
             helper.stdout.readline()  # _span_modes is in the cache (or the helper died)
         _exercise(params, store=False)  # the drivers; loads what the helper cached
@@ -240,5 +263,3 @@ def ensure_kernels(params, *, store: bool = True, notify=None) -> bool:
             helper.communicate()
         if store:
             _exercise(params, store=True)  # loads what the helper cached (or compiles)
-    _ready.add(key)
-    return True

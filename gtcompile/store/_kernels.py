@@ -47,7 +47,7 @@ def _rd(buf, off, n, i, size):
             | (np.int64(buf[np.uint64(p + 3 * n)]) << 24))
 
 
-@njit(cache=True, nogil=True, inline="always")
+@njit(cache=True, nogil=True)  # not inline="always": 8 call sites, each typed anew
 def _put(out, off, n, i, v, size):
     """Byte-plane store: byte ``j`` (little endian) of value ``v`` (int64, >= 0, below
     ``2**(8*size)``) at ``off + j*n + i``, ``j < size`` (``size`` 1, 2 or 4); ``size``
@@ -122,7 +122,8 @@ def _encode_bands(vbits, full, index, offsets, bits, count, H, W, bh, cs, ks, ns
     band_off[B] = pos
     band_rest[B] = R
     if i != P or not ok:
-        return np.zeros(0, np.uint8), band_off, band_rest, False
+        # (np.empty of the segment's own type, not np.zeros: one allocator compiled)
+        return np.empty(0, np.uint8), band_off, band_rest, False
     lo = pos  # the low two bytes of the means follow the bands, as pairs
     seg = np.empty(pos + 2 * R, np.uint8)
     for b in range(B):
