@@ -70,7 +70,7 @@ def test_cold_build_says_so_once_warm_build_does_not(cold_build):
 def test_cold_build_compiles_only_what_a_1x9_build_uses(cold_build):
     _first, _second, files, _cache = cold_build
     names = {k.split(".")[-1] for k in files}
-    assert {"_rows_1d", "_row_1d", "_span_modes", "_compact", "_encode_bands"} <= names
+    assert {"_rows_1d", "_row_spans", "_span_modes", "_compact", "_encode_bands"} <= names
     # the other row kinds, the general DBSCAN and the decoders are never compiled
     assert not names & {"_rows_steps", "_rows_general", "_row_general", "_row_steps",
                         "_cluster_window", "_prep_rows", "_block_rows", "_decode_bands"}
@@ -121,6 +121,46 @@ def test_processes_of_one_machine_compile_once(tmp_path):
     got = [tuple(int(v) for v in o[0].split()) for o in outs]
     assert sum(c for c, _ in got) == 1, got  # compiled in exactly one process
     assert all(did == 1 for _c, did in got)  # every one found the cache cold and waited
+
+
+@pytest.mark.skipif(len(os.sched_getaffinity(0)) < 2, reason="the helper needs 2 cores")
+def test_first_window_modes_compiles_in_two_processes(tmp_path):
+    """A first window_modes on an empty cache leaves _span_modes to a helper process
+    (this one never compiles it, only loads it) and returns the same table as a
+    call on the warm cache; the 1-row path then holds one specialisation each."""
+    code = textwrap.dedent("""
+        import numpy as np
+        from numba.core import event
+        compiled = []
+        class L(event.Listener):
+            def on_start(self, ev):
+                compiled.append(ev.data["dispatcher"].py_func.__name__)
+            def on_end(self, ev):
+                pass
+        event.register("numba:compile", L())
+        import gtcompile
+        from gtcompile.synthetic import sceneflow_like
+        t = gtcompile.window_modes(sceneflow_like(60, 200, seed=4), window=(1, 9), eps=3,
+                                   num_threads=1)
+        np.save(__import__("sys").argv[1], np.concatenate([t.index, t.offsets,
+                t.mu.view(np.int32), t.count]).astype(np.int64))
+        print(" ".join(sorted(set(compiled))))
+    """)
+    env = dict(os.environ, NUMBA_CACHE_DIR=str(tmp_path / "cache"))
+    runs = []
+    for i in range(2):
+        out = subprocess.run([sys.executable, "-c", code, str(tmp_path / f"{i}.npy")],
+                             capture_output=True, text=True, env=env, timeout=600)
+        assert out.returncode == 0, out.stderr
+        runs.append(out.stdout.split())
+    import numpy as np
+
+    assert "_rows_1d" in runs[0] and "_span_modes" not in runs[0]
+    assert runs[1] == []  # warm: nothing compiled
+    assert np.array_equal(np.load(tmp_path / "0.npy"), np.load(tmp_path / "1.npy"))
+    for k, paths in _cache_files(tmp_path / "cache").items():
+        (nbi,) = [p for p in paths if p.endswith(".nbi")]
+        assert _index_entries(nbi) == 1, k
 
 
 def test_threads_do_not_change_tables_and_start_no_numba_pool():

@@ -150,10 +150,11 @@ def _encode_bands(vbits, full, index, offsets, bits, count, H, W, bh, cs, ks, ns
         o_k = o_col + cs * Pb
         o_cnt = o_k + _nbytes(ks, Pb)
         o_hi = o_cnt + _nbytes(ns, Mb)
+        w4 = np.int64(4)  # not the literal 4: that would be a second _put
         for r in range(nb):
             y = r0 + r
-            _put(seg, o_rows, n1, r, rp[y] - p0, 4)
-            _put(seg, o_mrows, n1, r, mp[y] - m0, 4)
+            _put(seg, o_rows, n1, r, rp[y] - p0, w4)
+            _put(seg, o_mrows, n1, r, mp[y] - m0, w4)
             px = np.int64(0)
             pn = np.uint32(0)
             first_rest = True
@@ -177,8 +178,8 @@ def _encode_bands(vbits, full, index, offsets, bits, count, H, W, bh, cs, ks, ns
                     seg[np.uint64(lo + 2 * g + 1)] = np.uint8((d >> np.uint32(8)) & m8)
                     seg[np.uint64(o_hi + g - q0)] = np.uint8((d >> np.uint32(16)) & m8)
                     seg[np.uint64(o_hi + Rb + g - q0)] = np.uint8(d >> np.uint32(24))
-        _put(seg, o_rows, n1, nb, Pb, 4)
-        _put(seg, o_mrows, n1, nb, Mb, 4)
+        _put(seg, o_rows, n1, nb, Pb, w4)
+        _put(seg, o_mrows, n1, nb, Mb, w4)
     return seg, band_off, band_rest, True
 
 
