@@ -211,7 +211,8 @@ def hash_cpu(paths) -> tuple[str, float]:
 
 def first_call_cold() -> tuple[float, float]:
     """(wall, CPU) s of ``import gtcompile`` + the first window_modes (1x9, all
-    threads, a SceneFlow-size map) in a fresh process with an empty kernel cache.
+    threads, a SceneFlow-size map) in a fresh process with an empty kernel cache;
+    CPU includes the helper process that compiles a kernel meanwhile.
     The map is loaded from a .npy made beforehand, so nothing else is counted."""
     with tempfile.TemporaryDirectory(prefix="gtc-cold-") as cache:
         from gtcompile.synthetic import sceneflow_like
@@ -223,7 +224,9 @@ def first_call_cold() -> tuple[float, float]:
                 f"d = np.load({npy!r})\n"
                 "gtcompile.window_modes(d, window=(1, 9), eps=3)\n"
                 "r = resource.getrusage(resource.RUSAGE_SELF)\n"
-                "print(time.perf_counter() - t, r.ru_utime + r.ru_stime)\n")
+                "c = resource.getrusage(resource.RUSAGE_CHILDREN)\n"  # a compile helper
+                "print(time.perf_counter() - t, r.ru_utime + r.ru_stime + c.ru_utime"
+                " + c.ru_stime)\n")
         out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                              env=dict(os.environ, NUMBA_CACHE_DIR=cache), check=True)
     wall, cpu = (float(v) for v in out.stdout.split())
