@@ -150,7 +150,16 @@ k._span_modes(np.zeros(W, np.float32), 1, 0, 0, 3.0, np.zeros(3, np.int64), np.i
               i8[0], i8[1], np.zeros(W, np.int32), np.zeros(W, np.int32),
               np.zeros(W, np.float32), np.zeros(W, np.uint16))
 """
-#: ... and the store's encoder, on a hand-made table (no clustering kernel).
+#: ... and the store's encoder, on a hand-made table (no clustering kernel), after
+#: the dbscan compaction (``_compact``, independent of the row kind and called from
+#: Python: compiled first, so that it is cached before the build's process needs it).
+_COMPACT_CODE = """\
+import numpy as np
+from gtcompile.cluster import _dbscan as k
+z = np.zeros(1, np.int64)
+k._compacted(0, 8, np.empty(8, np.int32), np.empty(8, np.int32), np.empty(8, np.float32),
+             np.empty(8, np.uint16), z, z.copy(), z.copy(), z.copy())
+"""
 _ENCODER_CODE = """\
 import numpy as np
 from gtcompile.table import ModeTable, TableParams
@@ -161,9 +170,9 @@ encode_table(ModeTable(np.ones((2, 4), bool), np.array([1]), np.array([0, 2]),
 """
 
 
-def _helper(span: bool, encoder: bool) -> "object | None":
-    """A second process that compiles ``_span_modes`` (then prints a line) and/or the
-    store's encoder into the cache while this one compiles the other kernels (numba
+def _helper(span: bool, encoder: bool, compact: bool = False) -> "object | None":
+    """A second process that compiles ``_span_modes`` (then prints a line) and/or
+    ``_compact`` and the store's encoder into the cache while this one compiles the other kernels (numba
     compiles one function at a time per process); None on a single core or where no
     process can be started."""
     import subprocess
@@ -176,7 +185,7 @@ def _helper(span: bool, encoder: bool) -> "object | None":
     if cores < 2 or not (span or encoder):
         return None
     code = (_SPAN_CODE if span else "") + "print('span', flush=True)\n" + (
-        _ENCODER_CODE if encoder else "")
+        _COMPACT_CODE if compact else "") + (_ENCODER_CODE if encoder else "")
     try:
         return subprocess.Popen([sys.executable, "-c", code], stdin=subprocess.DEVNULL,
                                 stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
@@ -251,10 +260,13 @@ def _compile_locked(params, store: bool) -> None:
             from gtcompile.store import _kernels
 
             encoder = not _cached(_kernels._encode_bands)
-        # The helper compiles the encoder (~3 s) while this process compiles the
-        # clustering kernels (~5 s); with no encoder to compile it takes _span_modes.
+        # The helper compiles _compact and the encoder (~0.5 + 3 s) while this process
+        # compiles the row kernels (~4.5 s); with no encoder to compile it takes
+        # _span_modes.
         span = one_d and not encoder and not _cached(_dbscan._span_modes)
-        helper = _helper(span, encoder)
+        compact = (encoder and params.semantics == "dbscan"
+                   and not _cached(_dbscan._compact))
+        helper = _helper(span, encoder, compact)
         if helper is not None and span:
             _compile_row_spans_and_compact()
             helper.stdout.readline()  # _span_modes is in the cache (or the helper died)
