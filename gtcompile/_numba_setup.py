@@ -35,6 +35,7 @@ def configure() -> None:
 #: What a build says (once) while it compiles the kernels into an empty cache.
 COMPILING_MESSAGE = "compiling kernels, first run only"
 _ready: set = set()  # kernel sets this process has checked or compiled
+_busy = None  # threading.local: this thread is inside ensure_kernels (its own calls)
 
 
 def _build_kernels(params, *, store: bool = True) -> list:
@@ -136,7 +137,7 @@ def _machine_lock(path: str | None):
 
 
 #: What the helper process runs to compile ``_span_modes`` (the biggest kernel of the
-#: 1-row path, ~2 s) with exactly the argument types ``_row_1d`` passes it, on
+#: 1-row path, ~2 s) with exactly the argument types ``_rows_1d`` passes it, on
 #: arguments that make it return at once (an empty span).
 _SPAN_CODE = """\
 import numpy as np
@@ -149,7 +150,16 @@ k._span_modes(np.zeros(W, np.float32), 1, 0, 0, 3.0, np.zeros(3, np.int64), np.i
               i8[0], i8[1], np.zeros(W, np.int32), np.zeros(W, np.int32),
               np.zeros(W, np.float32), np.zeros(W, np.uint16))
 """
-#: ... and the store's encoder, on a hand-made table (no clustering kernel).
+#: ... and the store's encoder, on a hand-made table (no clustering kernel), after
+#: the dbscan compaction (``_compact``, independent of the row kind and called from
+#: Python: compiled first, so that it is cached before the build's process needs it).
+_COMPACT_CODE = """\
+import numpy as np
+from gtcompile.cluster import _dbscan as k
+z = np.zeros(1, np.int64)
+k._compacted(0, 8, np.empty(8, np.int32), np.empty(8, np.int32), np.empty(8, np.float32),
+             np.empty(8, np.uint16), z, z.copy(), z.copy(), z.copy())
+"""
 _ENCODER_CODE = """\
 import numpy as np
 from gtcompile.table import ModeTable, TableParams
@@ -160,9 +170,9 @@ encode_table(ModeTable(np.ones((2, 4), bool), np.array([1]), np.array([0, 2]),
 """
 
 
-def _helper(span: bool, encoder: bool) -> "object | None":
-    """A second process that compiles ``_span_modes`` (then prints a line) and/or the
-    store's encoder into the cache while this one compiles the other kernels (numba
+def _helper(span: bool, encoder: bool, compact: bool = False) -> "object | None":
+    """A second process that compiles ``_span_modes`` (then prints a line) and/or
+    ``_compact`` and the store's encoder into the cache while this one compiles the other kernels (numba
     compiles one function at a time per process); None on a single core or where no
     process can be started."""
     import subprocess
@@ -175,7 +185,7 @@ def _helper(span: bool, encoder: bool) -> "object | None":
     if cores < 2 or not (span or encoder):
         return None
     code = (_SPAN_CODE if span else "") + "print('span', flush=True)\n" + (
-        _ENCODER_CODE if encoder else "")
+        _COMPACT_CODE if compact else "") + (_ENCODER_CODE if encoder else "")
     try:
         return subprocess.Popen([sys.executable, "-c", code], stdin=subprocess.DEVNULL,
                                 stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
@@ -191,12 +201,13 @@ def _compile_row_spans_and_compact() -> None:
     from gtcompile.cluster import _dbscan as k
 
     W = 8
+    flags = np.empty(W, np.uint8)
     k._row_spans(np.ones((1, W), np.float32), np.float32(192.0), np.empty((1, W), np.bool_),
-                 0, 1, 3.0, np.empty(W, np.float32), np.empty(W, np.uint8),
+                 0, 1, 3.0, np.empty(W, np.float32), flags, flags.view(np.uint64),
                  np.empty((2, W), np.int64))
     z = np.zeros(1, np.int64)
-    k._compact(0, W, np.empty(W, np.int32), np.empty(W, np.int32), np.empty(W, np.float32),
-               np.empty(W, np.uint16), z, z.copy(), z.copy(), z.copy())
+    k._compacted(0, W, np.empty(W, np.int32), np.empty(W, np.int32), np.empty(W, np.float32),
+                 np.empty(W, np.uint16), z, z.copy(), z.copy(), z.copy())
 
 
 def ensure_kernels(params, *, store: bool = True, notify=None) -> bool:
@@ -211,14 +222,33 @@ def ensure_kernels(params, *, store: bool = True, notify=None) -> bool:
     a build that clusters needs anyway); after the first check in a process it is
     free.
     """
+    global _busy
     key = (params.window, params.min_pts, params.semantics, bool(store))
     if key in _ready:
+        return False
+    if _busy is None:
+        import threading
+
+        _busy = threading.local()
+    if getattr(_busy, "on", False):  # window_modes called from _exercise below
         return False
     if not kernels_cold(params, store=store):
         _ready.add(key)
         return False
     if notify is not None:
         notify(COMPILING_MESSAGE)
+    _busy.on = True
+    try:
+        _compile_locked(params, store)
+    finally:
+        _busy.on = False
+    _ready.add(key)
+    if store:  # the clustering kernels alone are ready too
+        _ready.add(key[:-1] + (False,))
+    return True
+
+
+def _compile_locked(params, store: bool) -> None:
     with _machine_lock(_lock_path(params, store)):
         # another process may have compiled them while this one waited
         from gtcompile.cluster import _dbscan
@@ -230,8 +260,14 @@ def ensure_kernels(params, *, store: bool = True, notify=None) -> bool:
             from gtcompile.store import _kernels
 
             encoder = not _cached(_kernels._encode_bands)
-        helper = _helper(one_d and not _cached(_dbscan._span_modes), encoder)
-        if helper is not None and one_d:
+        # The helper compiles _compact and the encoder (~0.5 + 3 s) while this process
+        # compiles the row kernels (~4.5 s); with no encoder to compile it takes
+        # _span_modes.
+        span = one_d and not encoder and not _cached(_dbscan._span_modes)
+        compact = (encoder and params.semantics == "dbscan"
+                   and not _cached(_dbscan._compact))
+        helper = _helper(span, encoder, compact)
+        if helper is not None and span:
             _compile_row_spans_and_compact()
             helper.stdout.readline()  # _span_modes is in the cache (or the helper died)
         _exercise(params, store=False)  # the drivers; loads what the helper cached
@@ -239,5 +275,3 @@ def ensure_kernels(params, *, store: bool = True, notify=None) -> bool:
             helper.communicate()
         if store:
             _exercise(params, store=True)  # loads what the helper cached (or compiles)
-    _ready.add(key)
-    return True
