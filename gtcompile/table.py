@@ -23,84 +23,17 @@ any ``alpha`` chosen later, with the rule of the table's ``semantics``.
 """
 from __future__ import annotations
 
-import dataclasses
-import json
 import operator
 from typing import Any, Mapping
 
 import numpy as np
 
+from gtcompile.params import SEMANTICS, TableParams  # noqa: F401  (re-exported)
+
 __all__ = ["ModeTable", "TableParams", "FORMAT_VERSION", "SEMANTICS", "concat_ranges"]
 
 #: Version of the table layout (and of the on-disk format that stores it).
 FORMAT_VERSION = "4.0"
-#: The two weight/clustering semantics (see docs/algorithm.md).
-SEMANTICS = ("dbscan", "reference")
-
-
-@dataclasses.dataclass(frozen=True)
-class TableParams:
-    """Parameters a table was built with. JSON-serialisable via :meth:`to_dict`.
-
-    Attributes
-    ----------
-    window : (m, n)
-        Window height and width in pixels, both odd.
-    eps : float
-        DBSCAN distance threshold in pixels of disparity.
-    min_pts : int
-        DBSCAN density threshold (counts the point itself).
-    max_disp : float or None
-        Disparities ``>= max_disp`` are invalid; ``None`` means no upper bound.
-    semantics : {"dbscan", "reference"}
-        Which clustering/weight definition produced the table.
-    """
-
-    window: tuple[int, int] = (1, 9)
-    eps: float = 3.0
-    min_pts: int = 1
-    max_disp: float | None = 192.0
-    semantics: str = "dbscan"
-
-    def __post_init__(self):
-        m, n = (int(v) for v in self.window)
-        object.__setattr__(self, "window", (m, n))
-        object.__setattr__(self, "eps", float(self.eps))
-        object.__setattr__(self, "min_pts", int(self.min_pts))
-        if self.max_disp is not None:
-            object.__setattr__(self, "max_disp", float(self.max_disp))
-        if m < 1 or n < 1 or m % 2 == 0 or n % 2 == 0:
-            raise ValueError(f"window must be odd positive sizes (m, n), got {self.window!r}")
-        if not np.isfinite(self.eps) or self.eps < 0:
-            raise ValueError(f"eps must be a finite number >= 0, got {self.eps!r}")
-        if self.min_pts < 1:
-            raise ValueError(f"min_pts must be >= 1, got {self.min_pts!r}")
-        if self.max_disp is not None and not (self.max_disp > 0):
-            raise ValueError(f"max_disp must be > 0 or None, got {self.max_disp!r}")
-        if self.semantics not in SEMANTICS:
-            raise ValueError(f"semantics must be one of {SEMANTICS}, got {self.semantics!r}")
-
-    def to_dict(self) -> dict[str, Any]:
-        return {
-            "window": list(self.window),
-            "eps": self.eps,
-            "min_pts": self.min_pts,
-            "max_disp": self.max_disp,
-            "semantics": self.semantics,
-        }
-
-    @classmethod
-    def from_dict(cls, d: Mapping[str, Any]) -> "TableParams":
-        return cls(
-            window=tuple(d["window"]),
-            eps=d["eps"],
-            min_pts=d["min_pts"],
-            max_disp=d["max_disp"],
-            semantics=d["semantics"],
-        )
-
-    def to_json(self) -> str:
-        return json.dumps(self.to_dict(), sort_keys=True)
 
 
 def concat_ranges(starts: np.ndarray, ends: np.ndarray) -> np.ndarray:

@@ -10,25 +10,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from gtcompile.table import ModeTable, TableParams
+from gtcompile.params import TableParams, parse_window
+from gtcompile.table import ModeTable
 
 __all__ = ["window_modes", "valid_mask", "parse_window"]
-
-
-def parse_window(window) -> tuple[int, int]:
-    """``(m, n)`` from a tuple or a string ``"MxN"`` (e.g. ``"1x9"``)."""
-    if isinstance(window, str):
-        parts = window.lower().split("x")
-        if len(parts) != 2 or not all(p.strip().isdigit() for p in parts):
-            raise ValueError(f"window should be of format MxN, e.g. 1x9; got {window!r}")
-        window = (int(parts[0]), int(parts[1]))
-    try:
-        m, n = (int(v) for v in window)
-    except (TypeError, ValueError):
-        raise ValueError(f"window must be (m, n) or 'MxN', got {window!r}") from None
-    if m < 1 or n < 1 or m % 2 == 0 or n % 2 == 0:
-        raise ValueError(f"window sizes must be odd and positive, got {m}x{n}")
-    return m, n
 
 
 def valid_mask(disparity: np.ndarray, max_disp: float | None = 192.0) -> np.ndarray:
