@@ -38,11 +38,13 @@ class WindowType(click.ParamType):
     def convert(self, value, param, ctx):
         if isinstance(value, tuple):
             return value
-        parts = str(value).lower().split("x")
-        if len(parts) != 2 or not all(p.strip().isdigit() for p in parts):
+        from gtcompile.params import split_window_text, window_is_valid
+
+        split = split_window_text(value)
+        if split is None:
             self.fail(f"{value!r} should be of format MxN, e.g. 1x9", param, ctx)
-        m, n = int(parts[0]), int(parts[1])
-        if m < 1 or n < 1 or m % 2 == 0 or n % 2 == 0:
+        m, n = split
+        if not window_is_valid(m, n):
             self.fail(f"{value!r}: both window sizes must be odd and positive, e.g. 1x9 or 3x9",
                       param, ctx)
         return (m, n)

@@ -54,6 +54,7 @@ import numpy as np
 
 from gtcompile.errors import BuildError, DatasetLayoutError, GtcompileError
 from gtcompile.progress import ProgressEvent, format_bytes, format_duration
+from gtcompile.params import params_text, parse_window
 from gtcompile.table import ModeTable, TableParams
 
 __all__ = ["build", "plan_build", "process_sample", "BuildPlan", "BuildSummary",
@@ -530,9 +531,7 @@ class BuildPlan:
 
 
 def _params_text(p: TableParams) -> str:
-    md = "none" if p.max_disp is None else f"{p.max_disp:g}"
-    return (f"window={p.window[0]}x{p.window[1]} eps={p.eps:g} min_pts={p.min_pts} "
-            f"max_disp={md} semantics={p.semantics}")
+    return params_text(p, "options")
 
 
 def _close(obj) -> None:
@@ -928,7 +927,6 @@ def save_and_release(writer) -> None:
 def build_params(window, eps, min_pts, max_disp, semantics) -> TableParams:
     """The :class:`TableParams` of a build's options (``window`` may be ``"MxN"``);
     bad values raise :class:`BuildError` (both executors)."""
-    from gtcompile.cluster import parse_window
     try:
         return TableParams(window=parse_window(window), eps=eps, min_pts=min_pts,
                            max_disp=max_disp, semantics=semantics)

@@ -17,6 +17,7 @@ import numpy as np
 from gtcompile.errors import GtcompileError, StoreCorruptError, StoreError
 from gtcompile.progress import format_bytes
 from gtcompile.store._keys import validate_key
+from gtcompile.params import params_text
 from gtcompile.table import ModeTable, TableParams, mode_weights
 
 __all__ = ["store_info", "format_info", "verify_store", "VerifyReport", "format_verify",
@@ -37,9 +38,7 @@ def _close(obj) -> None:
 
 
 def _params_text(p: TableParams) -> str:
-    md = "none" if p.max_disp is None else f"{p.max_disp:g}"
-    return (f"window {p.window[0]}x{p.window[1]}, eps {p.eps:g}, min_pts {p.min_pts}, "
-            f"max_disp {md}, semantics {p.semantics}")
+    return params_text(p, "prose")
 
 
 def _failures(store) -> list[tuple[str, str]]:

@@ -41,6 +41,7 @@ from gtcompile.store._parts import (ZSTD_LEVEL, ChunkCodec, EncodedSample,
 from gtcompile.store._safe import part_name
 from gtcompile.store._remote import HDF5_URL_MESSAGE, RemoteZarrBackend, parse_location
 from gtcompile.store._zarr import ZarrBackend
+from gtcompile.params import params_text
 from gtcompile.table import FORMAT_VERSION, ModeTable, TableParams
 
 __all__ = ["open_store", "Store", "StoreWriter", "write_part", "PartInfo", "chunk_codec"]
@@ -197,9 +198,7 @@ def _validate_state(state: Any, where, *, for_writing: bool = False,
 
 
 def _params_text(p: TableParams) -> str:
-    md = "none" if p.max_disp is None else f"{p.max_disp:g}"
-    return (f"window {p.window[0]}x{p.window[1]} eps {p.eps:g} min_pts {p.min_pts} "
-            f"max_disp {md} semantics {p.semantics}")
+    return params_text(p, "compact")
 
 
 _ATOMS = frozenset((str, int, float, bool, type(None)))

@@ -46,6 +46,7 @@ import torch
 
 from gtcompile.cluster import valid_mask
 from gtcompile.errors import DatasetOptionError, StoreError
+from gtcompile.params import params_text, parse_window
 from gtcompile.table import ModeTable, TableParams
 
 __all__ = ["StereoModesDataset", "collate_stereo", "read_image", "resize_disparity",
@@ -178,8 +179,6 @@ def _store_path(store) -> str:
 
 
 def _window(window) -> tuple[int, int]:
-    from gtcompile.cluster import parse_window
-
     try:
         return parse_window(window)
     except ValueError as e:
@@ -187,9 +186,7 @@ def _window(window) -> tuple[int, int]:
 
 
 def _params_text(p: TableParams) -> str:
-    md = "none" if p.max_disp is None else f"{p.max_disp:g}"
-    return (f"window {p.window[0]}x{p.window[1]}, eps {p.eps:g}, min_pts {p.min_pts}, "
-            f"max_disp {md}, semantics {p.semantics}")
+    return params_text(p, "prose")
 
 
 def _first(items: Sequence[str], n: int = 3) -> str:
