@@ -22,11 +22,25 @@ import click
 __all__ = ["main", "WindowType", "PixelType", "MaxDispType", "ViewsType", "StoreType",
            "LocationType"]
 
-DATASETS = ("sceneflow", "kitti2015", "kitti2012", "middlebury", "eth3d", "list", "glob")
 CONTEXT = {"help_option_names": ["-h", "--help"], "max_content_width": 100}
 
 
 # ------------------------------------------------------------------- param types
+class DatasetChoice(click.Choice):
+    """``click.Choice`` of the dataset layouts, read from the library's registry
+    (:data:`gtcompile.datasets.LAYOUTS`) when first needed, so that importing the
+    CLI (``gtcompile --help``) imports no library module."""
+
+    def __init__(self):
+        self.case_sensitive = True
+
+    @property
+    def choices(self) -> tuple[str, ...]:
+        from gtcompile.datasets import LAYOUTS
+
+        return tuple(LAYOUTS)
+
+
 class WindowType(click.ParamType):
     """``MxN`` with odd positive M and N, e.g. ``1x9`` -> ``(1, 9)``."""
 
@@ -407,7 +421,7 @@ def main():
               type=click.Path(path_type=str),
               help="Store to create or bring up to date (.h5/.hdf5: HDF5, else Zarr): a "
                    "path, or a URL for a Zarr store on object storage (s3://, gs://, ...).")
-@click.option("--dataset", type=click.Choice(DATASETS), default=None,
+@click.option("--dataset", type=DatasetChoice(), default=None,
               help="Layout of ROOT. Default: detected from its folders when unambiguous "
                    "(sceneflow, kitti2015, kitti2012, middlebury, eth3d); list and glob "
                    "must be named.")

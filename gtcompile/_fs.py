@@ -23,13 +23,12 @@ import stat
 from typing import Iterator
 
 from gtcompile.errors import DatasetLayoutError, DisparityReadError
+from gtcompile.locations import LOCAL_PROTOCOLS, is_url, url_protocol
 
 __all__ = ["is_url", "split_root", "RemoteTree", "remote_stamp", "source_stamp",
            "read_source", "source_sha256", "source_hash", "hash_bytes", "recorded_hash",
            "same_content", "HASH_ALGORITHM", "url_fs", "join"]
 
-#: Protocols whose URLs are local paths.
-LOCAL_PROTOCOLS = ("file", "local")
 #: The gtcompile extra that installs the file system of a protocol.
 EXTRAS = {"s3": "s3", "s3a": "s3", "gs": "gcs", "gcs": "gcs"}
 #: ``fs.info`` fields tried, in order, for a source's modification time.
@@ -40,12 +39,6 @@ ETAG_FIELDS = ("ETag", "etag", "generation", "md5Hash", "version_id", "VersionId
 _HASH_CHUNK = 1 << 20
 
 
-def is_url(path) -> bool:
-    """True for a string that fsspec would read as a URL (``proto://...`` or a
-    ``::`` chain)."""
-    return isinstance(path, str) and ("://" in path or "::" in path)
-
-
 def _fsspec(what: str):
     try:
         import fsspec
@@ -53,11 +46,6 @@ def _fsspec(what: str):
         raise DatasetLayoutError(f"{what}: URLs need fsspec: pip install 'gtcompile[dask]' "
                                  f"(and s3fs / gcsfs for s3:// / gs://)") from None
     return fsspec
-
-
-def _protocol(url: str) -> str:
-    head = url.split("::", 1)[0]
-    return head.split("://", 1)[0].lower() if "://" in head else head.lower()
 
 
 def url_fs(url: str, *, what: str = "dataset root"):
@@ -73,7 +61,7 @@ def url_fs(url: str, *, what: str = "dataset root"):
     try:
         return fsspec.core.url_to_fs(url)
     except ImportError as e:
-        proto = _protocol(url)
+        proto = url_protocol(url)
         extra = EXTRAS.get(proto)
         how = (f"pip install 'gtcompile[{extra}]'" if extra else
                f"install the fsspec implementation of {proto}:// (e.g. adlfs for az://)")
@@ -88,7 +76,7 @@ def split_root(root) -> tuple[bool, str]:
     ``(False, absolute local path)`` (``file://`` URLs become their path)."""
     if not is_url(root):
         return False, os.path.abspath(os.fspath(root))
-    if _protocol(root) in LOCAL_PROTOCOLS and "::" not in root:
+    if url_protocol(root) in LOCAL_PROTOCOLS and "::" not in root:
         _fs, local = url_fs(root)
         return False, os.path.abspath(local)
     url = root.rstrip("/")

@@ -52,7 +52,9 @@ from typing import Any, Callable, Iterator, Sequence
 
 import numpy as np
 
+from gtcompile.datasets import LAYOUTS
 from gtcompile.errors import BuildError, DatasetLayoutError, GtcompileError
+from gtcompile.locations import is_url, names_hdf5, store_format
 from gtcompile.progress import ProgressEvent, format_bytes, format_duration
 from gtcompile.params import params_text, parse_window
 from gtcompile.table import ModeTable, TableParams
@@ -63,37 +65,23 @@ __all__ = ["build", "plan_build", "process_sample", "BuildPlan", "BuildSummary",
 
 logger = logging.getLogger("gtcompile.build")
 
-#: Dataset layouts ``build`` understands (see :mod:`gtcompile.datasets`).
-DATASETS = ("sceneflow", "kitti2015", "kitti2012", "middlebury", "eth3d", "list", "glob")
+#: Dataset layouts ``build`` understands: the names of :data:`gtcompile.datasets.LAYOUTS`.
+DATASETS = tuple(LAYOUTS)
 #: Share of otherwise-valid pixels dropped by ``max_disp`` above which a build warns.
 MAX_DISP_WARN_SHARE = 0.01
 
 
 # ---------------------------------------------------------------------------- helpers
-def store_format(path, format: str | None = None) -> str:
-    """The store backend for ``path``: ``format`` if given, else ``"hdf5"`` for a
-    ``.h5``/``.hdf5`` suffix and ``"zarr"`` otherwise."""
-    if format is not None:
-        if format not in ("zarr", "hdf5"):
-            raise ValueError(f"format must be 'zarr' or 'hdf5', got {format!r}")
-        return format
-    return "hdf5" if str(path).lower().endswith((".h5", ".hdf5")) else "zarr"
-
-
-def _is_url(path) -> bool:
-    return isinstance(path, str) and ("://" in path or "::" in path)
-
-
 def store_location(store) -> str:
     """``store`` as :func:`gtcompile.open_store` takes it: a local path (``file://``
     URLs become their path) or an fsspec URL (``s3://``, ``gs://``, ``memory://``,
     ...). An HDF5 store at a URL is refused."""
-    if not _is_url(store):
+    if not is_url(store):
         return os.fspath(store)
     from gtcompile.store._remote import HDF5_URL_MESSAGE, parse_location
 
     remote, where = parse_location(store)
-    if remote and str(where).lower().endswith((".h5", ".hdf5")):
+    if remote and names_hdf5(where):
         raise BuildError(HDF5_URL_MESSAGE.format(url=where))
     return os.fspath(where)
 
@@ -109,7 +97,7 @@ def dataset_root(root) -> str:
         fsspec, or the file system of the URL's protocol, is not installed (the
         message names the extra, e.g. ``pip install 'gtcompile[s3]'``).
     """
-    if not _is_url(root):
+    if not is_url(root):
         return os.fspath(root)
     from gtcompile._fs import split_root
 
@@ -118,7 +106,7 @@ def dataset_root(root) -> str:
 
 
 def _store_exists(store: str) -> bool:
-    if not _is_url(store):
+    if not is_url(store):
         return os.path.exists(store)
     from gtcompile.store._remote import RemoteZarrBackend
 
@@ -167,7 +155,7 @@ def detect_dataset(root) -> str:
     from gtcompile.datasets import _tree_for
 
     tree, where = _tree_for(root)
-    return _detect(tree, where if tree.remote or _is_url(root) else os.fspath(root))
+    return _detect(tree, where if tree.remote or is_url(root) else os.fspath(root))
 
 
 def _detect(tree, root: str) -> str:
@@ -220,7 +208,7 @@ def _version() -> str:
 
 def _relpath(path, root) -> str:
     path, root = os.fspath(path), os.fspath(root)
-    if _is_url(root):  # a source at a URL is ROOT/<relative path>
+    if is_url(root):  # a source at a URL is ROOT/<relative path>
         base = root.rstrip("/") + "/"
         return path[len(base):] if path.startswith(base) else path
     return os.path.relpath(path, root).replace(os.sep, "/")
@@ -241,7 +229,7 @@ def _sample_fields(sample) -> dict[str, Any]:
 def disk_usage(path) -> int:
     """Bytes a store takes on disk (a file's size, or a folder's files summed; for a
     store at a URL, its objects summed)."""
-    if _is_url(path):
+    if is_url(path):
         from gtcompile.store._remote import RemoteZarrBackend
 
         return RemoteZarrBackend(path).bytes_on_disk()
@@ -320,7 +308,7 @@ class SampleResult:
 def _root_text(root) -> str:
     """A root as the provenance records it: absolute path, or the URL."""
     root = os.fspath(root)
-    return root.rstrip("/") if _is_url(root) else os.path.abspath(root)
+    return root.rstrip("/") if is_url(root) else os.path.abspath(root)
 
 
 def _failure(sample, exc: BaseException) -> SampleResult:
@@ -381,7 +369,7 @@ def process_sample(sample, params: TableParams, *, root=None, expect_hash=None,
         expect_hash = ("sha256", expect_sha256)
     data = None
     old = None  # the source hashed with the algorithm of an older record
-    if _is_url(path):  # a source at a URL: stamp, then one GET for hash and decoding
+    if is_url(path):  # a source at a URL: stamp, then one GET for hash and decoding
         from gtcompile._fs import read_source, source_stamp
         try:
             stamp = source_stamp(path)

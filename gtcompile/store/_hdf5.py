@@ -39,12 +39,12 @@ from gtcompile.errors import StoreCorruptError, StoreError, StoreFormatError
 from gtcompile.store import _fsutil, _safe
 from gtcompile.store._codec import CorruptData
 from gtcompile.store._lock import WriteLock
-from gtcompile.store._parts import CHUNK_BYTES, MAX_CHUNK_BYTES, PartMissing, read_ranges
+from gtcompile.store._parts import (STORE_FORMAT, CHUNK_BYTES, MAX_CHUNK_BYTES, PartMissing,
+                                    read_ranges)
 from gtcompile.store._zarr import ZarrPartReader
 
 __all__ = ["Hdf5Backend"]
 
-STORE_FORMAT = "gtcompile-mode-store"
 HDF5_SIGNATURE = b"\x89HDF\r\n\x1a\n"
 
 

@@ -20,10 +20,12 @@ from gtcompile.store._codec import SampleMeta, band_directory, encode_table, seg
 from gtcompile.store._keys import validate_key
 from gtcompile.table import FORMAT_VERSION, ModeTable, TableParams
 
-__all__ = ["CHUNK_BYTES", "WRITE_CHUNK_BYTES", "MAX_CHUNK_BYTES", "ChunkCodec", "PartMissing", "PartMeta",
+__all__ = ["STORE_FORMAT", "CHUNK_BYTES", "WRITE_CHUNK_BYTES", "MAX_CHUNK_BYTES", "ChunkCodec", "PartMissing", "PartMeta",
            "EncodedSample", "encode_sample", "check_provenance", "assemble_part",
            "read_ranges", "check_version", "now_iso"]
 
+#: The ``format`` field of every store's manifest (both backends; never changes).
+STORE_FORMAT = "gtcompile-mode-store"
 #: Uncompressed chunk size of parts written by gtcompile 1.0 (readers take a part's
 #: own ``chunk_bytes``; this is only the fallback of parts that do not say).
 CHUNK_BYTES = 65536

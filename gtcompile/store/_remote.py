@@ -32,6 +32,7 @@ import weakref
 from pathlib import PurePosixPath
 
 from gtcompile.errors import StoreError, StoreFormatError, StoreLockedError
+from gtcompile.locations import LOCAL_PROTOCOLS, is_url
 from gtcompile.store import _safe
 from gtcompile.store._codec import CorruptData
 from gtcompile.store._parts import PartMissing
@@ -42,8 +43,6 @@ __all__ = ["parse_location", "RemoteZarrBackend", "RemotePartReader", "LeaseLock
 
 logger = logging.getLogger("gtcompile.store")
 
-#: Protocols that name local files (``file://``): mapped to local paths.
-LOCAL_PROTOCOLS = ("file", "local")
 #: A writer's lease on a remote store's lock: another writer may take the lock over
 #: once the holder has not renewed it for this many seconds.
 LEASE_SECONDS = 120.0
@@ -73,7 +72,7 @@ def parse_location(path) -> tuple[bool, object]:
         if isinstance(path, os.PathLike):
             return False, path
         path = str(path)
-    if "://" not in path and "::" not in path:
+    if not is_url(path):
         return False, path
     fsspec = _fsspec()
     from fsspec.utils import get_protocol
@@ -438,7 +437,7 @@ class RemoteZarrBackend(ZarrBackend):
         self.ensure_layout(manifest, force=True)
 
     def ensure_layout(self, manifest: dict, *, force: bool = False) -> None:
-        from gtcompile.store._zarr import STORE_FORMAT
+        from gtcompile.store._parts import STORE_FORMAT
 
         root = f"{self.root}/zarr.json"
         if force or not self.fs.isfile(root):

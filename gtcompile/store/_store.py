@@ -35,18 +35,18 @@ from gtcompile.store._codec import (CorruptData, _clip_crop, decode_num_modes, d
                                     fill_mode1, segment_checksum, checksum_algorithm)
 from gtcompile.store._hdf5 import Hdf5Backend
 from gtcompile.store._keys import validate_key, validate_part_id
-from gtcompile.store._parts import (ZSTD_LEVEL, ChunkCodec, EncodedSample,
+from gtcompile.store._parts import (STORE_FORMAT, ZSTD_LEVEL, ChunkCodec, EncodedSample,
                                     PartMeta, PartMissing, assemble_part, check_provenance,
                                     check_version, encode_sample, now_iso)
 from gtcompile.store._safe import part_name
 from gtcompile.store._remote import HDF5_URL_MESSAGE, RemoteZarrBackend, parse_location
 from gtcompile.store._zarr import ZarrBackend
+from gtcompile.locations import HDF5_SUFFIXES, STORE_BACKENDS, names_hdf5
 from gtcompile.params import params_text
 from gtcompile.table import FORMAT_VERSION, ModeTable, TableParams
 
 __all__ = ["open_store", "Store", "StoreWriter", "write_part", "PartInfo", "chunk_codec"]
 
-STORE_FORMAT = "gtcompile-mode-store"
 #: Default part size limits of a writer (a part is flushed when either is reached).
 PART_SAMPLES = 256
 PART_BYTES = 256 << 20
@@ -215,11 +215,11 @@ def _json_copy(v):
 
 
 def _select_backend(path, format: str | None):
-    if format not in (None, "zarr", "hdf5"):
+    if format is not None and format not in STORE_BACKENDS:
         raise ValueError(f"format must be 'zarr', 'hdf5' or None, got {format!r}")
     remote, where = parse_location(path)
     if remote:  # an fsspec URL (file:// URLs come back as local paths)
-        if format == "hdf5" or where.lower().endswith((".h5", ".hdf5")):
+        if format == "hdf5" or names_hdf5(where):
             raise StoreError(HDF5_URL_MESSAGE.format(url=where))
         return RemoteZarrBackend(where)
     path = Path(where)
@@ -234,7 +234,7 @@ def _select_backend(path, format: str | None):
         on_disk = None
     if on_disk and format and on_disk != format:
         raise StoreError(f"{path} holds a {on_disk} store, but format={format!r} was asked")
-    kind = on_disk or format or ("hdf5" if path.suffix.lower() in (".h5", ".hdf5") else "zarr")
+    kind = on_disk or format or ("hdf5" if path.suffix.lower() in HDF5_SUFFIXES else "zarr")
     return (ZarrBackend if kind == "zarr" else Hdf5Backend)(path)
 
 

@@ -34,12 +34,11 @@ from gtcompile.store import _fsutil
 from gtcompile.store._codec import CorruptData
 from gtcompile.store import _safe
 from gtcompile.store._lock import WriteLock
-from gtcompile.store._parts import (CHUNK_BYTES, MAX_CHUNK_BYTES, ZSTD_MAX_RATIO, PartMissing,
-                                    read_ranges, zstd_decompressor)
+from gtcompile.store._parts import (STORE_FORMAT, CHUNK_BYTES, MAX_CHUNK_BYTES, ZSTD_MAX_RATIO,
+                                    PartMissing, read_ranges, zstd_decompressor)
 
 __all__ = ["ZarrBackend"]
 
-STORE_FORMAT = "gtcompile-mode-store"
 _MAX_U64 = np.uint64(2 ** 64 - 1)
 _MAX_INT = 2 ** 64 - 1
 _TMP = re.compile(r"^\..+\.tmp-\d+-[0-9a-f]+$")  # _fsutil.tmp_name()
