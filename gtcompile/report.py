@@ -18,6 +18,7 @@ from gtcompile.errors import GtcompileError, StoreCorruptError, StoreError
 from gtcompile.progress import format_bytes
 from gtcompile.store._keys import validate_key
 from gtcompile.params import params_text
+from gtcompile.targets import mixture_np
 from gtcompile.table import ModeTable, TableParams, mode_weights
 
 __all__ = ["store_info", "format_info", "verify_store", "VerifyReport", "format_verify",
@@ -493,13 +494,7 @@ def mixture(mu, weights, *, b: float = 0.8, num_disp: int = 192) -> np.ndarray:
     numpy.ndarray float64 (num_disp,)
         Sums to ``sum(weights)``.
     """
-    mu = np.asarray(mu, np.float64).reshape(-1, 1)
-    w = np.asarray(weights, np.float64).reshape(-1, 1)
-    d = np.arange(int(num_disp), dtype=np.float64)[None, :]
-    logits = -np.abs(d - mu) / float(b)
-    logits -= logits.max(axis=1, keepdims=True)
-    e = np.exp(logits)
-    return (w * e / e.sum(axis=1, keepdims=True)).sum(axis=0)
+    return mixture_np(np.reshape(mu, -1), np.reshape(weights, -1), num_disp, b=b)
 
 
 def colour_map(nm: np.ndarray) -> np.ndarray:

@@ -22,9 +22,10 @@ from typing import Sequence
 
 import numpy as np
 
+from gtcompile.cluster import valid_mask
 from gtcompile.table import ModeTable
 
-__all__ = ["laplacian_np", "target_distribution_np"]
+__all__ = ["mixture_np", "laplacian_np", "target_distribution_np"]
 
 
 def _check_b(b: float) -> float:
@@ -40,6 +41,37 @@ def _check_num_disp(max_disp) -> int:
         raise ValueError(f"max_disp must be the number of disparity candidates D "
                          f"(an integer >= 1), got {max_disp!r}")
     return int(max_disp)
+
+
+def mixture_np(mu, weights, num_disp: int, *, b: float) -> np.ndarray:
+    """The target formula, the one numpy definition of it:
+    ``p(d) = sum_k w_k softmax_d(-|d - mu_k| / b)`` over ``d = 0..num_disp-1``.
+
+    Every other numpy form (:func:`laplacian_np`, :func:`target_distribution_np`,
+    :func:`gtcompile.report.mixture`) calls it; the loss's torch definition
+    (:func:`gtcompile.torch.loss.target_distribution`) and the numba kernels are
+    tested against them. The inputs are not checked (:func:`laplacian_np` checks).
+
+    Parameters
+    ----------
+    mu, weights : array_like (..., K)
+        Mode means (pixels of disparity) and weights; the last axis is the modes.
+    num_disp : int
+        Number of disparity candidates D.
+    b : float
+        Laplacian scale in pixels of disparity.
+
+    Returns
+    -------
+    float64 array (..., D)
+        Sums to ``sum(weights)`` over the last axis.
+    """
+    mu = np.asarray(mu, dtype=np.float64)
+    w = np.asarray(weights, dtype=np.float64)
+    z = -np.abs(np.arange(int(num_disp), dtype=np.float64) - mu[..., None]) / float(b)
+    z -= z.max(axis=-1, keepdims=True)
+    e = np.exp(z)
+    return (w[..., None] * e / e.sum(axis=-1, keepdims=True)).sum(axis=-2)
 
 
 def laplacian_np(mu, num_disp: int, *, b: float = 0.8) -> np.ndarray:
@@ -61,18 +93,14 @@ def laplacian_np(mu, num_disp: int, *, b: float = 0.8) -> np.ndarray:
     """
     b = _check_b(b)
     D = _check_num_disp(num_disp)
-    mu = np.asarray(mu, dtype=np.float64)
-    z = -np.abs(np.arange(D, dtype=np.float64) - mu[..., None]) / b
-    z -= z.max(axis=-1, keepdims=True)
-    e = np.exp(z)
-    return e / e.sum(axis=-1, keepdims=True)
+    mu = np.asarray(mu, dtype=np.float64)[..., None]
+    return mixture_np(mu, np.ones_like(mu), D, b=b)  # one mode of weight 1 each
 
 
 def _one_target(gt: np.ndarray, table: ModeTable | None, D: int, alpha: float, b: float,
                 mask: np.ndarray | None, who: str) -> np.ndarray:
     H, W = gt.shape
-    with np.errstate(invalid="ignore"):
-        valid = np.isfinite(gt) & (gt > 0) & (gt < D)
+    valid = valid_mask(gt, D)
     if mask is not None:
         valid &= mask
     out = np.zeros((H * W, D), np.float64)

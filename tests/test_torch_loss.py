@@ -191,6 +191,25 @@ def test_target_matches_loop_oracle(semantics, b):
         assert np.all(sums[valid] <= 1 + 1e-6)
 
 
+@pytest.mark.parametrize("semantics", ["dbscan", "reference"])
+def test_torch_and_numpy_definitions_of_the_target_agree(semantics):
+    # the target has one torch definition (target_distribution, the kernels' reference)
+    # and one numpy definition (gtcompile.targets); they must give the same mixture
+    from gtcompile.targets import target_distribution_np
+
+    rng = np.random.default_rng(11)
+    D = 12
+    gt = random_gt(rng, 2, 4, 6, D)
+    tables = random_tables(rng, gt, semantics, per_map=10)
+    mask = rng.random(gt.shape) > 0.25
+    got = target_distribution(torch.from_numpy(gt), collate_modes(tables), max_disp=D,
+                              alpha=0.6, b=0.9, mask=torch.from_numpy(mask))
+    ref = target_distribution_np(gt, tables, max_disp=D, alpha=0.6, b=0.9, mask=mask,
+                                 dtype=np.float64)
+    assert got.shape == ref.shape == (2, D, 4, 6)
+    np.testing.assert_allclose(got.numpy(), ref, rtol=1e-12, atol=1e-15)
+
+
 def test_reference_target_can_sum_below_one():
     # reference rule, a lone count (1,): D = max(1 - 1, 1) = 1, w1 = 0.2 * 1 / 1 = 0.2,
     # then w1 += 0.8 - 0.2 / 1 -> 0.8, divided by max(0.8, 1) = 1: the target sums to 0.8

@@ -40,6 +40,7 @@ import torch.nn.functional as F
 from numba import njit, prange
 
 from gtcompile._numba_setup import FASTMATH
+from gtcompile.cluster import valid_mask
 from gtcompile.table import mode_weights
 from gtcompile.torch.batch import ModeBatch
 
@@ -160,6 +161,17 @@ def _reduce(per_pixel: torch.Tensor, valid: torch.Tensor, reduction: str) -> tor
 
 
 # ------------------------------------------------------------- dense target
+def _laplacians(mu: torch.Tensor, d: torch.Tensor, b: float) -> torch.Tensor:
+    """``(N,) -> (N, D)``: ``softmax_d(-|d - mu| / b)`` over the candidates ``d``.
+
+    The one torch definition of the target's Laplacians; :func:`target_distribution`
+    weights and sums them into the mixture (numpy twin:
+    :func:`gtcompile.targets.mixture_np`). The numba kernels and the band path keep
+    their own inner loops and are tested against :func:`target_distribution`.
+    """
+    return torch.softmax(-(d[None, :] - mu[:, None]).abs() / b, dim=1)
+
+
 def target_distribution(gt: torch.Tensor, modes: ModeBatch | None = None, *, max_disp: int,
                         alpha: float = 0.8, b: float = 0.8, mask=None,
                         dtype: torch.dtype | None = None) -> torch.Tensor:
@@ -214,19 +226,17 @@ def target_distribution(gt: torch.Tensor, modes: ModeBatch | None = None, *, max
     valid = _valid_mask(g, D, mask).reshape(-1)
     d = torch.arange(D, dtype=torch.float64, device=gt.device)
 
-    def laplacians(mu):  # (N,) -> (N, D)
-        return torch.softmax(-(d[None, :] - mu[:, None]).abs() / b, dim=1)
-
     out = torch.zeros(B * H * W, D, dtype=torch.float64, device=gt.device)
     plain = valid.clone()
     if modes is not None and modes.num_kept:
         plain[modes.index] = False
-    out[plain] = laplacians(g.reshape(-1)[plain])
+    out[plain] = _laplacians(g.reshape(-1)[plain], d, b)
     if modes is not None and modes.num_mode_entries:
         pix = modes.index[modes.mode_pixel]
         keep = valid[pix]
         w = modes.weights(alpha).to(torch.float64)[keep]
-        out.index_add_(0, pix[keep], w[:, None] * laplacians(modes.mu[keep].to(torch.float64)))
+        mu = modes.mu[keep].to(torch.float64)
+        out.index_add_(0, pix[keep], w[:, None] * _laplacians(mu, d, b))
     return out.reshape(B, H, W, D).permute(0, 3, 1, 2).contiguous().to(dtype)
 
 
@@ -464,8 +474,7 @@ def _valid_numpy(gt: torch.Tensor, D: int, mask) -> tuple[np.ndarray, np.ndarray
     """``(gt as float64, valid)`` for CPU tensors, in numpy (no torch thread pool).
     ``mask`` was checked by :func:`_check_mask`."""
     g = np.ascontiguousarray(gt.detach().numpy(), dtype=np.float64)
-    with np.errstate(invalid="ignore"):
-        valid = np.isfinite(g) & (g > 0) & (g < D)
+    valid = valid_mask(g, D)  # numpy twin of _valid_mask
     if mask is not None:
         valid &= mask.detach().cpu().numpy().astype(bool)
     return g, valid
