@@ -7,7 +7,7 @@ from typing import Sequence
 import numpy as np
 
 from gtcompile.errors import StoreCorruptError
-from gtcompile.store._keys import validate_key
+from gtcompile.store import validate_key
 from gtcompile.params import params_text
 from gtcompile.table import ModeTable, TableParams
 

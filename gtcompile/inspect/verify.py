@@ -10,7 +10,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from gtcompile.errors import GtcompileError, StoreCorruptError, StoreError
-from gtcompile.store._keys import validate_key
+from gtcompile.store import validate_key
 from gtcompile.table import ModeTable
 from gtcompile.inspect._common import (_close, _failures, _open, _recluster,
                                        _sample_from_provenance, _table_diff, recluster_keys)
