@@ -179,3 +179,61 @@ def test_importing_the_cli_imports_no_library_module():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          check=True).stdout.strip()
     assert out == "[]"
+
+
+def import_graph() -> dict[str, set[str]]:
+    """gtcompile module -> the gtcompile modules it imports, lazy imports included.
+    A submodule's implicit import of its parent package is not an edge."""
+    lib = {m: t for m, t in ALL.items() if m.split(".")[0] == "gtcompile"}
+    graph = {m: set() for m in lib}
+    for m, tree in lib.items():
+        for src, name in imports_of(tree):
+            target = f"{src}.{name}" if f"{src}.{name}" in lib else src
+            if target in lib and target != m:
+                graph[m].add(target)
+    return graph
+
+
+def cycles(graph: dict[str, set[str]]) -> list[set[str]]:
+    """The strongly connected components with more than one module (Tarjan)."""
+    index, low, stack, on, out = {}, {}, [], set(), []
+
+    def visit(v):
+        index[v] = low[v] = len(index)
+        stack.append(v)
+        on.add(v)
+        for w in graph[v]:
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in on:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            comp = set()
+            while True:
+                w = stack.pop()
+                on.discard(w)
+                comp.add(w)
+                if w == v:
+                    break
+            if len(comp) > 1:
+                out.append(comp)
+
+    for v in sorted(graph):
+        if v not in index:
+            visit(v)
+    return out
+
+
+def test_the_cycle_finder_finds_a_cycle():
+    assert cycles({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == [{"a", "b", "c"}]
+
+
+def test_the_new_homes_are_in_no_import_cycle():
+    # (build <-> distributed and torch.loss <-> torch._ops remain: #13's pipeline work)
+    in_cycle = set().union(*cycles(import_graph()))
+    new = {m for m in ALL if m.startswith(("gtcompile.params", "gtcompile.locations",
+                                           "gtcompile.targets", "gtcompile.inspect",
+                                           "gtcompile.report", "gtcompile.table",
+                                           "gtcompile.cluster", "gtcompile.datasets"))}
+    assert new and not (new & in_cycle)
