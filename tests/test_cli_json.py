@@ -236,7 +236,13 @@ def test_ctrl_c_during_export_exits_130_and_a_rerun_resumes(big, tmp_path):
     out = tmp_path / "out"
 
     def some_done():
-        return len(list(out.glob("**/count/zarr.json"))) >= 3
+        # completed samples only (not the staging folder), and a folder the export
+        # renames while the walk is inside it just means "look again"
+        try:
+            return sum(".gtcompile-tmp" not in p.parts
+                       for p in out.glob("**/count/zarr.json")) >= 3
+        except FileNotFoundError:
+            return False
 
     proc = subprocess.Popen([EXE, "export", str(store), str(out), "--sources", str(big.root),
                              "--json"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
