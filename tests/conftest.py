@@ -43,3 +43,17 @@ def _torch_seed():
     torch = sys.modules.get("torch")  # only where a test module already imported it
     if torch is not None:
         torch.manual_seed(0)
+
+
+@pytest.fixture(scope="module")
+def threads_on_small_maps():
+    """Default calls run on 3 threads even for the small maps of a test module (the
+    kernels otherwise keep maps under 65,536 pixels on one thread, and a 1-core
+    machine would never run the threaded path). Modules opt in with
+    ``pytestmark = pytest.mark.usefixtures("threads_on_small_maps")``."""
+    from gtcompile.cluster import _dbscan
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(_dbscan, "MIN_PIXELS_PER_THREAD", 1)
+        mp.setattr(_dbscan, "default_threads", lambda: 3)
+        yield

@@ -17,17 +17,8 @@ PALETTE = [10.0, 13.0, UP, DOWN, 16.0, 16.0, 19.5, 1.0, 4.0, 7.0, 50.0, 53.0, 19
            192.0, 0.0, -2.0, float("nan"), float("inf"), float("-inf")]
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _threads_on_small_maps():
-    """Default calls run on 3 threads even for the small maps of these tests (the
-    kernels otherwise keep maps under 65,536 pixels on one thread, and a 1-core
-    machine would never run the threaded path)."""
-    from gtcompile.cluster import _dbscan
-
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(_dbscan, "MIN_PIXELS_PER_THREAD", 1)
-        mp.setattr(_dbscan, "default_threads", lambda: 3)
-        yield
+# default calls run threaded even on these small maps (conftest.threads_on_small_maps)
+pytestmark = pytest.mark.usefixtures("threads_on_small_maps")
 
 
 def assert_matches_oracle(d, window, eps=3.0, min_pts=1, max_disp=192.0, num_threads=None):

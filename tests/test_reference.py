@@ -20,17 +20,8 @@ from naive_reference import reference_oracle, reference_table
 NAN, INF = np.nan, np.inf
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _threads_on_small_maps():
-    """Default calls run on 3 threads even for the small maps of these tests (the
-    kernels otherwise keep maps under 65,536 pixels on one thread, and a 1-core
-    machine would never run the threaded path)."""
-    from gtcompile.cluster import _dbscan
-
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(_dbscan, "MIN_PIXELS_PER_THREAD", 1)
-        mp.setattr(_dbscan, "default_threads", lambda: 3)
-        yield
+# default calls run threaded even on these small maps (conftest.threads_on_small_maps)
+pytestmark = pytest.mark.usefixtures("threads_on_small_maps")
 
 
 def run(d, *, serial=False, **kw):
