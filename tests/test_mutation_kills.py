@@ -10,20 +10,11 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-import naive_estimators as naive  # noqa: E402
-from gtcompile.torch import dme, sme, soft_argmax  # noqa: E402
-
 pytestmark = pytest.mark.torch
 
 
 # ------------------------------------------------- gtcompile.torch.estimators
-ESTIMATORS = {
-    "soft_argmax": (soft_argmax, naive.soft_argmax),
-    "sme": (sme, naive.sme),
-    "sme_strict": (lambda p: sme(p, strict=True), lambda v: naive.sme(v, strict=True)),
-    "dme": (dme, naive.dme),
-    "dme_reference": (lambda p: dme(p, variant="reference"), naive.dme_reference),
-}
+from test_estimators import ESTIMATORS  # noqa: E402  (each estimator beside its oracle)
 
 
 @pytest.mark.parametrize("name", list(ESTIMATORS))
