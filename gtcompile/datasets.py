@@ -509,6 +509,12 @@ class Layout:
         What ROOT must contain, as quoted in error messages.
     images : str
         Where the RGB images are looked for.
+    has_images : bool
+        Its samples carry a left and right image (what a training dataset needs).
+    no_flip_reason : str
+        Empty when its ``"right"`` view is the right camera's ground truth at the same
+        instant, so swapping the views (a horizontal flip) gives a valid stereo pair;
+        else why not, as quoted in error messages.
     """
 
     name = ""
@@ -520,6 +526,8 @@ class Layout:
     absolute_values = False
     expected = ""
     images = ""
+    has_images = True
+    no_flip_reason = ""
 
     def find(self, root: str, opts: _Options) -> list[Sample]:  # pragma: no cover
         raise NotImplementedError
@@ -811,6 +819,8 @@ class Kitti2015Layout(_KittiLayout):
     other_dirs = ("disp_occ", "disp_noc", "colored_0")
     other_name = "KITTI 2012"
     images = "training/image_2/ and training/image_3/, same file name"
+    no_flip_reason = ("disp_occ_1/ holds the disparity of the second frame (t+1), not the "
+                      "right view's")
 
 
 class Kitti2012Layout(_KittiLayout):
@@ -1141,6 +1151,7 @@ class GlobLayout(Layout):
     summary = "files matching a glob pattern under ROOT (pattern=)"
     options = frozenset({"pattern", "sparse"})
     images = "none (glob samples carry no images)"
+    has_images = False
 
     def find(self, root, opts):
         tree = opts.tree

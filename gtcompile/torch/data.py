@@ -323,7 +323,7 @@ class StereoModesDataset(torch.utils.data.Dataset):
                  with_modes: bool = True, image_dtype: str = "float32",
                  image_transform: Callable | None = None, kitti_gt: str = "occ",
                  list_file=None, column: int = 0, image_columns=None):
-        from gtcompile.datasets import discover
+        from gtcompile.datasets import LAYOUTS, discover
 
         self.crop = _pair(crop, "crop")
         hflip = float(hflip)
@@ -361,13 +361,13 @@ class StereoModesDataset(torch.utils.data.Dataset):
         if kitti_gt != "occ":
             disc["kitti_gt"] = kitti_gt
         samples = discover(root, dataset, split=split, views=views, **disc)
-        if dataset == "glob":
-            raise DatasetOptionError("dataset='glob' carries no images; use a layout with "
-                                     "images or dataset='list' with image_columns")
-        if dataset == "kitti2015" and (hflip > 0 or any(s.view == "right" for s in samples)):
-            raise DatasetOptionError(
-                "hflip and views=('right',) are not supported for kitti2015: disp_occ_1/ "
-                "holds the disparity of the second frame (t+1), not the right view's")
+        layout = LAYOUTS[dataset]
+        if not layout.has_images:
+            raise DatasetOptionError(f"dataset={dataset!r} carries no images; use a layout "
+                                     "with images or dataset='list' with image_columns")
+        if layout.no_flip_reason and (hflip > 0 or any(s.view == "right" for s in samples)):
+            raise DatasetOptionError(f"hflip and views=('right',) are not supported for "
+                                     f"{dataset}: {layout.no_flip_reason}")
         self.samples = samples
         # image paths checked now (a missing image fails here, not mid-epoch)
         self._images = [tuple(str(p) for p in s.image_paths(pass_)) for s in samples]
