@@ -193,14 +193,17 @@ def cpu_split(paths, fmt="zarr") -> tuple[float, list]:
 def hash_cpu(paths) -> tuple[str, float]:
     """(algorithm, CPU ms per map) of the build's content hash over the maps' bytes."""
     try:
-        from gtcompile._fs import HASH_ALGORITHM, hash_bytes
-    except ImportError:  # gtcompile 0.3: sha256
-        import hashlib
+        from gtcompile.sources import HASH_ALGORITHM, hash_bytes
+    except ImportError:
+        try:  # gtcompile 0.4
+            from gtcompile._fs import HASH_ALGORITHM, hash_bytes
+        except ImportError:  # gtcompile 0.3: sha256
+            import hashlib
 
-        HASH_ALGORITHM = "sha256"
+            HASH_ALGORITHM = "sha256"
 
-        def hash_bytes(b):
-            return hashlib.sha256(b).hexdigest()
+            def hash_bytes(b):
+                return hashlib.sha256(b).hexdigest()
     blobs = [open(p, "rb").read() for p in paths[:40]]
     c0 = time.process_time()
     for _ in range(3):
@@ -280,7 +283,8 @@ def verify_hashing(paths, where) -> tuple[float, float, float, float]:
     finally:
         for f, st in stamps.items():
             os.utime(f, ns=(st.st_atime_ns, st.st_mtime_ns))
-    pats = [("_fs.py", "source_hash"), ("_fs.py", "source_sha256")]
+    pats = [(f, fn) for f in ("sources.py", "_fs.py")  # the hash's home, and 0.4's
+            for fn in ("source_hash", "source_sha256")]
     st = pstats.Stats(prof).stats
     hashing = max(ct for key, (_cc, _nc, _tt, ct, _c) in st.items() if _matches(key, pats))
     return hashing / gb, plain, touched, gb

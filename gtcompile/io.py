@@ -65,7 +65,7 @@ from pathlib import Path
 
 import numpy as np
 
-from gtcompile._fs import open_regular
+from gtcompile.sources import open_regular
 from gtcompile.errors import DisparityReadError
 
 __all__ = [

@@ -250,7 +250,7 @@ def test_which_versions_are_read_and_written(version, read, write):
 
 
 def test_unknown_hash_algorithm_never_matches(tmp_path):
-    from gtcompile._fs import recorded_hash, same_content
+    from gtcompile.sources import recorded_hash, same_content
 
     p = tmp_path / "f"
     p.write_bytes(b"abc")

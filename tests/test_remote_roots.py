@@ -18,7 +18,7 @@ fsspec = pytest.importorskip("fsspec")
 
 import gtcompile  # noqa: E402
 from gtcompile import io as gio  # noqa: E402
-from gtcompile._fs import remote_stamp, same_stamp  # noqa: E402
+from gtcompile.sources import remote_stamp, same_stamp  # noqa: E402
 from gtcompile.build import build, detect_dataset  # noqa: E402
 from gtcompile.datasets import discover, load_disparity  # noqa: E402
 from gtcompile.errors import BuildError, DatasetLayoutError, DisparityReadError  # noqa: E402
