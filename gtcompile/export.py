@@ -220,15 +220,16 @@ def _load_source(key: str, prov: dict, root: str, remote: bool, store) -> np.nda
     """The ground truth of ``key`` under ``root`` with the layout's convention, after
     checking it is the file the store was built from (the content hash its provenance
     records, with the algorithm it names)."""
-    from gtcompile import _fs
-    from gtcompile.datasets import LAYOUTS, Sample, load_disparity
+    from gtcompile.datasets import LAYOUTS, Sample, join, load_disparity
+    from gtcompile.sources import (HASH_ALGORITHM, hash_bytes, open_regular, read_source,
+                                   recorded_hash, source_hash)
 
-    rec = _fs.recorded_hash(prov)
-    alg = rec[0] if rec is not None else _fs.HASH_ALGORITHM
+    rec = recorded_hash(prov)
+    alg = rec[0] if rec is not None else HASH_ALGORITHM
     if remote:
-        path = _fs.join(root, key)
-        data = _fs.read_source(path)
-        digest = _fs.hash_bytes(data, alg)
+        path = join(root, key)
+        data = read_source(path)
+        digest = hash_bytes(data, alg)
     else:
         path = os.path.join(root, *key.split("/"))
         real, real_root = os.path.realpath(path), os.path.realpath(root)
@@ -239,11 +240,11 @@ def _load_source(key: str, prov: dict, root: str, remote: bool, store) -> np.nda
         try:
             size = os.stat(path).st_size
             if size <= _READ_WHOLE:
-                with open(_fs.open_regular(path), "rb") as f:  # never a FIFO or device
+                with open(open_regular(path), "rb") as f:  # never a FIFO or device
                     data = f.read()
-                digest = _fs.hash_bytes(data, alg)
+                digest = hash_bytes(data, alg)
             else:
-                data, digest = None, _fs.source_hash(path, algorithm=alg)
+                data, digest = None, source_hash(path, algorithm=alg)
         except FileNotFoundError:
             raise ExportError(f"{path}: source of {key!r} is missing under --sources "
                               f"{root} (is it the root the store was built from?)") from None
@@ -424,18 +425,21 @@ def export(store, out, *, sources, format: str = "zarr", overwrite: bool = False
     ExportInterrupted
         KeyboardInterrupt (Ctrl-C) during the export; completed samples stay.
     """
-    from gtcompile import __version__, _fs
+    from gtcompile import __version__
+    from gtcompile.datasets import split_root
+    from gtcompile.locations import is_url
+    from gtcompile.sources import recorded_hash
     from gtcompile.store import open_store
 
     t0 = time.perf_counter()
     if format not in FORMATS:
         raise ExportError(f"format must be one of {', '.join(FORMATS)}, got {format!r}")
-    if _fs.is_url(out):
+    if is_url(out):
         raise ExportError(f"{out}: an export is written to a local folder (not a URL)")
     out = os.path.abspath(os.fspath(out))
-    remote, root = _fs.split_root(sources)
+    remote, root = split_root(sources)
     store_loc = os.fspath(store)
-    if not _fs.is_url(store_loc):
+    if not is_url(store_loc):
         store_loc = os.path.abspath(store_loc)
         if _overlaps(out, store_loc):
             raise ExportError(f"{out}: the export folder must not be, hold or be inside "
@@ -482,7 +486,7 @@ def export(store, out, *, sources, format: str = "zarr", overwrite: bool = False
         todo = []
         for k in keys:
             p = prov_all.get(k) or {}
-            rec = _fs.recorded_hash(p)  # a list, as the JSON it is compared with holds
+            rec = recorded_hash(p)  # a list, as the JSON it is compared with holds
             want = {"key": k, "hash": list(rec) if rec else None, "shape": list(reader.shape(k)),
                     "params": params, "kmax": kmax}
             have = w.sample_meta(k)

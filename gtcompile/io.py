@@ -143,11 +143,12 @@ def read_disparity(path) -> np.ndarray:
     """
     path = os.fspath(path)
     if isinstance(path, str) and ("://" in path or "::" in path):
-        from gtcompile import _fs
+        from gtcompile.datasets.tree import split_root
+        from gtcompile.sources import read_source
 
-        remote, where = _fs.split_root(path)
+        remote, where = split_root(path)
         if remote:
-            return decode_disparity(_fs.read_source(where), name=where)
+            return decode_disparity(read_source(where), name=where)
         path = where
     suffix = Path(path).suffix.lower()
     data = _read_local(path, suffix)

@@ -63,7 +63,7 @@ def test_the_walk_finds_the_package():
     ("STORE_BACKENDS", "gtcompile.locations"),
     ("SEMANTICS", "gtcompile.params"),
     ("FORMAT_VERSION", "gtcompile.table"),
-    ("LAYOUTS", "gtcompile.datasets"),
+    ("LAYOUTS", "gtcompile.datasets.layout"),
 ])
 def test_each_constant_is_assigned_in_exactly_one_module(name, home):
     where = sorted(m for m, tree in ALL.items() if name in top_level_assignments(tree))

@@ -11,8 +11,9 @@ import pytest
 from hypothesis import HealthCheck, given, settings, strategies as st
 
 from gtcompile import io as gio
-from gtcompile.datasets import (LAYOUTS, _LOCAL, DatasetOptionError, Sample, _glob_match,
-                                discover, load_disparity)
+from gtcompile.datasets import LAYOUTS, DatasetOptionError, Sample, discover, load_disparity
+from gtcompile.datasets.glob import _glob_match
+from gtcompile.datasets.tree import LOCAL
 from gtcompile.errors import DatasetLayoutError, DisparityReadError, GtcompileError
 
 from fake_trees import (make_eth3d, make_kitti2012, make_kitti2015, make_middlebury,
@@ -526,7 +527,7 @@ def test_glob_layout(sceneflow):
 def test_glob_matches_pathlib(sceneflow, pattern):
     want = sorted(p.relative_to(sceneflow.root).as_posix()
                   for p in sceneflow.root.glob(pattern) if p.is_file())
-    got = ["/".join(parts) for parts in _glob_match(_LOCAL, str(sceneflow.root), pattern)]
+    got = ["/".join(parts) for parts in _glob_match(LOCAL, str(sceneflow.root), pattern)]
     assert got == want
 
 

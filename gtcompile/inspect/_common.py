@@ -55,9 +55,7 @@ def _sample_from_provenance(key: str, prov: dict, root):
     re-cluster the source) from the fields the build recorded."""
     from pathlib import Path
 
-    from gtcompile.datasets import Sample
-
-    from gtcompile import _fs
+    from gtcompile.datasets import Sample, join, split_root
 
     fields = dict(prov.get("sample") or {})
     source = prov.get("source") or key
@@ -66,9 +64,9 @@ def _sample_from_provenance(key: str, prov: dict, root):
     except ValueError as e:
         raise StoreCorruptError(f"sample {key!r}: the store's provenance field source is "
                                 f"not a path under the root ({e})") from None
-    remote, where = _fs.split_root(root)
+    remote, where = split_root(root)
     if remote:  # a root at a URL: the sample's path is the URL ROOT/<source>
-        root, path = where, _fs.join(where, source)
+        root, path = where, join(where, source)
     else:
         root = Path(where)
         path = root / source

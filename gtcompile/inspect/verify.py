@@ -64,7 +64,9 @@ def verify_store(path, *, sources=None, recluster: int = 3) -> VerifyReport:
     -------
     VerifyReport
     """
-    from gtcompile import _fs
+    from gtcompile.datasets import join, split_root
+    from gtcompile.locations import is_url
+    from gtcompile.sources import same_content, same_stamp, source_stamp
 
     t0 = time.perf_counter()
     rep = VerifyReport(store=os.fspath(path))
@@ -87,9 +89,9 @@ def verify_store(path, *, sources=None, recluster: int = 3) -> VerifyReport:
             if not prov.get(k):
                 rep.problems.append(f"{k}: no provenance recorded")
         if sources is not None:
-            remote, root = _fs.split_root(sources)
+            remote, root = split_root(sources)
             if not remote:
-                root = os.fspath(sources) if not _fs.is_url(sources) else root
+                root = os.fspath(sources) if not is_url(sources) else root
             for k in keys:
                 p = prov.get(k)
                 if not p:
@@ -101,10 +103,10 @@ def verify_store(path, *, sources=None, recluster: int = 3) -> VerifyReport:
                     rep.problems.append(f"{k}: the store's provenance field source is not a "
                                         f"path under the root ({e}); not read")
                     continue
-                src = _fs.join(root, rel) if remote else os.path.join(root, rel)
+                src = join(root, rel) if remote else os.path.join(root, rel)
                 rep.sources_checked += 1
                 try:
-                    stamp = _fs.source_stamp(src)  # os.stat, or fs.info at a URL
+                    stamp = source_stamp(src)  # os.stat, or fs.info at a URL
                 except FileNotFoundError:
                     rep.problems.append(f"{k}: source {src} is missing")
                     continue
@@ -114,10 +116,10 @@ def verify_store(path, *, sources=None, recluster: int = 3) -> VerifyReport:
                     else:
                         rep.problems.append(f"{k}: cannot reach source {src} ({e})")
                     continue
-                if _fs.same_stamp(p, stamp):
+                if same_stamp(p, stamp):
                     continue
                 try:
-                    same = bool(_fs.same_content(src, p))  # with the recorded algorithm
+                    same = bool(same_content(src, p))  # with the recorded algorithm
                 except OSError as e:
                     rep.problems.append(f"{k}: cannot read source {src} ({e.strerror or e})")
                     continue

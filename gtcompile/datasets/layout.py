@@ -1,0 +1,248 @@
+"""What every layout shares: :class:`Sample`, the :class:`Layout` base, the options
+of one discovery and the registry :data:`LAYOUTS` (filled by
+:mod:`gtcompile.datasets.registry`)."""
+from __future__ import annotations
+
+import dataclasses
+import posixpath
+from pathlib import Path
+
+from gtcompile.datasets.tree import join
+from gtcompile.errors import DatasetOptionError
+from gtcompile.sources import source_stamp
+
+#: Values of ``split`` accepted by :func:`discover`.
+SPLITS = ("train", "test", "all")
+#: The two views.
+VIEWS = ("left", "right")
+#: Values of ``kitti_gt``.
+KITTI_GT = ("occ", "noc")
+#: Values of ``pass_`` in :meth:`Sample.image_paths` (SceneFlow render passes).
+PASSES = ("clean", "final")
+
+
+# --------------------------------------------------------------------------- Sample
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class Sample:
+    """One ground-truth disparity file of a dataset.
+
+    Attributes
+    ----------
+    key : str
+        The disparity file's path relative to ROOT with ``/`` separators; unique
+        within a discovery and used as the store key.
+    path : pathlib.Path or str
+        Absolute path of the disparity file (``root / key``); for a ROOT at a URL,
+        the URL string ``ROOT/<key>``.
+    dataset : str
+        Layout name (a key of :data:`LAYOUTS`).
+    view : {"left", "right"}
+        Which camera's ground truth the file holds.
+    subset : str
+        Top-level grouping for statistics: ``"FlyingThings3D"``, ``"Driving"``,
+        ``"Monkaa"`` (SceneFlow), ``"training"`` (KITTI), the scene name
+        (Middlebury, ETH3D), the first path component of the key (``list``,
+        ``glob``; ``"."`` for a file directly in ROOT).
+    split : {"train", "test"} or None
+        Dataset split where the layout defines one, else None.
+    other_view_key : str or None
+        Key of the other view's disparity file of the same pair when it exists on
+        disk (whether or not that view was asked for), else None.
+    left_image, right_image : pathlib.Path, str or None
+        The RGB images of this stereo pair (URL strings for a ROOT at a URL) (the same two for the left and the right
+        view's sample). None when the layout has no images for the pair or they are
+        not on disk; never needed to build tables. SceneFlow gives the
+        ``frames_cleanpass`` images (``frames_finalpass`` when only that exists);
+        see :meth:`image_paths` to choose.
+    sparse : bool
+        The ground truth is sparse (KITTI's LiDAR): build tables with a taller
+        window (e.g. 3x9).
+    root : pathlib.Path, str or None
+        Absolute ROOT the key is relative to (the URL string for a ROOT at a URL).
+    """
+
+    key: str
+    path: Path | str
+    dataset: str
+    view: str
+    subset: str
+    split: str | None
+    other_view_key: str | None = None
+    left_image: Path | str | None = None
+    right_image: Path | str | None = None
+    sparse: bool = False
+    root: Path | str | None = None
+
+    def image_paths(self, pass_: str = "clean") -> tuple[Path, Path]:
+        """The ``(left, right)`` RGB images of this pair.
+
+        Parameters
+        ----------
+        pass_ : {"clean", "final"}
+            SceneFlow render pass (``frames_cleanpass`` / ``frames_finalpass``,
+            mirroring the disparity path with ``.png``). Other layouts have one
+            set of images and accept only ``"clean"``.
+
+        Returns
+        -------
+        (pathlib.Path, pathlib.Path)
+            Absolute paths (URL strings for a ROOT at a URL) of the left and right
+        image; both exist.
+
+        Raises
+        ------
+        FileNotFoundError
+            An image is not on disk (the message names its path) or the layout
+            has no images for this sample.
+        DatasetOptionError
+            ``pass_`` is not one of ``"clean"``, ``"final"``, or ``"final"`` for a
+            layout without render passes.
+        """
+        if pass_ not in PASSES:
+            raise DatasetOptionError(f"pass_ must be one of {PASSES}, got {pass_!r}")
+        if self.dataset == "sceneflow":
+            left, right = _sceneflow_images(self, pass_)
+        else:
+            if pass_ != "clean":
+                raise DatasetOptionError(
+                    f"pass_={pass_!r} applies to sceneflow only; {self.dataset} has one "
+                    f"set of images (use pass_='clean')")
+            left, right = self.left_image, self.right_image
+            if left is None or right is None:
+                raise FileNotFoundError(
+                    f"no left/right images known for {self.key} ({self.dataset}): "
+                    f"{_layout_images_hint(self.dataset)}")
+        for p in (left, right):
+            if not _is_file(p):
+                raise FileNotFoundError(f"image {p} of {self.key} does not exist")
+        return left, right
+
+
+def _is_file(p) -> bool:
+    """A local path or a URL names an existing file."""
+    if isinstance(p, str) and "://" in p:
+        try:
+            return source_stamp(p)["size"] is not None
+        except OSError:
+            return False
+    return Path(p).is_file()
+
+
+def _layout_images_hint(dataset: str) -> str:
+    layout = LAYOUTS.get(dataset)
+    return layout.images if layout is not None else "unknown layout"
+
+
+def _sceneflow_images(sample: Sample, pass_: str) -> tuple[Path, Path]:
+    parts = sample.key.split("/")
+    if sample.root is None or "disparity" not in parts:
+        raise FileNotFoundError(f"cannot derive the images of {sample.key}: not a "
+                                f"SceneFlow key (no disparity/ component) or no root")
+    i = parts.index("disparity")
+    name = posixpath.splitext(parts[-1])[0] + ".png"
+    if isinstance(sample.root, str):  # a root at a URL
+        base = join(sample.root, *parts[:i], f"frames_{pass_}pass", *parts[i + 1:-2])
+        return join(base, "left", name), join(base, "right", name)
+    base = sample.root.joinpath(*parts[:i], f"frames_{pass_}pass", *parts[i + 1:-2])
+    return base / "left" / name, base / "right" / name
+
+
+
+# --------------------------------------------------------------------------- layouts
+
+
+class Options:
+    """Validated options of one :func:`~gtcompile.datasets.discover` call, as
+    :meth:`Layout.find` gets them: ``split``, ``views`` (a tuple in ``VIEWS`` order),
+    ``kitti_gt``, ``list_file``, ``column``, ``pattern``, ``image_columns``,
+    ``sparse`` and the ``tree`` to walk (:class:`gtcompile.datasets.tree.Tree`)."""
+
+    __slots__ = ("split", "views", "kitti_gt", "list_file", "column", "pattern",
+                 "image_columns", "sparse", "tree")
+
+    def __init__(self, **kw):
+        for k, v in kw.items():
+            setattr(self, k, v)
+
+
+class Layout:
+    """Base of the dataset layouts in :data:`LAYOUTS`.
+
+    Attributes
+    ----------
+    name : str
+        The ``dataset`` value that selects it.
+    summary : str
+        One line for ``--help`` texts.
+    sparse : bool
+        Its ground truth is sparse (KITTI).
+    views : tuple of str
+        Views with ground truth in this layout.
+    splits : tuple of str
+        Splits its samples carry (empty: samples have ``split=None`` and only
+        ``split="all"`` is accepted).
+    options : frozenset of str
+        The :func:`discover` options beyond ``split``/``views`` it honours; passing
+        any other option with a non-default value is an error.
+    absolute_values : bool
+        :func:`load_disparity` takes absolute values (SceneFlow).
+    expected : str
+        What ROOT must contain, as quoted in error messages.
+    images : str
+        Where the RGB images are looked for.
+    has_images : bool
+        Its samples carry a left and right image (what a training dataset needs).
+    no_flip_reason : str
+        Empty when its ``"right"`` view is the right camera's ground truth at the same
+        instant, so swapping the views (a horizontal flip) gives a valid stereo pair;
+        else why not, as quoted in error messages.
+    """
+
+    name = ""
+    summary = ""
+    sparse = False
+    views: tuple[str, ...] = ("left",)
+    splits: tuple[str, ...] = ()
+    options: frozenset[str] = frozenset()
+    absolute_values = False
+    expected = ""
+    images = ""
+    has_images = True
+    no_flip_reason = ""
+
+    def find(self, root: str, opts: Options) -> list[Sample]:  # pragma: no cover
+        raise NotImplementedError
+
+    def __repr__(self) -> str:
+        return f"<{type(self).__name__} {self.name!r}: {self.summary}>"
+
+    def _sample(self, tree, root: str, root_path: Path, key: str, view: str, subset: str,
+                split: str | None, other: str | None, left: Path | None,
+                right: Path | None, sparse: bool | None = None) -> Sample:
+        return Sample(key=key, path=tree.path(root, key), dataset=self.name, view=view,
+                      subset=subset, split=split, other_view_key=other, left_image=left,
+                      right_image=right, sparse=self.sparse if sparse is None else sparse,
+                      root=root_path)
+
+
+def _found(tree, path: str, limit: int = 8) -> str:
+    """``"found: a/, b.txt (2 entries)"`` for the non-hidden entries of ``path``."""
+    dirs, files = tree.listing(path)
+    names = sorted([d + "/" for d in dirs] + files)
+    if not names:
+        return "found: nothing (empty folder)"
+    shown = ", ".join(names[:limit]) + (", ..." if len(names) > limit else "")
+    n = len(names)
+    return f"found: {shown} ({n} entr{'y' if n == 1 else 'ies'})"
+
+
+def _subset_of(key: str) -> str:
+    return key.split("/", 1)[0] if "/" in key else "."
+
+
+#: Layout name -> layout object (docstring = expected tree and options), in the order
+#: of :mod:`gtcompile.datasets.registry`, which fills it when :mod:`gtcompile.datasets`
+#: is imported (so that this module, which every layout imports, imports no layout).
+LAYOUTS: dict[str, Layout] = {}
