@@ -130,71 +130,7 @@ def file_sha256(path) -> str:
     return source_sha256(path)
 
 
-def detect_dataset(root) -> str:
-    """Tell the dataset layout of ``root`` from its folders, when unambiguous.
-
-    ============  =====================================================================
-    sceneflow     ``FlyingThings3D/``, ``Driving/`` or ``Monkaa/`` (any case), or ROOT
-                  is one of them and holds ``disparity/``
-    kitti2015     ``training/disp_occ_0/`` or ``training/disp_noc_0/``
-    kitti2012     ``training/disp_occ/`` or ``training/disp_noc/``
-    middlebury    ROOT is ``trainingQ``/``trainingH``/``trainingF`` (MiddEval3), or its
-                  scene folders hold ``disp0.pfm`` (2014 scenes)
-    eth3d         ROOT is or holds ``two_view_training_gt/``
-    ============  =====================================================================
-
-    Scene folders holding only ``disp0GT.pfm`` could be MiddEval3 or ETH3D: pass
-    ``dataset=`` there (and for ``list``/``glob``, which are never detected).
-    ``root`` may be a URL (the folders are listed through fsspec).
-
-    Raises
-    ------
-    DatasetLayoutError
-        ``root`` is missing, or matches none or several layouts.
-    """
-    from gtcompile.datasets import _tree_for
-
-    tree, where = _tree_for(root)
-    return _detect(tree, where if tree.remote or is_url(root) else os.fspath(root))
-
-
-def _detect(tree, root: str) -> str:
-    """:func:`detect_dataset` over a discovery tree (local or remote)."""
-    import re
-
-    if not tree.isdir(root):
-        raise DatasetLayoutError(f"dataset root {root} does not exist or is not a directory")
-    isdir = lambda *p: tree.isdir(tree.join(root, *p))  # noqa: E731
-    if tree.remote:
-        names = sorted(n for n, _k in tree.entries(root, lambda n: not n.startswith(".")))
-    else:
-        try:
-            names = sorted(e.name for e in os.scandir(root) if not e.name.startswith("."))
-        except OSError as e:
-            raise DatasetLayoutError(f"cannot list dataset root {root}: "
-                                     f"{e.strerror or e}") from None
-    base = tree.basename(root.rstrip("/") if tree.remote
-                         else os.path.normpath(os.path.abspath(root)))
-    found = []
-    parts = {"flyingthings3d", "driving", "monkaa"}
-    if any(n.lower() in parts and isdir(n) for n in names) or (
-            base.lower() in parts and isdir("disparity")):
-        found.append("sceneflow")
-    if isdir("training", "disp_occ_0") or isdir("training", "disp_noc_0"):
-        found.append("kitti2015")
-    if isdir("training", "disp_occ") or isdir("training", "disp_noc"):
-        found.append("kitti2012")
-    if re.fullmatch(r"training[QHF]", base) or any(
-            tree.isfile(tree.join(root, n, "disp0.pfm")) for n in names):
-        found.append("middlebury")
-    if base == "two_view_training_gt" or isdir("two_view_training_gt"):
-        found.append("eth3d")
-    if len(found) != 1:
-        what = "none of them" if not found else " and ".join(found)
-        raise DatasetLayoutError(
-            f"cannot tell the dataset layout of {root} (it looks like {what}); pass "
-            f"--dataset, one of {', '.join(DATASETS)}")
-    return found[0]
+from gtcompile.datasets import detect_dataset, detect_with_tree as _detect  # noqa: E402,F401  (_detect: alias for other branches; removed after merge)
 
 
 def _utc_now() -> str:

@@ -651,3 +651,79 @@ def test_samples_are_frozen_hashable_and_picklable(sceneflow):
     assert len(set(samples)) == len(samples)
     with pytest.raises(dataclasses.FrozenInstanceError):
         samples[0].key = "x"
+
+
+# ------------------------------------------------------------------------- detection
+# Each row: the entries of a ROOT (a trailing "/" is a folder, else an empty file), the
+# name of ROOT's folder, and the layout detect_dataset must name, or None when it must
+# refuse. Written from the rules its docstring states, not from the layouts' code.
+DETECT_CASES = [
+    (["FlyingThings3D/"], "root", "sceneflow"),
+    (["flyingthings3d/", "Driving/"], "root", "sceneflow"),  # any case, several parts
+    (["disparity/"], "Monkaa", "sceneflow"),  # ROOT is one part
+    (["disparity/"], "driving", "sceneflow"),
+    (["frames_cleanpass/"], "Monkaa", None),  # a part without disparity/
+    (["Driving"], "root", None),  # a file named like a part
+    ([".FlyingThings3D/"], "root", None),  # hidden
+    (["training/disp_occ_0/"], "root", "kitti2015"),
+    (["training/disp_noc_0/"], "root", "kitti2015"),
+    (["training/disp_occ/"], "root", "kitti2012"),
+    (["training/disp_noc/"], "root", "kitti2012"),
+    (["training/image_2/"], "root", None),
+    (["training/disp_occ_0"], "root", None),  # a file, not a folder
+    ([], "trainingH", "middlebury"),
+    ([], "trainingQ", "middlebury"),
+    ([], "trainingX", None),
+    (["Adirondack/disp0.pfm"], "root", "middlebury"),
+    (["Adirondack/disp0.pfm/"], "root", None),  # a folder named disp0.pfm
+    (["Adirondack/disp0GT.pfm"], "root", None),  # MiddEval3 or ETH3D: not guessed
+    (["two_view_training_gt/"], "root", "eth3d"),
+    ([], "two_view_training_gt", "eth3d"),
+    (["two_view_training_gt"], "root", None),  # a file
+]
+
+
+@pytest.mark.parametrize("entries,base,want", DETECT_CASES)
+def test_detect_dataset_rules(tmp_path, entries, base, want):
+    from gtcompile.datasets import detect_dataset
+
+    root = tmp_path / base
+    root.mkdir()
+    for e in entries:
+        p = root / e.rstrip("/")
+        p.parent.mkdir(parents=True, exist_ok=True)
+        if e.endswith("/"):
+            p.mkdir()
+        else:
+            p.write_bytes(b"")
+    if want is not None:
+        assert detect_dataset(root) == want
+        assert detect_dataset(str(root) + "/") == want
+    else:
+        with pytest.raises(DatasetLayoutError, match=r"looks like none of them\); pass "
+                                                     r"--dataset, one of sceneflow, "
+                                                     r"kitti2015, kitti2012, middlebury, "
+                                                     r"eth3d, list, glob$"):
+            detect_dataset(root)
+
+
+def test_detect_dataset_names_every_layout_it_matches(tmp_path):
+    from gtcompile.datasets import detect_dataset
+
+    (tmp_path / "FlyingThings3D").mkdir()
+    (tmp_path / "training" / "disp_occ").mkdir(parents=True)
+    (tmp_path / "two_view_training_gt").mkdir()
+    with pytest.raises(DatasetLayoutError, match=r"it looks like sceneflow and kitti2012 "
+                                                 r"and eth3d\)"):
+        detect_dataset(tmp_path)
+
+
+def test_detect_dataset_documents_every_detected_layout():
+    from gtcompile.datasets import detect_dataset
+
+    doc = detect_dataset.__doc__
+    rows = [line.split()[0] for line in doc.splitlines()
+            if line.startswith("    ") and line[4:5].isalpha() and line[16:18] == "  "]
+    assert rows == ["sceneflow", "kitti2015", "kitti2012", "middlebury", "eth3d"]
+    assert [n for n, lay in LAYOUTS.items() if lay.detected_by] == rows
+    assert "``FlyingThings3D/``, ``Driving/`` or ``Monkaa/`` (any case), or ROOT" in doc

@@ -33,7 +33,8 @@ from gtcompile.datasets.registry import (  # noqa: F401  (fills LAYOUTS; the cla
     SceneFlowLayout)
 from gtcompile.datasets.tree import (  # noqa: F401
     LOCAL, LocalTree, RemoteTree, Tree, join, open_tree, split_root)
-from gtcompile.datasets.discovery import discover, discover_with_tree, load_disparity
+from gtcompile.datasets.discovery import (detect_dataset, detect_with_tree, discover,
+                                         discover_with_tree, load_disparity)
 
 __all__ = [
     "discover",
@@ -46,6 +47,8 @@ __all__ = [
     "VIEWS",
     "open_tree",
     "discover_with_tree",
+    "detect_dataset",
+    "detect_with_tree",
 ]
 
 # alias for other branches; removed after merge

@@ -1,5 +1,6 @@
 """Discovery over the registry: :func:`discover` (and :func:`discover_with_tree`, which
-also returns the tree it walked) and :func:`load_disparity`."""
+also returns the tree it walked), :func:`detect_dataset` (and :func:`detect_with_tree`)
+and :func:`load_disparity`."""
 from __future__ import annotations
 
 import os
@@ -7,9 +8,11 @@ from typing import Iterable
 
 import numpy as np
 
-from gtcompile.datasets.layout import KITTI_GT, LAYOUTS, SPLITS, VIEWS, Options, Sample
+from gtcompile.datasets.layout import KITTI_GT, SPLITS, VIEWS, Options, Sample
+from gtcompile.datasets.registry import LAYOUTS
 from gtcompile.datasets.tree import open_tree
 from gtcompile.errors import DatasetLayoutError, DatasetOptionError
+from gtcompile.locations import is_url
 
 
 # --------------------------------------------------------------------------- loading
@@ -195,3 +198,61 @@ def discover_with_tree(root, dataset: str = "sceneflow", *, split: str = "all",
     samples = layout.find(root_s, opts)
     samples.sort(key=lambda s: s.key)
     return samples, tree
+
+
+# --------------------------------------------------------------------------- detect
+
+
+def detect_dataset(root) -> str:
+    tree, where = open_tree(root)
+    return detect_with_tree(tree, where if tree.remote or is_url(root) else os.fspath(root))
+
+
+def _detection_table() -> str:
+    """The rows of :func:`detect_dataset`'s table, from each layout's ``detected_by``."""
+    rule = "    " + "=" * 12 + "  " + "=" * 69
+    rows = []
+    for name, lay in LAYOUTS.items():
+        lines = lay.detected_by.split("\n") if lay.detected_by else []
+        for i, line in enumerate(lines):
+            rows.append(f"    {name if i == 0 else '':<12}  {line}")
+    return "\n".join([rule, *rows, rule])
+
+
+detect_dataset.__doc__ = f"""Tell the dataset layout of ``root`` from its folders, when unambiguous.
+
+{_detection_table()}
+
+    Scene folders holding only ``disp0GT.pfm`` could be MiddEval3 or ETH3D: pass
+    ``dataset=`` there (and for ``list``/``glob``, which are never detected).
+    ``root`` may be a URL (the folders are listed through fsspec).
+
+    Raises
+    ------
+    DatasetLayoutError
+        ``root`` is missing, or matches none or several layouts.
+    """
+
+
+def detect_with_tree(tree, root: str) -> str:
+    """:func:`detect_dataset` over a discovery tree (local or remote): each layout of
+    :data:`LAYOUTS` says whether ROOT looks like it (:meth:`Layout.detects`)."""
+    if not tree.isdir(root):
+        raise DatasetLayoutError(f"dataset root {root} does not exist or is not a directory")
+    if tree.remote:
+        names = sorted(n for n, _k in tree.entries(root, lambda n: not n.startswith(".")))
+    else:
+        try:
+            names = sorted(e.name for e in os.scandir(root) if not e.name.startswith("."))
+        except OSError as e:
+            raise DatasetLayoutError(f"cannot list dataset root {root}: "
+                                     f"{e.strerror or e}") from None
+    base = tree.basename(root.rstrip("/") if tree.remote
+                         else os.path.normpath(os.path.abspath(root)))
+    found = [name for name, lay in LAYOUTS.items() if lay.detects(tree, root, names, base)]
+    if len(found) != 1:
+        what = "none of them" if not found else " and ".join(found)
+        raise DatasetLayoutError(
+            f"cannot tell the dataset layout of {root} (it looks like {what}); pass "
+            f"--dataset, one of {', '.join(LAYOUTS)}")
+    return found[0]

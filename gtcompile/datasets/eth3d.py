@@ -27,6 +27,11 @@ class Eth3dLayout(_SceneFolderLayout):
     gt_names = (("disp0GT.pfm", None),)
     expected = "scene folders with disp0GT.pfm (e.g. delivery_area_1l/disp0GT.pfm)"
     images = "im0.png and im1.png in the scene folder (or in two_view_training/<scene>/)"
+    detected_by = "ROOT is or holds ``two_view_training_gt/``"
+
+    def detects(self, tree, root, names, base):
+        return base == "two_view_training_gt" or tree.isdir(
+            tree.join(root, "two_view_training_gt"))
 
     def _scan_root(self, tree, root):
         dirs, _ = tree.listing(root)

@@ -16,6 +16,10 @@ class _KittiLayout(Layout):
     other_dirs: tuple[str, ...] = ()
     other_name = ""
 
+    def detects(self, tree, root, names, base):
+        return any(tree.isdir(tree.join(root, "training", self.gt_dirs[(kind, "left")]))
+                   for kind in ("occ", "noc"))
+
     def find(self, root, opts):
         tree = opts.tree
         root_path = tree.path(root)
@@ -103,6 +107,7 @@ class Kitti2015Layout(_KittiLayout):
     images = "training/image_2/ and training/image_3/, same file name"
     no_flip_reason = ("disp_occ_1/ holds the disparity of the second frame (t+1), not the "
                       "right view's")
+    detected_by = "``training/disp_occ_0/`` or ``training/disp_noc_0/``"
 
 
 class Kitti2012Layout(_KittiLayout):
@@ -132,3 +137,4 @@ class Kitti2012Layout(_KittiLayout):
     other_dirs = ("disp_occ_0", "disp_noc_0", "image_2")
     other_name = "KITTI 2015"
     images = "training/colored_0/ and training/colored_1/, same file name"
+    detected_by = "``training/disp_occ/`` or ``training/disp_noc/``"

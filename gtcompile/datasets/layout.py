@@ -198,6 +198,10 @@ class Layout:
         Empty when its ``"right"`` view is the right camera's ground truth at the same
         instant, so swapping the views (a horizontal flip) gives a valid stereo pair;
         else why not, as quoted in error messages.
+    detected_by : str
+        What :func:`~gtcompile.datasets.detect_dataset` recognises it by (its row
+        of that function's table; lines after the first continue the row), or empty
+        for a layout that is never detected (it must then be named).
     """
 
     name = ""
@@ -211,9 +215,18 @@ class Layout:
     images = ""
     has_images = True
     no_flip_reason = ""
+    detected_by = ""
 
     def find(self, root: str, opts: Options) -> list[Sample]:  # pragma: no cover
         raise NotImplementedError
+
+    def detects(self, tree, root: str, names: list[str], base: str) -> bool:
+        """Whether ROOT looks like this layout (what :attr:`detected_by` says).
+
+        ``names`` are the non-hidden entries directly in ROOT, sorted; ``base`` is
+        ROOT's folder name. Only looks at folder and file names, never reads a file.
+        """
+        return False
 
     def __repr__(self) -> str:
         return f"<{type(self).__name__} {self.name!r}: {self.summary}>"

@@ -34,6 +34,12 @@ class MiddleburyLayout(_SceneFolderLayout):
     gt_names = (("disp0.pfm", "disp1.pfm"), ("disp0GT.pfm", "disp1GT.pfm"))
     expected = "scene folders with disp0.pfm or disp0GT.pfm (e.g. Adirondack-perfect/disp0.pfm)"
     images = "im0.png and im1.png in the scene folder"
+    detected_by = ("ROOT is ``trainingQ``/``trainingH``/``trainingF`` (MiddEval3), or its\n"
+                   "scene folders hold ``disp0.pfm`` (2014 scenes)")
+
+    def detects(self, tree, root, names, base):
+        return bool(re.fullmatch(r"training[QHF]", base)) or any(
+            tree.isfile(tree.join(root, n, "disp0.pfm")) for n in names)
 
     def _hint(self, tree, root, dirs):
         res = [d for d in dirs if re.fullmatch(r"training[FQH]", d)]

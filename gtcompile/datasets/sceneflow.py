@@ -58,6 +58,13 @@ class SceneFlowLayout(Layout):
     absolute_values = True
     expected = "FlyingThings3D/, Driving/ or Monkaa/ with disparity/**/{views}/*.pfm"
     images = "frames_cleanpass/ or frames_finalpass/ mirroring disparity/ with .png"
+    detected_by = ("``FlyingThings3D/``, ``Driving/`` or ``Monkaa/`` (any case), or ROOT\n"
+                   "is one of them and holds ``disparity/``")
+
+    def detects(self, tree, root, names, base):
+        return any(n.lower() in _SCENEFLOW_PARTS and tree.isdir(tree.join(root, n))
+                   for n in names) or (base.lower() in _SCENEFLOW_PARTS
+                                       and tree.isdir(tree.join(root, "disparity")))
 
     def _parts(self, tree, root: str, views_glob: str) -> list[tuple[tuple[str, ...], str]]:
         dirs, _ = tree.listing(root)
