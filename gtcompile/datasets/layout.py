@@ -4,10 +4,8 @@ of one discovery and the registry :data:`LAYOUTS` (filled by
 from __future__ import annotations
 
 import dataclasses
-import posixpath
 from pathlib import Path
 
-from gtcompile.datasets.tree import join
 from gtcompile.errors import DatasetOptionError
 from gtcompile.sources import source_stamp
 
@@ -102,18 +100,7 @@ class Sample:
         """
         if pass_ not in PASSES:
             raise DatasetOptionError(f"pass_ must be one of {PASSES}, got {pass_!r}")
-        if self.dataset == "sceneflow":
-            left, right = _sceneflow_images(self, pass_)
-        else:
-            if pass_ != "clean":
-                raise DatasetOptionError(
-                    f"pass_={pass_!r} applies to sceneflow only; {self.dataset} has one "
-                    f"set of images (use pass_='clean')")
-            left, right = self.left_image, self.right_image
-            if left is None or right is None:
-                raise FileNotFoundError(
-                    f"no left/right images known for {self.key} ({self.dataset}): "
-                    f"{_layout_images_hint(self.dataset)}")
+        left, right = LAYOUTS.get(self.dataset, _UNKNOWN).pair_images(self, pass_)
         for p in (left, right):
             if not _is_file(p):
                 raise FileNotFoundError(f"image {p} of {self.key} does not exist")
@@ -128,26 +115,6 @@ def _is_file(p) -> bool:
         except OSError:
             return False
     return Path(p).is_file()
-
-
-def _layout_images_hint(dataset: str) -> str:
-    layout = LAYOUTS.get(dataset)
-    return layout.images if layout is not None else "unknown layout"
-
-
-def _sceneflow_images(sample: Sample, pass_: str) -> tuple[Path, Path]:
-    parts = sample.key.split("/")
-    if sample.root is None or "disparity" not in parts:
-        raise FileNotFoundError(f"cannot derive the images of {sample.key}: not a "
-                                f"SceneFlow key (no disparity/ component) or no root")
-    i = parts.index("disparity")
-    name = posixpath.splitext(parts[-1])[0] + ".png"
-    if isinstance(sample.root, str):  # a root at a URL
-        base = join(sample.root, *parts[:i], f"frames_{pass_}pass", *parts[i + 1:-2])
-        return join(base, "left", name), join(base, "right", name)
-    base = sample.root.joinpath(*parts[:i], f"frames_{pass_}pass", *parts[i + 1:-2])
-    return base / "left" / name, base / "right" / name
-
 
 
 # --------------------------------------------------------------------------- layouts
@@ -198,6 +165,9 @@ class Layout:
         Empty when its ``"right"`` view is the right camera's ground truth at the same
         instant, so swapping the views (a horizontal flip) gives a valid stereo pair;
         else why not, as quoted in error messages.
+    passes : tuple of str
+        The values of ``pass_`` that :meth:`Sample.image_paths` takes for its samples
+        (render passes; one set of images is ``("clean",)``).
     detected_by : str
         What :func:`~gtcompile.datasets.detect_dataset` recognises it by (its row
         of that function's table; lines after the first continue the row), or empty
@@ -215,6 +185,7 @@ class Layout:
     images = ""
     has_images = True
     no_flip_reason = ""
+    passes: tuple[str, ...] = ("clean",)
     detected_by = ""
 
     def find(self, root: str, opts: Options) -> list[Sample]:  # pragma: no cover
@@ -227,6 +198,23 @@ class Layout:
         ROOT's folder name. Only looks at folder and file names, never reads a file.
         """
         return False
+
+    def pair_images(self, sample: Sample, pass_: str) -> tuple:
+        """The ``(left, right)`` images of ``sample`` for the render pass ``pass_``
+        (one of :data:`PASSES`), not checked for existence (see
+        :meth:`Sample.image_paths`): by default the sample's own ``left_image`` and
+        ``right_image``, for ``pass_="clean"`` only."""
+        if pass_ not in self.passes:
+            users = [n for n, lay in LAYOUTS.items() if pass_ in lay.passes]
+            raise DatasetOptionError(
+                f"pass_={pass_!r} applies to {' / '.join(users)} only; {sample.dataset} "
+                f"has one set of images (use pass_='clean')")
+        left, right = sample.left_image, sample.right_image
+        if left is None or right is None:
+            raise FileNotFoundError(
+                f"no left/right images known for {sample.key} ({sample.dataset}): "
+                f"{self.images}")
+        return left, right
 
     def __repr__(self) -> str:
         return f"<{type(self).__name__} {self.name!r}: {self.summary}>"
@@ -259,3 +247,6 @@ def _subset_of(key: str) -> str:
 #: of :mod:`gtcompile.datasets.registry`, which fills it when :mod:`gtcompile.datasets`
 #: is imported (so that this module, which every layout imports, imports no layout).
 LAYOUTS: dict[str, Layout] = {}
+#: What :meth:`Sample.image_paths` asks for a sample of a dataset name not in LAYOUTS.
+_UNKNOWN = Layout()
+_UNKNOWN.images = "unknown layout"

@@ -1,15 +1,31 @@
 """The ``sceneflow`` layout: FlyingThings3D, Driving and Monkaa (PFM)."""
 from __future__ import annotations
 
+import posixpath
 from pathlib import Path
 
 from gtcompile.datasets.layout import VIEWS, Layout, Sample, _found
+from gtcompile.datasets.tree import join
 from gtcompile.errors import DatasetLayoutError
 
 
 _SCENEFLOW_PARTS = {"flyingthings3d": "FlyingThings3D", "driving": "Driving",
                     "monkaa": "Monkaa"}
 _FT3D_SPLITS = {"TRAIN": "train", "TEST": "test"}
+
+
+def _sceneflow_images(sample: Sample, pass_: str) -> tuple[Path, Path]:
+    parts = sample.key.split("/")
+    if sample.root is None or "disparity" not in parts:
+        raise FileNotFoundError(f"cannot derive the images of {sample.key}: not a "
+                                f"SceneFlow key (no disparity/ component) or no root")
+    i = parts.index("disparity")
+    name = posixpath.splitext(parts[-1])[0] + ".png"
+    if isinstance(sample.root, str):  # a root at a URL
+        base = join(sample.root, *parts[:i], f"frames_{pass_}pass", *parts[i + 1:-2])
+        return join(base, "left", name), join(base, "right", name)
+    base = sample.root.joinpath(*parts[:i], f"frames_{pass_}pass", *parts[i + 1:-2])
+    return base / "left" / name, base / "right" / name
 
 
 class SceneFlowLayout(Layout):
@@ -58,8 +74,12 @@ class SceneFlowLayout(Layout):
     absolute_values = True
     expected = "FlyingThings3D/, Driving/ or Monkaa/ with disparity/**/{views}/*.pfm"
     images = "frames_cleanpass/ or frames_finalpass/ mirroring disparity/ with .png"
+    passes = ("clean", "final")
     detected_by = ("``FlyingThings3D/``, ``Driving/`` or ``Monkaa/`` (any case), or ROOT\n"
                    "is one of them and holds ``disparity/``")
+
+    def pair_images(self, sample, pass_):
+        return _sceneflow_images(sample, pass_)
 
     def detects(self, tree, root, names, base):
         return any(n.lower() in _SCENEFLOW_PARTS and tree.isdir(tree.join(root, n))
