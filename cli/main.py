@@ -41,6 +41,25 @@ class DatasetChoice(click.Choice):
         return tuple(LAYOUTS)
 
 
+class DatasetOption(click.Option):
+    """``--dataset``, whose help names the layouts that are detected and those that
+    must be named, read from the registry when the help is shown (like
+    :class:`DatasetChoice`)."""
+
+    @property
+    def help(self) -> str:
+        from gtcompile.datasets import LAYOUTS
+
+        found = [n for n, lay in LAYOUTS.items() if lay.detected_by]
+        named = [n for n, lay in LAYOUTS.items() if not lay.detected_by]
+        return (f"Layout of ROOT. Default: detected from its folders when unambiguous "
+                f"({', '.join(found)}); {' and '.join(named)} must be named.")
+
+    @help.setter
+    def help(self, value) -> None:  # click.Option.__init__ sets it
+        pass
+
+
 class WindowType(click.ParamType):
     """``MxN`` with odd positive M and N, e.g. ``1x9`` -> ``(1, 9)``."""
 
@@ -421,10 +440,7 @@ def main():
               type=click.Path(path_type=str),
               help="Store to create or bring up to date (.h5/.hdf5: HDF5, else Zarr): a "
                    "path, or a URL for a Zarr store on object storage (s3://, gs://, ...).")
-@click.option("--dataset", type=DatasetChoice(), default=None,
-              help="Layout of ROOT. Default: detected from its folders when unambiguous "
-                   "(sceneflow, kitti2015, kitti2012, middlebury, eth3d); list and glob "
-                   "must be named.")
+@click.option("--dataset", cls=DatasetOption, type=DatasetChoice(), default=None)
 @_cluster_options
 @click.option("--split", type=click.Choice(["all", "train", "test"]), default="all",
               show_default=True,

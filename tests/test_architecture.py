@@ -105,6 +105,49 @@ def test_the_dataset_names_come_from_the_registry():
     assert DATASETS == tuple(LAYOUTS) == DatasetChoice().choices
 
 
+def docstrings(tree: ast.Module) -> set[int]:
+    """``id`` of every docstring node in ``tree``."""
+    out = set()
+    for node in ast.walk(tree):
+        if isinstance(node, (ast.Module, ast.ClassDef, ast.FunctionDef, ast.AsyncFunctionDef)):
+            body = node.body
+            if body and isinstance(body[0], ast.Expr) and isinstance(body[0].value, ast.Constant):
+                out.add(id(body[0].value))
+    return out
+
+
+def texts_naming_layouts(tree: ast.Module, names, at_least: int = 3) -> list[str]:
+    """The string constants (docstrings apart) that name ``at_least`` of ``names``
+    as words: a copy of the list of layouts."""
+    import re
+
+    skip = docstrings(tree)
+    out = []
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Constant) and isinstance(node.value, str) \
+                and id(node) not in skip:
+            words = set(re.findall(r"[a-z0-9]+", node.value))
+            if len(words & set(names)) >= at_least:
+                out.append(node.value)
+    return out
+
+
+def test_the_layout_list_check_sees_a_copy():
+    tree = ast.parse('"""sceneflow, kitti2015, eth3d (a docstring)"""\n'
+                     'HELP = "detected (sceneflow, kitti2015, kitti2012, middlebury)"\n')
+    assert texts_naming_layouts(tree, ["sceneflow", "kitti2015", "kitti2012",
+                                       "middlebury", "eth3d"]) == [
+        "detected (sceneflow, kitti2015, kitti2012, middlebury)"]
+
+
+def test_no_code_outside_the_registry_writes_the_list_of_layouts():
+    # messages and --help texts list the layouts from LAYOUTS, never from a copy
+    from gtcompile.datasets import LAYOUTS
+
+    where = {m: texts_naming_layouts(t, list(LAYOUTS)) for m, t in ALL.items()}
+    assert {m: t for m, t in where.items() if t} == {}
+
+
 def imports_of(tree: ast.Module) -> list[tuple[str, str | None]]:
     """``(module imported from, name or None)`` of every absolute import, lazy ones
     (inside functions) included. gtcompile uses no relative imports."""
