@@ -1,7 +1,7 @@
 """The 0.4 home of :mod:`gtcompile.sources` and of the dataset trees
 (:mod:`gtcompile.datasets.tree`)."""
 # alias for other branches; removed after merge
-from gtcompile.datasets.tree import RemoteTree, _basename, join, split_root  # noqa: F401
+from gtcompile.datasets.tree import RemoteTree, join, split_root  # noqa: F401
 from gtcompile.locations import is_url  # noqa: F401
 from gtcompile.sources import (  # noqa: F401
     EXTRAS, ETAG_FIELDS, HASH_ALGORITHM, HASH_ALGORITHMS, MTIME_FIELDS, fs_read_text,

@@ -194,10 +194,11 @@ def test_the_private_name_check_sees_private_imports():
 PUBLIC_ONLY = sorted(m for m in ALL if m.startswith(("gtcompile_cli", "gtcompile.params",
                                                       "gtcompile.locations",
                                                       "gtcompile.targets",
-                                                      "gtcompile.report")))
-#: gtcompile._fs is the one private module the inspection commands still use: the
-#: dataset tree interface it holds is to move into the datasets/ package (#13).
-INSPECT_ALLOWED = {"gtcompile._fs"}
+                                                      "gtcompile.report",
+                                                      "gtcompile.inspect",
+                                                      "gtcompile.datasets",
+                                                      "gtcompile.sources",
+                                                      "gtcompile.io")))
 
 
 @pytest.mark.parametrize("module", PUBLIC_ONLY)
@@ -205,9 +206,9 @@ def test_these_modules_import_no_private_name_of_another_package(module):
     assert private_uses(ALL[module], module) == []
 
 
-@pytest.mark.parametrize("module", sorted(m for m in ALL if m.startswith("gtcompile.inspect")))
-def test_the_inspect_package_imports_no_private_name_but_the_tree_module(module):
-    assert set(private_uses(ALL[module], module)) <= INSPECT_ALLOWED
+def test_the_public_only_list_holds_the_datasets_package():
+    assert {"gtcompile.datasets", "gtcompile.datasets.tree", "gtcompile.sources",
+            "gtcompile.inspect.verify"} <= set(PUBLIC_ONLY)
 
 
 def test_params_and_locations_are_leaves():
@@ -280,5 +281,97 @@ def test_the_new_homes_are_in_no_import_cycle():
     new = {m for m in ALL if m.startswith(("gtcompile.params", "gtcompile.locations",
                                            "gtcompile.targets", "gtcompile.inspect",
                                            "gtcompile.report", "gtcompile.table",
-                                           "gtcompile.datasets"))}
+                                           "gtcompile.datasets", "gtcompile.sources",
+                                           "gtcompile.io", "gtcompile.export"))}
     assert new and not (new & in_cycle)
+
+
+# ------------------------------------------------------------------ dataset layouts
+#: The files of gtcompile/datasets/ that hold no layout: the package, what every
+#: layout shares, the registry, discovery and detection, the trees, and the base of
+#: the scene-folder layouts.
+DATASET_INFRASTRUCTURE = {"gtcompile.datasets", "gtcompile.datasets.layout",
+                          "gtcompile.datasets.registry", "gtcompile.datasets.discovery",
+                          "gtcompile.datasets.tree", "gtcompile.datasets.scenes"}
+LAYOUT_FILES = {m for m in ALL if m.startswith("gtcompile.datasets.")} - DATASET_INFRASTRUCTURE
+
+
+def test_each_layout_has_its_own_file_named_after_it():
+    from gtcompile.datasets import LAYOUTS
+
+    homes: dict[str, list[str]] = {}
+    for name, lay in LAYOUTS.items():
+        mod = type(lay).__module__
+        stem = mod.rsplit(".", 1)[-1]
+        assert mod in LAYOUT_FILES, (name, mod)
+        assert name.startswith(stem) or stem.startswith(name), (name, mod)
+        homes.setdefault(mod, []).append(name)
+    assert set(homes) == LAYOUT_FILES  # no file of the package is left over
+    # one file per layout; KITTI 2015 and 2012 share theirs
+    assert {m: n for m, n in homes.items() if len(n) > 1} == {
+        "gtcompile.datasets.kitti": ["kitti2015", "kitti2012"]}
+
+
+def test_adding_a_layout_touches_its_file_and_the_registry():
+    # only the registry imports a layout's file, so nothing else has to learn of it
+    importers = {m for m, deps in import_graph().items() if deps & LAYOUT_FILES}
+    assert LAYOUT_FILES and importers == {"gtcompile.datasets.registry"}
+
+
+def layout_name_tests(tree: ast.Module, names) -> list[str]:
+    """Layout names compared with something (``x == "glob"``, ``x in ("list", ...)``)."""
+    out = []
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Compare):
+            for side in (node.left, *node.comparators):
+                elts = side.elts if isinstance(side, (ast.Tuple, ast.List, ast.Set)) else [side]
+                out += [e.value for e in elts
+                        if isinstance(e, ast.Constant) and e.value in names]
+    return out
+
+
+def test_the_layout_name_check_sees_a_test_by_name():
+    tree = ast.parse('if s.dataset == "sceneflow" or d in ("glob", "x"):\n    pass\n')
+    assert layout_name_tests(tree, {"sceneflow", "glob", "list"}) == ["sceneflow", "glob"]
+
+
+def test_no_code_asks_for_a_layout_by_name_outside_its_own_file():
+    # what differs between layouts is a layout attribute or method (has_images,
+    # no_flip_reason, passes, detects, ...), never a test of the dataset's name
+    from gtcompile.datasets import LAYOUTS
+
+    bad = {}
+    for m, tree in ALL.items():
+        own = {n for n, lay in LAYOUTS.items() if type(lay).__module__ == m}
+        found = set(layout_name_tests(tree, set(LAYOUTS))) - own
+        if found:
+            bad[m] = sorted(found)
+    assert bad == {}
+
+
+def tree_members() -> set[str]:
+    from gtcompile.datasets.tree import Tree
+
+    return {n for n in vars(Tree) if not n.startswith("_")} | set(Tree.__annotations__)
+
+
+def test_both_trees_implement_the_tree_interface():
+    from gtcompile.datasets.tree import LocalTree, RemoteTree
+
+    members = tree_members()
+    assert {"listing", "walk", "stamp", "read_text", "remote"} <= members
+    for cls in (LocalTree, RemoteTree):
+        assert sorted(n for n in members if not hasattr(cls, n)) == [], cls
+
+
+def test_the_layouts_ask_the_tree_only_what_its_interface_declares():
+    used = set()
+    for m in LAYOUT_FILES | DATASET_INFRASTRUCTURE - {"gtcompile.datasets.tree"}:
+        for node in ast.walk(ALL[m]):
+            if isinstance(node, ast.Attribute):
+                v = node.value
+                if (isinstance(v, ast.Name) and v.id == "tree") or (
+                        isinstance(v, ast.Attribute) and v.attr == "tree"):
+                    used.add(node.attr)
+    assert {"listing", "walk", "join"} <= used
+    assert used <= tree_members()
