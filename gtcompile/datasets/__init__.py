@@ -22,6 +22,13 @@ ignored, and nothing is guessed: a ROOT that does not match raises
 found, and an option the layout cannot honour raises :class:`DatasetOptionError`.
 The trees of all layouts are in ``docs/datasets.md`` and in each layout's docstring
 (``help(LAYOUTS["kitti2015"])``).
+
+The package: :mod:`~gtcompile.datasets.layout` (``Sample``, the ``Layout`` base,
+``LAYOUTS``), one module per layout (``sceneflow``, ``kitti``, ``middlebury``,
+``eth3d``, ``listfile``, ``glob``), :mod:`~gtcompile.datasets.registry` (the list of
+layouts), :mod:`~gtcompile.datasets.discovery` (``discover``, ``detect_dataset``,
+``load_disparity``) and :mod:`~gtcompile.datasets.tree` (the ``Tree`` interface, the
+local and fsspec trees, ``open_tree``).
 """
 from __future__ import annotations
 
