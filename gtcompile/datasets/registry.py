@@ -1,9 +1,9 @@
 """The registry: every dataset layout, in the order :data:`LAYOUTS` lists them.
 
 A new layout is one file of this package (a :class:`~gtcompile.datasets.layout.Layout`
-subclass with its docstring tree, attributes, discovery and detection) and one line
-here. :data:`LAYOUTS` (and so ``--dataset``'s choice, ``build.DATASETS`` and
-detection) follow by themselves.
+subclass with its docstring tree, attributes, discovery and detection), and here
+its import and one entry in the list. :data:`LAYOUTS` (and so ``--dataset``'s
+choice and help, ``build.DATASETS`` and detection) follow by themselves.
 """
 from __future__ import annotations
 
