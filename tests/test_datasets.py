@@ -11,8 +11,9 @@ import pytest
 from hypothesis import HealthCheck, given, settings, strategies as st
 
 from gtcompile import io as gio
-from gtcompile.datasets import (LAYOUTS, _LOCAL, DatasetOptionError, Sample, _glob_match,
-                                discover, load_disparity)
+from gtcompile.datasets import LAYOUTS, DatasetOptionError, Sample, discover, load_disparity
+from gtcompile.datasets.glob import _glob_match
+from gtcompile.datasets.tree import LOCAL
 from gtcompile.errors import DatasetLayoutError, DisparityReadError, GtcompileError
 
 from fake_trees import (make_eth3d, make_kitti2012, make_kitti2015, make_middlebury,
@@ -526,7 +527,7 @@ def test_glob_layout(sceneflow):
 def test_glob_matches_pathlib(sceneflow, pattern):
     want = sorted(p.relative_to(sceneflow.root).as_posix()
                   for p in sceneflow.root.glob(pattern) if p.is_file())
-    got = ["/".join(parts) for parts in _glob_match(_LOCAL, str(sceneflow.root), pattern)]
+    got = ["/".join(parts) for parts in _glob_match(LOCAL, str(sceneflow.root), pattern)]
     assert got == want
 
 
@@ -650,3 +651,108 @@ def test_samples_are_frozen_hashable_and_picklable(sceneflow):
     assert len(set(samples)) == len(samples)
     with pytest.raises(dataclasses.FrozenInstanceError):
         samples[0].key = "x"
+
+
+# ------------------------------------------------------------------------- detection
+# Each row: the entries of a ROOT (a trailing "/" is a folder, else an empty file), the
+# name of ROOT's folder, and the layout detect_dataset must name, or None when it must
+# refuse. Written from the rules its docstring states, not from the layouts' code.
+DETECT_CASES = [
+    (["FlyingThings3D/"], "root", "sceneflow"),
+    (["flyingthings3d/", "Driving/"], "root", "sceneflow"),  # any case, several parts
+    (["disparity/"], "Monkaa", "sceneflow"),  # ROOT is one part
+    (["disparity/"], "driving", "sceneflow"),
+    (["frames_cleanpass/"], "Monkaa", None),  # a part without disparity/
+    (["Driving"], "root", None),  # a file named like a part
+    ([".FlyingThings3D/"], "root", None),  # hidden
+    (["training/disp_occ_0/"], "root", "kitti2015"),
+    (["training/disp_noc_0/"], "root", "kitti2015"),
+    (["training/disp_occ/"], "root", "kitti2012"),
+    (["training/disp_noc/"], "root", "kitti2012"),
+    (["training/image_2/"], "root", None),
+    (["training/disp_occ_0"], "root", None),  # a file, not a folder
+    ([], "trainingH", "middlebury"),
+    ([], "trainingQ", "middlebury"),
+    ([], "trainingX", None),
+    (["Adirondack/disp0.pfm"], "root", "middlebury"),
+    (["Adirondack/disp0.pfm/"], "root", None),  # a folder named disp0.pfm
+    (["Adirondack/disp0GT.pfm"], "root", None),  # MiddEval3 or ETH3D: not guessed
+    (["two_view_training_gt/"], "root", "eth3d"),
+    ([], "two_view_training_gt", "eth3d"),
+    (["two_view_training_gt"], "root", None),  # a file
+]
+
+
+@pytest.mark.parametrize("entries,base,want", DETECT_CASES)
+def test_detect_dataset_rules(tmp_path, entries, base, want):
+    from gtcompile.datasets import detect_dataset
+
+    root = tmp_path / base
+    root.mkdir()
+    for e in entries:
+        p = root / e.rstrip("/")
+        p.parent.mkdir(parents=True, exist_ok=True)
+        if e.endswith("/"):
+            p.mkdir()
+        else:
+            p.write_bytes(b"")
+    if want is not None:
+        assert detect_dataset(root) == want
+        assert detect_dataset(str(root) + "/") == want
+    else:
+        with pytest.raises(DatasetLayoutError, match=r"looks like none of them\); pass "
+                                                     r"--dataset, one of sceneflow, "
+                                                     r"kitti2015, kitti2012, middlebury, "
+                                                     r"eth3d, list, glob$"):
+            detect_dataset(root)
+
+
+def test_detect_dataset_names_every_layout_it_matches(tmp_path):
+    from gtcompile.datasets import detect_dataset
+
+    (tmp_path / "FlyingThings3D").mkdir()
+    (tmp_path / "training" / "disp_occ").mkdir(parents=True)
+    (tmp_path / "two_view_training_gt").mkdir()
+    with pytest.raises(DatasetLayoutError, match=r"it looks like sceneflow and kitti2012 "
+                                                 r"and eth3d\)"):
+        detect_dataset(tmp_path)
+
+
+def test_detect_dataset_documents_every_detected_layout():
+    from gtcompile.datasets import detect_dataset
+
+    doc = detect_dataset.__doc__
+    rows = [line.split()[0] for line in doc.splitlines()
+            if line.startswith("    ") and line[4:5].isalpha() and line[16:18] == "  "]
+    assert rows == ["sceneflow", "kitti2015", "kitti2012", "middlebury", "eth3d"]
+    assert [n for n, lay in LAYOUTS.items() if lay.detected_by] == rows
+    assert "``FlyingThings3D/``, ``Driving/`` or ``Monkaa/`` (any case), or ROOT" in doc
+
+
+def test_the_0_4_names_stay_importable():
+    # the package split kept every public name of datasets.py (and _fs.py's, for the
+    # branches still merging), and a Sample pickled by 0.4 names gtcompile.datasets.Sample
+    import pickle
+
+    import gtcompile.datasets as ds
+    from gtcompile.build import detect_dataset
+    from gtcompile import _fs, sources
+
+    for name in ("discover", "load_disparity", "Sample", "Layout", "LAYOUTS",
+                 "DatasetOptionError", "DatasetLayoutError", "GtcompileError", "SPLITS",
+                 "VIEWS", "KITTI_GT", "PASSES", "SceneFlowLayout", "Kitti2015Layout",
+                 "Kitti2012Layout", "MiddleburyLayout", "Eth3dLayout", "ListLayout",
+                 "GlobLayout", "_tree_for", "_discover"):
+        assert hasattr(ds, name), name
+    assert [type(lay).__name__ for lay in ds.LAYOUTS.values()] == [
+        "SceneFlowLayout", "Kitti2015Layout", "Kitti2012Layout", "MiddleburyLayout",
+        "Eth3dLayout", "ListLayout", "GlobLayout"]
+    assert detect_dataset is ds.detect_dataset
+    for name in _fs.__all__:
+        assert hasattr(_fs, name), name
+    assert _fs.source_stamp is sources.source_stamp and _fs.RemoteTree is ds.RemoteTree
+    s = Sample("a.pfm", "/r/a.pfm", "glob", "left", ".", None)
+    now = pickle.dumps(s, protocol=0)  # text opcodes: the class is named as "module\nname"
+    assert b"gtcompile.datasets.layout\nSample\n" in now
+    old = now.replace(b"gtcompile.datasets.layout\n", b"gtcompile.datasets\n")
+    assert pickle.loads(old) == s
