@@ -21,8 +21,7 @@ from gtcompile import io  # noqa: E402
 from gtcompile.errors import *  # noqa: E402,F401,F403
 from gtcompile.table import FORMAT_VERSION, ModeTable, TableParams  # noqa: E402
 from gtcompile.cluster import window_modes  # noqa: E402
-
-__version__ = "0.4.0"
+from gtcompile.version import __version__  # noqa: E402,F401
 
 __all__ = ["window_modes", "ModeTable", "TableParams", "FORMAT_VERSION", "io",
            "open_store", "build"]

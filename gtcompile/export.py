@@ -424,7 +424,8 @@ def export(store, out, *, sources, format: str = "zarr", overwrite: bool = False
     ExportInterrupted
         KeyboardInterrupt (Ctrl-C) during the export; completed samples stay.
     """
-    from gtcompile import __version__, _fs
+    from gtcompile import _fs
+    from gtcompile.version import __version__
     from gtcompile.store import open_store
 
     t0 = time.perf_counter()

@@ -66,9 +66,9 @@ def chunk_codec(kind: str) -> ChunkCodec:
 
 
 def _version() -> str:
-    import gtcompile
+    from gtcompile.version import __version__
 
-    return getattr(gtcompile, "__version__", "unknown")
+    return __version__
 
 
 def _dumps(manifest: dict) -> bytes:
