@@ -53,6 +53,7 @@ from typing import Any, Callable, Iterator, Sequence
 import numpy as np
 
 from gtcompile.datasets import LAYOUTS
+from gtcompile.disk import disk_usage  # noqa: F401 - the 0.4 import path
 from gtcompile.errors import BuildError, DatasetLayoutError, GtcompileError
 from gtcompile.locations import is_url, names_hdf5, store_format
 from gtcompile.progress import ProgressEvent, format_bytes, format_duration
@@ -224,35 +225,6 @@ def _sample_fields(sample) -> dict[str, Any]:
         else:
             out[name] = str(v)
     return out
-
-
-def disk_usage(path) -> int:
-    """Bytes a store takes on disk (a file's size, or a folder's files summed; for a
-    store at a URL, its objects summed)."""
-    if is_url(path):
-        from gtcompile.store._remote import RemoteZarrBackend
-
-        return RemoteZarrBackend(path).bytes_on_disk()
-    path = os.fspath(path)
-    if os.path.isfile(path):
-        return os.path.getsize(path)
-    total = 0
-    stack = [path]
-    while stack:
-        try:
-            it = os.scandir(stack.pop())
-        except OSError:
-            continue
-        with it:
-            for e in it:
-                try:
-                    if e.is_dir(follow_symlinks=False):
-                        stack.append(e.path)
-                    elif e.is_file(follow_symlinks=False):
-                        total += e.stat(follow_symlinks=False).st_size
-                except OSError:
-                    pass
-    return total
 
 
 # ------------------------------------------------------------------- one sample

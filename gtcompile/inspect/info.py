@@ -15,7 +15,7 @@ __all__ = ["store_info", "format_info"]
 
 def store_info(path) -> dict[str, Any]:
     """Parameters, counts, sizes, provenance summary and failures of a store."""
-    from gtcompile.build import disk_usage
+    from gtcompile.disk import disk_usage
 
     store = _open(path)
     try:
