@@ -108,7 +108,7 @@ class _NoClustering:
 @pytest.mark.parametrize("whole", [True, False], ids=["read-once", "streamed-hash"])
 def test_build_equals_oracle_and_records_provenance(sf, tmp_path, fmt, whole, monkeypatch):
     if not whole:  # sources above the read-once size are hashed in a separate pass
-        monkeypatch.setattr(gbuild, "_READ_WHOLE", 0)
+        monkeypatch.setattr(importlib.import_module("gtcompile.pipeline.sample"), "_READ_WHOLE", 0)
     store = tmp_path / f"s{SUFFIX[fmt]}"
     summary = _build(sf, store)
     expected = oracle_tables(sf.root)

@@ -1,0 +1,84 @@
+"""Where a build reads and writes: the store's location, the dataset root, and a
+source's path relative to it (as the provenance records them)."""
+from __future__ import annotations
+
+import os
+
+from gtcompile.errors import BuildError
+from gtcompile.locations import is_url, names_hdf5
+
+__all__ = ["store_location", "dataset_root"]
+
+
+def store_location(store) -> str:
+    """``store`` as :func:`gtcompile.open_store` takes it: a local path (``file://``
+    URLs become their path) or an fsspec URL (``s3://``, ``gs://``, ``memory://``,
+    ...). An HDF5 store at a URL is refused."""
+    if not is_url(store):
+        return os.fspath(store)
+    remote, where = _parse_location(store)
+    if remote and names_hdf5(where):
+        raise BuildError(_hdf5_url_message().format(url=where))
+    return os.fspath(where)
+
+
+def dataset_root(root) -> str:
+    """A dataset root as a build records it: the absolute local path (a ``file://``
+    URL becomes its path), or the URL (no trailing ``/``) of a root on a remote
+    fsspec file system (``s3://``, ``gs://``, ``memory://``, ...).
+
+    Raises
+    ------
+    DatasetLayoutError
+        fsspec, or the file system of the URL's protocol, is not installed (the
+        message names the extra, e.g. ``pip install 'gtcompile[s3]'``).
+    """
+    if not is_url(root):
+        return os.fspath(root)
+    from gtcompile._fs import split_root
+
+    _remote, where = split_root(root)
+    return where
+
+
+def _relpath(path, root) -> str:
+    path, root = os.fspath(path), os.fspath(root)
+    if is_url(root):  # a source at a URL is ROOT/<relative path>
+        base = root.rstrip("/") + "/"
+        return path[len(base):] if path.startswith(base) else path
+    return os.path.relpath(path, root).replace(os.sep, "/")
+
+
+def _root_text(root) -> str:
+    """A root as the provenance records it: absolute path, or the URL."""
+    root = os.fspath(root)
+    return root.rstrip("/") if is_url(root) else os.path.abspath(root)
+
+
+# ----------------------------------------------------------------------------------
+# The build's one door to the store's URL helpers, which gtcompile.store does not
+# export yet (another branch adds them).
+def _parse_location(store) -> tuple[bool, str]:
+    """``(remote, where)`` of a store location."""
+    # TODO(lead): use gtcompile.store.parse_location after merge
+    from gtcompile.store._remote import parse_location
+
+    return parse_location(store)
+
+
+def _hdf5_url_message() -> str:
+    """The refusal of an HDF5 store at a URL (``{url}`` to format)."""
+    # TODO(lead): use gtcompile.store.HDF5_URL_MESSAGE after merge
+    from gtcompile.store._remote import HDF5_URL_MESSAGE
+
+    return HDF5_URL_MESSAGE
+
+
+def _store_exists(store: str) -> bool:
+    if not is_url(store):
+        return os.path.exists(store)
+    # TODO(lead): use gtcompile.store.store_exists after merge
+    from gtcompile.store._remote import RemoteZarrBackend
+
+    b = RemoteZarrBackend(store)
+    return b.fs.exists(b.root)

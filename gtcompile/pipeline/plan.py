@@ -1,0 +1,196 @@
+"""A build's plan: which samples are new, changed, up to date or gone, found by
+comparing the sources with the store's provenance without clustering anything."""
+from __future__ import annotations
+
+import collections
+import dataclasses
+import os
+from typing import Any, Sequence
+
+from gtcompile.datasets import LAYOUTS
+from gtcompile.errors import BuildError, DatasetLayoutError
+from gtcompile.locations import store_format
+from gtcompile.pipeline.paths import _relpath, _store_exists, dataset_root, store_location
+from gtcompile.pipeline.summary import _params_text
+from gtcompile.table import TableParams
+
+__all__ = ["plan_build", "BuildPlan"]
+
+
+@dataclasses.dataclass
+class _Todo:
+    sample: Any
+    expect_hash: tuple | None  # (algorithm, hex) of changed samples whose old hash is known
+
+    @property
+    def expect_sha256(self) -> str | None:  # the 0.3 attribute
+        h = self.expect_hash
+        return h[1] if h is not None and h[0] == "sha256" else None
+    changed: bool
+
+
+@dataclasses.dataclass
+class BuildPlan:
+    """What a build would do (see :func:`plan_build`).
+
+    Attributes
+    ----------
+    new : list of Sample
+        Not in the store (or previously failed).
+    changed : list of Sample
+        In the store, but the source's relative path, size or mtime differ from the
+        provenance (content hash compared when built).
+    up_to_date : list of str
+        Keys whose source matches the provenance.
+    missing : list of str
+        Store keys whose recorded source file no longer exists.
+    params : TableParams
+    store_exists : bool
+    store_params : TableParams or None
+        The existing store's parameters.
+    other : int
+        Store samples outside this selection whose source still exists (another
+        split, view, ...): left alone, never pruned.
+    old_hash : dict
+        Stored content hash ``(algorithm, hex)`` of each changed sample (to skip
+        re-clustering a file that was only touched; a format 3.0 record is SHA-256).
+    sparse : bool
+        Some sample has sparse ground truth (KITTI).
+    """
+
+    root: str
+    store: str
+    format: str
+    dataset: str
+    params: TableParams
+    new: list = dataclasses.field(default_factory=list)
+    changed: list = dataclasses.field(default_factory=list)
+    up_to_date: list = dataclasses.field(default_factory=list)
+    missing: list = dataclasses.field(default_factory=list)
+    other: int = 0
+    store_exists: bool = False
+    store_params: TableParams | None = None
+    overwrite: bool = False
+    old_hash: dict = dataclasses.field(default_factory=dict, repr=False)
+    sparse: bool = False
+
+    @property
+    def todo(self) -> list[_Todo]:
+        out = [_Todo(s, None, False) for s in self.new]
+        out += [_Todo(s, self.old_hash.get(s.key), True) for s in self.changed]
+        out.sort(key=lambda t: t.sample.key)
+        return out
+
+
+def _close(obj) -> None:
+    close = getattr(obj, "close", None)
+    if callable(close):
+        close()
+
+
+def plan_build(root, store, *, dataset: str | None = None, params: TableParams | None = None,
+               split: str = "all", views: Sequence[str] = ("left",), kitti_gt: str = "occ",
+               list_file=None, column: int = 0, pattern: str | None = None,
+               format: str | None = None, overwrite: bool = False) -> BuildPlan:
+    """Compare the sources with the store without clustering anything.
+
+    Raises
+    ------
+    DatasetLayoutError
+        Missing root, unknown layout, or no sample found.
+    BuildError
+        The store exists with other parameters and ``overwrite`` is False.
+    """
+    from gtcompile._fs import recorded_hash, same_stamp
+    from gtcompile.datasets import _discover, _tree_for
+
+    params = params or TableParams()
+    root = dataset_root(root)
+    store = store_location(store)
+    tree, where = _tree_for(root)
+    if tree.remote:
+        root = where
+    if not tree.isdir(root):
+        raise DatasetLayoutError(f"dataset root {root!r} does not exist or is not a folder")
+    if dataset is None:
+        dataset = _detect(tree, root)
+    if dataset not in LAYOUTS:
+        raise ValueError(f"dataset must be one of {', '.join(LAYOUTS)}; got {dataset!r}")
+    fmt = store_format(store, format)
+    samples, tree = _discover(root, dataset, split=split, views=tuple(views),
+                              kitti_gt=kitti_gt, list_file=list_file, column=column,
+                              pattern=pattern, tree=tree)
+    if not samples:
+        raise DatasetLayoutError(f"no {dataset} sample found under {root!r}")
+    keys = [s.key for s in samples]
+    if len(set(keys)) != len(keys):
+        dup = sorted(k for k, c in collections.Counter(keys).items() if c > 1)
+        raise DatasetLayoutError(f"{root!r}: several sources map to the same key, e.g. {dup[0]!r}")
+    plan = BuildPlan(root=root, store=store, format=fmt, dataset=dataset, params=params,
+                     overwrite=overwrite)
+    plan.sparse = any(bool(getattr(s, "sparse", False)) for s in samples)
+    prov_all: dict = {}
+    if _store_exists(store):
+        from gtcompile.store import open_store
+        plan.store_exists = True
+        reader = open_store(store, mode="r")
+        try:
+            plan.store_params = reader.params
+            if reader.params != params and not overwrite:
+                raise BuildError(
+                    f"store {store!r} was built with other parameters (store: "
+                    f"{_params_text(reader.params)}; asked: {_params_text(params)}); pass "
+                    f"--overwrite to rebuild it from scratch, or build into another store")
+            if not overwrite:
+                prov_all = dict(reader.provenance_all())
+                for k in reader.keys():
+                    prov_all.setdefault(k, None)
+        finally:
+            _close(reader)
+    seen = set()
+    for s in samples:
+        seen.add(s.key)
+        p = prov_all.get(s.key)
+        if p is None:
+            plan.new.append(s)
+            continue
+        same_source = p.get("source") == _relpath(s.path, root)
+        if tree.remote:  # the stamp the listing gave (size, mtime, etag)
+            try:
+                same = same_stamp(p, tree.stamp(s.path))
+            except OSError:
+                plan.changed.append(s)  # process_sample reports the read error
+                continue
+        else:
+            try:
+                st = os.stat(s.path)
+            except OSError:
+                plan.changed.append(s)  # process_sample reports the read error
+                continue
+            same = p.get("size") == st.st_size and p.get("mtime_ns") == st.st_mtime_ns
+        if same_source and same:
+            plan.up_to_date.append(s.key)
+        else:
+            plan.changed.append(s)
+            rec = recorded_hash(p) if same_source else None
+            if rec is not None:
+                plan.old_hash[s.key] = rec
+    for k, p in prov_all.items():
+        if k in seen:
+            continue
+        src = (p or {}).get("source")
+        if src is None or not tree.exists(tree.join(root, src)):
+            plan.missing.append(k)
+        else:
+            plan.other += 1
+    plan.missing.sort()
+    return plan
+
+
+def _detect(tree, root: str) -> str:
+    """The layout of ``root`` when the build names none (``dataset=None``)."""
+    # TODO(lead): call the datasets package's detection after merge (the datasets
+    # branch moves it out of build.py); until then the pipeline reaches it there
+    from gtcompile.build import _detect as detect
+
+    return detect(tree, root)
