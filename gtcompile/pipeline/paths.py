@@ -35,6 +35,7 @@ def dataset_root(root) -> str:
     """
     if not is_url(root):
         return os.fspath(root)
+    # TODO(lead): gtcompile.sources after merge
     from gtcompile._fs import split_root
 
     _remote, where = split_root(root)

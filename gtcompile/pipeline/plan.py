@@ -101,7 +101,9 @@ def plan_build(root, store, *, dataset: str | None = None, params: TableParams |
     BuildError
         The store exists with other parameters and ``overwrite`` is False.
     """
+    # TODO(lead): gtcompile.sources after merge
     from gtcompile._fs import recorded_hash, same_stamp
+    # TODO(lead): open_tree, discover_with_tree after merge
     from gtcompile.datasets import _discover, _tree_for
 
     params = params or TableParams()

@@ -118,6 +118,7 @@ def process_sample(sample, params: TableParams, *, root=None, expect_hash=None,
     -------
     SampleResult
     """
+    # TODO(lead): gtcompile.sources after merge
     from gtcompile._fs import HASH_ALGORITHM, hash_bytes, open_regular, source_hash
 
     t0 = time.perf_counter()
@@ -127,6 +128,7 @@ def process_sample(sample, params: TableParams, *, root=None, expect_hash=None,
     data = None
     old = None  # the source hashed with the algorithm of an older record
     if is_url(path):  # a source at a URL: stamp, then one GET for hash and decoding
+        # TODO(lead): gtcompile.sources after merge
         from gtcompile._fs import read_source, source_stamp
         try:
             stamp = source_stamp(path)
@@ -232,6 +234,7 @@ def _sample_fields(sample) -> dict[str, Any]:
 def file_sha256(path) -> str:
     """Hex sha256 of a file's bytes (a local path, streamed; or a URL: the object is
     read)."""
+    # TODO(lead): gtcompile.sources after merge
     from gtcompile._fs import source_sha256
 
     return source_sha256(path)

@@ -1,0 +1,79 @@
+"""The steps of a build around its executor: plan and start the summary, then the
+end-of-build size, time and warnings (both executors)."""
+from __future__ import annotations
+
+import os
+import time
+
+from gtcompile.disk import disk_usage
+from gtcompile.errors import BuildError
+from gtcompile.pipeline.plan import BuildPlan, plan_build
+from gtcompile.pipeline.summary import BuildSummary
+from gtcompile.table import TableParams
+
+
+#: Share of otherwise-valid pixels dropped by ``max_disp`` above which a build warns.
+MAX_DISP_WARN_SHARE = 0.01
+
+
+def _plan_and_summary(root, store, params: TableParams, select: dict, *, overwrite: bool,
+                      prune: bool, dry_run: bool, warn, t_start: float,
+                      executor: str = "local") -> tuple[BuildPlan, BuildSummary, bool]:
+    """Plan, start the summary, warn about the plan. ``finished`` is True when there is
+    nothing to run (a dry run, or an up-to-date store): the summary is then complete.
+    Shared by the local and the Dask executor."""
+    plan = plan_build(root, store, params=params, overwrite=overwrite, **select)
+    summary = BuildSummary(store=plan.store, format=plan.format, dataset=plan.dataset,
+                           params=params, dry_run=dry_run, skipped=len(plan.up_to_date),
+                           missing=list(plan.missing), other=plan.other, executor=executor)
+    if plan.sparse and params.window[0] == 1:
+        warn(f"{plan.dataset} ground truth is sparse and the window has 1 row "
+             f"({params.window[0]}x{params.window[1]}): the paper uses 3x9 for sparse "
+             f"ground truth (--window 3x9)")
+    if plan.missing and not prune:
+        warn(f"{len(plan.missing)} store sample(s) have no source any more (e.g. "
+             f"{plan.missing[0]!r}); --prune removes them")
+    finished = False
+    if dry_run:
+        summary.plan = {"new": sorted(s.key for s in plan.new),
+                        "changed": sorted(s.key for s in plan.changed),
+                        "up_to_date": sorted(plan.up_to_date),
+                        "missing": list(plan.missing)}
+        finished = True
+    elif not plan.todo and not (prune and plan.missing) and not (
+            overwrite and plan.store_exists and plan.store_params != params):
+        finished = True
+    if finished:
+        summary.bytes_on_disk = disk_usage(plan.store) if plan.store_exists else 0
+        summary.elapsed = time.perf_counter() - t_start
+    return plan, summary, finished
+
+
+def _options(plan: BuildPlan, *, split, views, kitti_gt, pattern, list_file, column) -> dict:
+    """The discovery options recorded in every sample's provenance."""
+    return {"dataset": plan.dataset, "split": split, "views": list(views),
+            "kitti_gt": kitti_gt, "pattern": pattern,
+            "list_file": None if list_file is None else os.fspath(list_file),
+            "column": column}
+
+
+def _finish(summary: BuildSummary, params: TableParams, plan: BuildPlan, *, warn,
+            t_start: float, warnings_seen: list) -> None:
+    """Time, size and the end-of-build warnings (both executors)."""
+    summary.elapsed = time.perf_counter() - t_start
+    summary.bytes_on_disk = disk_usage(plan.store)
+    if summary.empty:
+        warn(f"{len(summary.empty)} map(s) have no valid pixel and were stored as empty "
+             f"tables: {', '.join(summary.empty[:5])}" + (" ..." if len(summary.empty) > 5 else ""))
+    if params.max_disp is not None and summary.over_max:
+        share = summary.over_max / (summary.valid_pixels + summary.over_max)
+        if share > MAX_DISP_WARN_SHARE:
+            warn(f"max_disp={params.max_disp:g} drops {100 * share:.1f}% of the otherwise "
+                 f"valid pixels (disparity >= {params.max_disp:g}); full-resolution "
+                 f"Middlebury/ETH3D need a larger --max-disp (or --max-disp none)")
+    summary.warnings = warnings_seen
+
+
+def _first_error(error: str, summary: BuildSummary) -> BuildError:
+    return BuildError(f"{error} (the {summary.clustered + summary.refreshed} samples built "
+                      f"before it are saved; --keep-going builds the rest)")
