@@ -48,7 +48,8 @@ from gtcompile.disk import disk_usage  # noqa: F401
 from gtcompile.errors import DatasetLayoutError
 from gtcompile.locations import is_url, store_format  # noqa: F401
 from gtcompile.pipeline.commit import save_and_release  # noqa: F401
-from gtcompile.pipeline.local import build, logger  # noqa: F401
+from gtcompile.pipeline.api import build  # noqa: F401
+from gtcompile.pipeline.local import logger  # noqa: F401
 from gtcompile.pipeline.options import build_params, default_workers  # noqa: F401
 from gtcompile.pipeline.paths import dataset_root, store_location  # noqa: F401
 from gtcompile.pipeline.plan import BuildPlan, plan_build  # noqa: F401

@@ -1,8 +1,72 @@
-"""The build pipeline (the package behind ``gtcompile.build`` and ``gtcompile build``)."""
+"""The build pipeline: a mode store from a dataset tree, parallel, resumable,
+idempotent, crash-safe. ``gtcompile.build(...)`` and ``gtcompile build`` run it.
+
+===================  ===========================================================
+``options.py``       :class:`BuildOptions`: ``build()``'s keywords in six groups
+``plan.py``          :func:`plan_build` -> :class:`BuildPlan` (new, changed, ...)
+``sample.py``        :func:`process_sample` -> :class:`SampleResult` (one sample)
+``commit.py``        :class:`Committer`: the per-result commit loop, written once
+``local.py``         the local executor (worker threads of this process)
+``dask.py``          the Dask executor (:func:`build_dask`; batches -> parts)
+``run.py``           the steps around either executor (plan, summary, warnings)
+``api.py``           :func:`build`, the public entry point, and :func:`run_build`
+``summary.py``       :class:`BuildSummary` (what ``gtcompile build`` prints)
+``paths.py``         store location, dataset root, sources relative to it
+===================  ===========================================================
+
+The executors only produce results (in plan order); the committer, in the calling
+process, is the store's only writer.
+
+In outline (the local executor):
+
+1. **Plan** (cheap, no clustering): discover the dataset's samples, ``os.stat`` every
+   source and compare ``(relative path, size, mtime_ns)`` with the store's
+   provenance (one :meth:`Store.provenance_all` call). Each sample is *new*,
+   *up to date*, or *changed*; store keys whose source file is gone are *missing*.
+   A complete store thus costs a directory walk and a stat per file to re-check;
+   numba is not even imported. A root at an fsspec URL (``s3://``, ``gs://``, ...)
+   is listed through fsspec instead, and its sources are compared by the size,
+   modification time and ETag/generation the listing reports (no request per file;
+   see ``docs/datasets.md``); each is then read with one GET, for hash and table.
+2. **Process** the new and changed samples with :func:`process_sample`, a pure
+   function of ``(sample, params)`` (so any executor can run it): it reads the
+   source once, hashes those bytes (XXH3-128, :data:`gtcompile._fs.HASH_ALGORITHM`),
+   and for a changed sample whose content hash equals the stored one (checked with
+   the stored record's algorithm: SHA-256 in format 3.0 stores) returns a
+   provenance refresh only; otherwise it loads the disparity, clusters
+   it with :func:`gtcompile.window_modes` and (in a build) encodes and compresses
+   the table for the store. Samples run on ``workers`` *threads* of the calling
+   process, each running numba's serial kernels (the kernels, file reads, hashing
+   and most of the encoding release the GIL), so there is no worker start-up, no
+   pickling and no second copy of numba; one worker runs each map's kernels on
+   numba's thread count of plain threads instead. Before the workers start, the
+   kernels the parameters need are compiled into numba's cache if it lacks them
+   (:func:`gtcompile._numba_setup.ensure_kernels`: once per machine, announced
+   through ``notify``). At most ``2 * workers + 2`` samples are in flight, and
+   results are written in plan (key) order.
+3. **Write**: the calling process is the store's only writer (on a thread of its
+   own, so committing overlaps the clustering; it only writes the compressed chunks
+   the workers made). It flushes (an atomic, durable commit) every
+   ``flush_interval`` seconds or ``flush_every`` samples, so a crash (even
+   ``kill -9``) loses at most the samples since the last flush and a rerun of the
+   same build resumes where it stopped. A broken source stops the build after the
+   samples before it are committed (``keep_going`` records it as a failure in the
+   store instead and goes on).
+
+Tables do not depend on the worker count or the thread count: the same inputs and
+parameters give the same tables (and checksums), however the build is run.
+"""
+from gtcompile.pipeline.api import build, run_build
+from gtcompile.pipeline.commit import Committer
+from gtcompile.pipeline.dask import build_dask
+from gtcompile.pipeline.options import (BuildOptions, Callbacks, CommitOptions, Execution,
+                                        Selection, StoreOptions, TableOptions)
 from gtcompile.pipeline.paths import dataset_root, store_location
 from gtcompile.pipeline.plan import BuildPlan, plan_build
 from gtcompile.pipeline.sample import SampleResult, file_sha256, process_sample
 from gtcompile.pipeline.summary import BuildSummary
 
-__all__ = ["plan_build", "BuildPlan", "process_sample", "SampleResult", "BuildSummary",
+__all__ = ["build", "build_dask", "run_build", "BuildOptions", "Selection", "TableOptions",
+           "StoreOptions", "CommitOptions", "Execution", "Callbacks", "plan_build",
+           "BuildPlan", "process_sample", "SampleResult", "Committer", "BuildSummary",
            "file_sha256", "store_location", "dataset_root"]

@@ -47,19 +47,21 @@ import uuid
 from typing import Callable, Sequence
 
 from gtcompile.errors import BuildError
-from gtcompile.pipeline.commit import _refresh, _store_oserror, save_and_release
-from gtcompile.pipeline.options import build_params, default_workers
-from gtcompile.pipeline.run import _finish, _first_error, _options, _plan_and_summary
+from gtcompile.pipeline.commit import Committer, _store_oserror
+from gtcompile.pipeline.options import (EXECUTORS, BuildOptions, Callbacks, CommitOptions,
+                                        Execution, Selection, StoreOptions, TableOptions,
+                                        default_workers)
+from gtcompile.pipeline.run import drive
 from gtcompile.pipeline.sample import process_sample
+from gtcompile.pipeline.summary import BuildSummary
 from gtcompile.progress import ProgressEvent
 from gtcompile.table import TableParams
 
-__all__ = ["build_dask", "BatchResult", "run_batch", "default_batch_size", "EXECUTORS"]
+__all__ = ["build_dask", "run_dask", "BatchResult", "run_batch", "default_batch_size",
+           "EXECUTORS"]
 
 logger = logging.getLogger("gtcompile.distributed")
 
-#: Values of ``executor`` that :func:`gtcompile.build.build` accepts.
-EXECUTORS = ("local", "dask")
 #: A batch (one task, one part) holds at most this many samples.
 MAX_BATCH = 256
 #: Batches per worker thread the default batch size aims at (load balance, retries).
@@ -184,7 +186,7 @@ def run_batch(batch: int, todo: Sequence, params: TableParams, *, root: str, sto
     ----------
     batch : int
         Index of the batch (names the part: ``<part_prefix>-<batch>-<random>``).
-    todo : sequence of gtcompile.build._Todo
+    todo : sequence of gtcompile.pipeline.plan._Todo
         The samples (with the stored hash of changed ones).
     params : TableParams
     root, store, format : str
@@ -399,65 +401,65 @@ def build_dask(root, store, *, scheduler=None, batch_size: int | None = None,
         repeatedly, or the store cannot be written from the workers). Everything
         committed before stays committed; rerun to resume.
     """
-    t_start = time.perf_counter()
-    params = build_params(window, eps, min_pts, max_disp, semantics)
-    if batch_size is not None and int(batch_size) < 1:
-        raise BuildError(f"batch_size must be >= 1, got {batch_size!r}")
-    if workers is not None and int(workers) < 1:
-        raise BuildError(f"workers must be >= 1, got {workers!r}")
-    warnings_seen: list[str] = []
+    return run_dask(BuildOptions(
+        root, store,
+        selection=Selection(dataset=dataset, split=split, views=views, kitti_gt=kitti_gt,
+                            list_file=list_file, column=column, pattern=pattern),
+        table=TableOptions(window=window, eps=eps, min_pts=min_pts, max_disp=max_disp,
+                           semantics=semantics),
+        output=StoreOptions(format=format, overwrite=overwrite, prune=prune, dry_run=dry_run),
+        commit=CommitOptions(keep_going=keep_going, flush_interval=flush_interval,
+                             flush_every=flush_every),
+        execution=Execution(executor="dask", workers=workers, scheduler=scheduler,
+                            batch_size=batch_size),
+        callbacks=Callbacks(progress=progress, warn=warn, notify=notify)))
 
-    def _warn(msg: str) -> None:
-        warnings_seen.append(msg)
-        (warn or logger.warning)(msg)
+
+def run_dask(opts: BuildOptions) -> BuildSummary:
+    """Build on a Dask cluster (``executor="dask"``; see :func:`build_dask`)."""
+    ex = opts.execution
+    t_start = time.perf_counter()
+    params = opts.table.params()
+    if ex.batch_size is not None and int(ex.batch_size) < 1:
+        raise BuildError(f"batch_size must be >= 1, got {ex.batch_size!r}")
+    if ex.workers is not None and int(ex.workers) < 1:
+        raise BuildError(f"workers must be >= 1, got {ex.workers!r}")
+    notify = opts.callbacks.notify
 
     def _note(msg: str) -> None:
         (notify or logger.info)(msg)
 
-    plan, summary, finished = _plan_and_summary(
-        root, store, params, dict(dataset=dataset, split=split, views=views,
-                                  kitti_gt=kitti_gt, list_file=list_file, column=column,
-                                  pattern=pattern, format=format),
-        overwrite=overwrite, prune=prune, dry_run=dry_run, warn=_warn, t_start=t_start,
-        executor="dask")
-    if finished:
-        return summary
-    todo = plan.todo
-    to_prune = list(plan.missing) if prune else []
+    def execute(plan, summary, options) -> str | None:
+        todo = plan.todo
+        to_prune = list(plan.missing) if opts.output.prune else []
 
-    from gtcompile.store import open_store
+        from gtcompile.store import open_store
 
-    options = _options(plan, split=split, views=views, kitti_gt=kitti_gt, pattern=pattern,
-                       list_file=list_file, column=column)
-    if todo and (scheduler is None or _is_local(scheduler)):
-        # the workers share this machine's kernel cache: compile into it once, here,
-        # before they start (each worker then loads, none compiles)
-        # TODO(lead): gtcompile.jit after merge
-        from gtcompile._numba_setup import ensure_kernels
+        if todo and (ex.scheduler is None or _is_local(ex.scheduler)):
+            # the workers share this machine's kernel cache: compile into it once, here,
+            # before they start (each worker then loads, none compiles)
+            # TODO(lead): gtcompile.jit after merge
+            from gtcompile._numba_setup import ensure_kernels
 
-        ensure_kernels(params, notify=_note)
-    session = _DaskSession(scheduler, workers=workers) if todo else None
-    try:
+            ensure_kernels(params, notify=_note)
+        session = _DaskSession(ex.scheduler, workers=ex.workers) if todo else None
         try:
-            writer = open_store(plan.store, mode="a", params=params, format=plan.format,
-                                overwrite=overwrite)
-        except OSError as e:
-            raise _store_oserror(e, plan.store) from None
-        try:
-            first_error = _run(session, writer, plan, todo, to_prune, params, summary,
-                               options, keep_going=keep_going, batch_size=batch_size,
-                               progress=progress, note=_note, flush_interval=flush_interval,
-                               flush_every=flush_every)
-        except OSError as e:
-            raise _store_oserror(e, plan.store) from None
-    finally:
-        if session is not None:
-            session.close()
-    _finish(summary, params, plan, warn=_warn, t_start=t_start,
-            warnings_seen=warnings_seen)
-    if first_error is not None:
-        raise _first_error(first_error, summary)
-    return summary
+            try:
+                writer = open_store(plan.store, mode="a", params=params, format=plan.format,
+                                    overwrite=opts.output.overwrite)
+            except OSError as e:
+                raise _store_oserror(e, plan.store) from None
+            try:
+                return _run(session, writer, plan, todo, to_prune, params, summary, options,
+                            commit=opts.commit, batch_size=ex.batch_size,
+                            progress=opts.callbacks.progress, note=_note)
+            except OSError as e:
+                raise _store_oserror(e, plan.store) from None
+        finally:
+            if session is not None:
+                session.close()
+
+    return drive(opts, params, t_start, execute, executor="dask", log=logger)
 
 
 def _task_error(e: BaseException, batch: list) -> BuildError:
@@ -472,128 +474,93 @@ def _task_error(e: BaseException, batch: list) -> BuildError:
                       f"already built are saved, rerun to resume")
 
 
-def _run(session, writer, plan, todo, to_prune, params, summary, options, *, keep_going,
-         batch_size, progress, note, flush_interval, flush_every) -> str | None:
-    """Submit the batches and commit their parts **in batch (key) order**, as a local
-    build writes its results in key order: a batch that completes early waits (its
-    part is written, not yet visible) until the ones before it are committed. So a
-    killed client loses only uncommitted parts, and a build stopped by a broken
-    source (without ``keep_going``) has committed exactly the samples before it,
-    whatever the cluster. Closes the writer (also on error, after committing what is
-    done). Returns the first broken source's error (without ``keep_going``)."""
+def _run(session, writer, plan, todo, to_prune, params, summary, options, *,
+         commit: CommitOptions, batch_size, progress, note) -> str | None:
+    """Submit the batches and hand their results to the :class:`Committer` **in batch
+    (key) order**, as a local build commits its results in key order: a batch that
+    completes early waits (its part is written, not yet visible) until the ones before
+    it are committed. So a killed client loses only uncommitted parts, and a build
+    stopped by a broken source (without ``keep_going``) has committed exactly the
+    samples before it, whatever the cluster. Closes the writer (also on error, after
+    committing what is done). Returns the first broken source's error (without
+    ``keep_going``)."""
     from distributed import as_completed
 
     from gtcompile.store import PartInfo
 
-    changed_keys = {s.key for s in plan.changed}
-    done = 0
-    pending = 0  # buffered failure/refresh records not yet committed
-    last_flush = time.monotonic()
-    t_proc = time.perf_counter()
     futures: list = []
-    first_error: str | None = None
-    task_error: BuildError | None = None
     clean = True  # every task this build started has finished
     # commit_part compacts small parts on the client; a distributed build sizes its
     # parts by batch instead (the client does not rewrite what the workers wrote,
     # unless the store ends up over its file budget: close(compact="auto"))
     writer.compact_small_parts = 0
+    committer = Committer(writer, plan, summary, commit, total=len(todo), progress=progress)
 
-    def commit(res: BatchResult) -> None:
-        nonlocal done, pending, last_flush, first_error
-        if res.part is not None:
-            writer.commit_part(PartInfo.from_dict(res.part))
-        for r in res.results:
-            done += 1
-            if r.error is not None:
-                summary.failed.append((r.key, r.error))
-                if keep_going:
-                    if r.key in changed_keys:  # its stored table is stale now
-                        writer.delete(r.key)
-                    writer.record_failure(r.key, r.error)
-                    pending += 1
-                elif first_error is None:
-                    first_error = r.error
-            elif r.refreshed:
-                _refresh(writer, r.key, r.provenance)
-                summary.refreshed += 1
-                pending += 1
+    def units():
+        """``(results, part)`` of each batch, in batch order, up to the first broken
+        source (without ``keep_going``) or the batch before a task that kept failing."""
+        nonlocal clean
+        if not todo:
+            return
+        task_error: BuildError | None = None
+        hosts, n_workers, n_threads = session.host_threads()
+        summary.workers = n_threads
+        size = int(batch_size) if batch_size else default_batch_size(len(todo), n_threads)
+        batches = _batches(todo, size)
+        dash = session.dashboard
+        summary.dashboard = dash
+        note(f"Dask: {n_workers} worker(s), {n_threads} thread(s); {len(todo)} sample(s) "
+             f"in {len(batches)} task(s) of up to {size}"
+             + (f"; dashboard {dash}" if dash else ""))
+        prefix = uuid.uuid4().hex[:12]
+        client = session.client
+        for i, b in enumerate(batches):
+            futures.append(client.submit(
+                run_batch, i, b, params, root=plan.root, store=plan.store,
+                format=plan.format, options=options, part_prefix=prefix,
+                host_threads=hosts, stop_at_error=not commit.keep_going,
+                key=f"gtcompile-batch-{i:05d}-{prefix}", retries=TASK_RETRIES,
+                pure=False, priority=-i))
+        index = {f.key: i for i, f in enumerate(futures)}
+        ready: dict[int, BatchResult] = {}
+        nxt = 0  # the next batch to commit
+        last = len(batches) - 1  # the last batch whose part may be committed
+        for fut in as_completed(futures):
+            i = index[fut.key]
+            if i > last:
+                continue  # behind a broken source or a failed task: not committed
+            try:
+                res: BatchResult = fut.result()
+            except Exception as e:  # noqa: BLE001 - a task that kept failing
+                task_error = _task_error(e, batches[i])
+                last = i - 1
             else:
-                summary.add_built(r, changed_keys)
-        now = time.monotonic()
-        if pending and (pending >= flush_every or now - last_flush >= flush_interval):
-            writer.flush()
-            pending, last_flush = 0, now
-        if progress is not None:
-            progress(ProgressEvent(done=done, total=len(todo), pixels=summary.pixels,
-                                   elapsed=time.perf_counter() - t_proc))
+                ready[i] = res
+                if not commit.keep_going and any(r.error is not None for r in res.results):
+                    last = i  # up to this batch (its part stops before the error)
+            if last < len(batches) - 1:
+                clean = False
+                _cancel(client, futures[last + 1:])
+            while nxt <= last and nxt in ready:
+                res = ready.pop(nxt)
+                yield res.results, (None if res.part is None else PartInfo.from_dict(res.part))
+                nxt += 1
+            if nxt > last:
+                break
+        if task_error is not None:
+            raise task_error
 
-    try:
-        if todo:
-            hosts, n_workers, n_threads = session.host_threads()
-            summary.workers = n_threads
-            size = int(batch_size) if batch_size else default_batch_size(len(todo), n_threads)
-            batches = _batches(todo, size)
-            dash = session.dashboard
-            summary.dashboard = dash
-            note(f"Dask: {n_workers} worker(s), {n_threads} thread(s); {len(todo)} sample(s) "
-                 f"in {len(batches)} task(s) of up to {size}"
-                 + (f"; dashboard {dash}" if dash else ""))
-            prefix = uuid.uuid4().hex[:12]
-            client = session.client
-            for i, b in enumerate(batches):
-                futures.append(client.submit(
-                    run_batch, i, b, params, root=plan.root, store=plan.store,
-                    format=plan.format, options=options, part_prefix=prefix,
-                    host_threads=hosts, stop_at_error=not keep_going,
-                    key=f"gtcompile-batch-{i:05d}-{prefix}", retries=TASK_RETRIES,
-                    pure=False, priority=-i))
-            index = {f.key: i for i, f in enumerate(futures)}
-            ready: dict[int, BatchResult] = {}
-            nxt = 0  # the next batch to commit
-            last = len(batches) - 1  # the last batch whose part may be committed
-            for fut in as_completed(futures):
-                i = index[fut.key]
-                if i > last:
-                    continue  # behind a broken source or a failed task: not committed
-                try:
-                    res: BatchResult = fut.result()
-                except Exception as e:  # noqa: BLE001 - a task that kept failing
-                    task_error = _task_error(e, batches[i])
-                    last = i - 1
-                else:
-                    ready[i] = res
-                    if not keep_going and any(r.error is not None for r in res.results):
-                        last = i  # up to this batch (its part stops before the error)
-                if last < len(batches) - 1:
-                    clean = False
-                    _cancel(client, futures[last + 1:])
-                while nxt <= last and nxt in ready:
-                    commit(ready.pop(nxt))
-                    nxt += 1
-                if nxt > last:
-                    break
-            if task_error is not None:
-                raise task_error
-        for k in to_prune:
-            writer.delete(k)
-            summary.pruned.append(k)
-        if to_prune:
-            summary.missing = [k for k in summary.missing if k not in set(to_prune)]
+    def before_close() -> None:
         writer.flush()
         if futures and clean:  # every task finished: no write_part is in flight any more
             writer.discard_orphans()  # uncommitted parts of dead attempts
         # (cancelled tasks may still be running: their parts are left to the next
         # writer's clean-up; a writer removes unreferenced parts when it opens)
-        writer.close(compact="auto")
-    except BaseException:
+
+    def on_abort() -> None:
         _cancel(session.client if session is not None else None, futures)
-        save_and_release(writer)
-        raise
-    if progress is not None:
-        progress(ProgressEvent(done=done, total=len(todo), pixels=summary.pixels,
-                               elapsed=time.perf_counter() - t_proc, final=True))
-    return first_error
+
+    return committer.run(units(), to_prune, before_close=before_close, on_abort=on_abort)
 
 
 def _cancel(client, futures) -> None:

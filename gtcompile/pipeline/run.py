@@ -2,14 +2,16 @@
 end-of-build size, time and warnings (both executors)."""
 from __future__ import annotations
 
-import os
 import time
 
 from gtcompile.disk import disk_usage
 from gtcompile.errors import BuildError
+from gtcompile.pipeline.options import BuildOptions
 from gtcompile.pipeline.plan import BuildPlan, plan_build
 from gtcompile.pipeline.summary import BuildSummary
 from gtcompile.table import TableParams
+
+__all__ = ["drive", "MAX_DISP_WARN_SHARE"]
 
 
 #: Share of otherwise-valid pixels dropped by ``max_disp`` above which a build warns.
@@ -49,14 +51,6 @@ def _plan_and_summary(root, store, params: TableParams, select: dict, *, overwri
     return plan, summary, finished
 
 
-def _options(plan: BuildPlan, *, split, views, kitti_gt, pattern, list_file, column) -> dict:
-    """The discovery options recorded in every sample's provenance."""
-    return {"dataset": plan.dataset, "split": split, "views": list(views),
-            "kitti_gt": kitti_gt, "pattern": pattern,
-            "list_file": None if list_file is None else os.fspath(list_file),
-            "column": column}
-
-
 def _finish(summary: BuildSummary, params: TableParams, plan: BuildPlan, *, warn,
             t_start: float, warnings_seen: list) -> None:
     """Time, size and the end-of-build warnings (both executors)."""
@@ -77,3 +71,39 @@ def _finish(summary: BuildSummary, params: TableParams, plan: BuildPlan, *, warn
 def _first_error(error: str, summary: BuildSummary) -> BuildError:
     return BuildError(f"{error} (the {summary.clustered + summary.refreshed} samples built "
                       f"before it are saved; --keep-going builds the rest)")
+
+
+class _Warnings:
+    """Passes each warning on (to ``warn``, else ``log.warning``) and keeps it for the
+    summary."""
+
+    def __init__(self, warn, log):
+        self.warn = warn
+        self.log = log
+        self.seen: list[str] = []
+
+    def __call__(self, msg: str) -> None:
+        self.seen.append(msg)
+        (self.warn or self.log.warning)(msg)
+
+
+def drive(opts: BuildOptions, params: TableParams, t_start: float, execute, *,
+          executor: str, log) -> BuildSummary:
+    """The build around an executor: plan and start the summary; unless that is all
+    (a dry run, an up-to-date store), ``execute(plan, summary, options)`` builds
+    (``options``: the discovery options to record) and returns the first broken
+    source's error or None; then the end-of-build size, time and warnings, and the
+    first error raised (its samples before it are committed)."""
+    warn = _Warnings(opts.callbacks.warn, log)
+    out = opts.output
+    plan, summary, finished = _plan_and_summary(
+        opts.root, opts.store, params, dict(opts.selection.discovery(), format=out.format),
+        overwrite=out.overwrite, prune=out.prune, dry_run=out.dry_run, warn=warn,
+        t_start=t_start, executor=executor)
+    if finished:
+        return summary
+    first_error = execute(plan, summary, opts.selection.recorded(plan.dataset))
+    _finish(summary, params, plan, warn=warn, t_start=t_start, warnings_seen=warn.seen)
+    if first_error is not None:
+        raise _first_error(first_error, summary)
+    return summary
