@@ -129,7 +129,8 @@ def private_uses(tree: ast.Module, module: str) -> list[str]:
         target = src.split(".") + ([name] if name else [])
         if target[:2] == own:
             continue
-        if any(p.startswith("_") for p in target[1:]):
+        if any(p.startswith("_") and not (p.startswith("__") and p.endswith("__"))
+               for p in target[1:]):  # a dunder (__version__) is public
             bad.append(".".join(target))
     return bad
 
@@ -141,6 +142,7 @@ def test_the_private_name_check_sees_private_imports():
                      "from gtcompile.store import open_store, _select_backend\n"
                      "from gtcompile.inspect._common import _open\n"
                      "import gtcompile.params\n"
+                     "from gtcompile.version import __version__\n"
                      "def f():\n    from gtcompile import _fs\n")
     assert private_uses(tree, "gtcompile.inspect.x") == [
         "gtcompile.store._keys.validate_key", "gtcompile.store._select_backend",
@@ -230,12 +232,88 @@ def test_the_cycle_finder_finds_a_cycle():
 
 
 def test_the_new_homes_are_in_no_import_cycle():
-    # (build <-> distributed, torch.loss <-> torch._ops and cluster <-> _numba_setup,
-    # where window_modes asks ensure_kernels to compile a cold cache in two processes,
-    # remain: #13's pipeline work, docs/architecture.md)
+    # (torch.loss <-> torch._ops and cluster <-> _numba_setup, where window_modes asks
+    # ensure_kernels to compile a cold cache in two processes, remain: #13's work,
+    # docs/architecture.md)
     in_cycle = set().union(*cycles(import_graph()))
     new = {m for m in ALL if m.startswith(("gtcompile.params", "gtcompile.locations",
                                            "gtcompile.targets", "gtcompile.inspect",
                                            "gtcompile.report", "gtcompile.table",
                                            "gtcompile.datasets"))}
     assert new and not (new & in_cycle)
+
+
+# ------------------------------------------------------------------ the build pipeline
+#: The build pipeline: gtcompile/pipeline/, the 0.4 import paths that re-export it,
+#: and the small modules it brought (disk usage, the version).
+PIPELINE = sorted(m for m in ALL if m.startswith(("gtcompile.pipeline", "gtcompile.build",
+                                                   "gtcompile.distributed", "gtcompile.disk",
+                                                   "gtcompile.version")))
+#: Private names the pipeline still uses because the branches that make them public
+#: are not merged yet (#13): gtcompile.sources, datasets.open_tree/discover_with_tree
+#: and detection, gtcompile.store's URL helpers, gtcompile.jit. Each is imported
+#: under a ``TODO(lead)`` comment; empty this tuple when the branches meet.
+PIPELINE_PENDING = ("gtcompile._fs.", "gtcompile.store._remote.",
+                    "gtcompile.datasets._tree_for", "gtcompile.datasets._discover",
+                    "gtcompile._numba_setup.ensure_kernels", "gtcompile.build._detect")
+#: Import edges that close a cycle until detection leaves build.py (the datasets
+#: branch moves it into datasets/): the plan reaches it in build.py meanwhile.
+PENDING_EDGES = {("gtcompile.pipeline.plan", "gtcompile.build")}
+
+
+def test_the_pipeline_walk_finds_its_modules():
+    assert {"gtcompile.pipeline", "gtcompile.pipeline.plan", "gtcompile.pipeline.sample",
+            "gtcompile.pipeline.commit", "gtcompile.pipeline.local", "gtcompile.pipeline.dask",
+            "gtcompile.pipeline.options", "gtcompile.build",
+            "gtcompile.distributed"} <= set(PIPELINE)
+
+
+@pytest.mark.parametrize("module", PIPELINE)
+def test_the_pipeline_imports_no_private_name_but_those_pending_a_merge(module):
+    assert [u for u in private_uses(ALL[module], module)
+            if not u.startswith(PIPELINE_PENDING)] == []
+
+
+@pytest.mark.parametrize("module", [m for m in PIPELINE if m.startswith("gtcompile.pipeline")])
+def test_each_pending_private_import_of_the_pipeline_is_marked(module):
+    # so the lead finds every one of them at the merge
+    path = LIBRARY / (module.replace(".", "/").removeprefix("gtcompile/") + ".py")
+    if not path.exists():
+        path = path.with_suffix("") / "__init__.py"
+    lines = path.read_text(encoding="utf-8").splitlines()
+    for node in ast.walk(ALL[module]):
+        if isinstance(node, ast.ImportFrom) and any(
+                f"{node.module}.{a.name}".startswith(PIPELINE_PENDING) for a in node.names):
+            before = "\n".join(lines[max(0, node.lineno - 4):node.lineno - 1])
+            assert "TODO(lead)" in before, f"{module}:{node.lineno}"
+
+
+def test_the_pipeline_is_in_no_import_cycle():
+    graph = import_graph()
+    for a, b in PENDING_EDGES:
+        assert b in graph[a], f"{a} -> {b} is gone: drop it from PENDING_EDGES"
+        graph[a].discard(b)
+    in_cycle = set().union(*cycles(graph))
+    # gtcompile, store and store._store closed the cycle through __version__ in 0.4
+    mods = set(PIPELINE) | {"gtcompile", "gtcompile.store", "gtcompile.store._store",
+                            "gtcompile.export", "gtcompile.inspect.info"}
+    assert not (mods & in_cycle)
+
+
+def test_the_dask_executor_reaches_no_private_helper_of_the_local_one():
+    # the six helpers distributed.py once took from build.py through importlib
+    dask = ALL["gtcompile.pipeline.dask"]
+    assert "importlib" not in {s for s, _ in imports_of(dask)}
+    assert not any(s in ("gtcompile.build", "gtcompile.pipeline.local")
+                   for s, _ in imports_of(dask))
+
+
+def test_one_commit_loop_serves_both_executors():
+    # the executors hand results to pipeline.commit.Committer; neither writes a sample
+    # or a failure to the store itself
+    writes = {"put", "put_encoded", "record_failure", "commit_part"}
+    for m in ("gtcompile.pipeline.local", "gtcompile.pipeline.dask"):
+        calls = {n.func.attr for n in ast.walk(ALL[m])
+                 if isinstance(n, ast.Call) and isinstance(n.func, ast.Attribute)}
+        assert not (calls & writes), m
+        assert "Committer" in {name for _, name in imports_of(ALL[m])}
