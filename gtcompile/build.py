@@ -1,43 +1,11 @@
-"""Build a mode store from a dataset tree: parallel, resumable, idempotent, crash-safe.
+"""``gtcompile.build``: the 0.3/0.4 import path of the build pipeline.
 
-:func:`build` is what ``gtcompile build`` runs. In outline:
-
-1. **Plan** (cheap, no clustering): discover the dataset's samples, ``os.stat`` every
-   source and compare ``(relative path, size, mtime_ns)`` with the store's
-   provenance (one :meth:`Store.provenance_all` call). Each sample is *new*,
-   *up to date*, or *changed*; store keys whose source file is gone are *missing*.
-   A complete store thus costs a directory walk and a stat per file to re-check;
-   numba is not even imported. A root at an fsspec URL (``s3://``, ``gs://``, ...)
-   is listed through fsspec instead, and its sources are compared by the size,
-   modification time and ETag/generation the listing reports (no request per file;
-   see ``docs/datasets.md``); each is then read with one GET, for hash and table.
-2. **Process** the new and changed samples with :func:`process_sample`, a pure
-   function of ``(sample, params)`` (so any executor can run it): it reads the
-   source once, hashes those bytes (XXH3-128, :data:`gtcompile._fs.HASH_ALGORITHM`),
-   and for a changed sample whose content hash equals the stored one (checked with
-   the stored record's algorithm: SHA-256 in format 3.0 stores) returns a
-   provenance refresh only; otherwise it loads the disparity, clusters
-   it with :func:`gtcompile.window_modes` and (in a build) encodes and compresses
-   the table for the store. Samples run on ``workers`` *threads* of the calling
-   process, each running numba's serial kernels (the kernels, file reads, hashing
-   and most of the encoding release the GIL), so there is no worker start-up, no
-   pickling and no second copy of numba; one worker runs each map's kernels on
-   numba's thread count of plain threads instead. Before the workers start, the
-   kernels the parameters need are compiled into numba's cache if it lacks them
-   (:func:`gtcompile._numba_setup.ensure_kernels`: once per machine, announced
-   through ``notify``). At most ``2 * workers + 2`` samples are in flight, and
-   results are written in plan (key) order.
-3. **Write**: the calling process is the store's only writer (on a thread of its
-   own, so committing overlaps the clustering; it only writes the compressed chunks
-   the workers made). It flushes (an atomic, durable commit) every
-   ``flush_interval`` seconds or ``flush_every`` samples, so a crash (even
-   ``kill -9``) loses at most the samples since the last flush and a rerun of the
-   same build resumes where it stopped. A broken source stops the build after the
-   samples before it are committed (``keep_going`` records it as a failure in the
-   store instead and goes on).
-
-Tables do not depend on the worker count or the thread count: the same inputs and
-parameters give the same tables (and checksums), however the build is run.
+The build lives in :mod:`gtcompile.pipeline` (options, plan, per-sample processing,
+the committer and the local and Dask executors; its docstring tells the steps). This
+module re-exports its public names, so ``from gtcompile.build import build,
+plan_build, process_sample, BuildSummary, ...`` keeps working, and
+``gtcompile.build(...)`` stays the function (``gtcompile/__init__.py``). Dataset
+detection (:func:`detect_dataset`) still lives here.
 """
 from __future__ import annotations
 
@@ -47,8 +15,8 @@ from gtcompile.datasets import LAYOUTS
 from gtcompile.disk import disk_usage  # noqa: F401
 from gtcompile.errors import DatasetLayoutError
 from gtcompile.locations import is_url, store_format  # noqa: F401
-from gtcompile.pipeline.commit import save_and_release  # noqa: F401
 from gtcompile.pipeline.api import build  # noqa: F401
+from gtcompile.pipeline.commit import save_and_release  # noqa: F401
 from gtcompile.pipeline.local import logger  # noqa: F401
 from gtcompile.pipeline.options import build_params, default_workers  # noqa: F401
 from gtcompile.pipeline.paths import dataset_root, store_location  # noqa: F401
@@ -60,7 +28,6 @@ from gtcompile.pipeline.summary import BuildSummary  # noqa: F401
 __all__ = ["build", "plan_build", "process_sample", "BuildPlan", "BuildSummary",
            "SampleResult", "DATASETS", "detect_dataset", "store_format", "file_sha256",
            "default_workers", "store_location", "dataset_root"]
-
 
 #: Dataset layouts ``build`` understands: the names of :data:`gtcompile.datasets.LAYOUTS`.
 DATASETS = tuple(LAYOUTS)
