@@ -425,10 +425,10 @@ def export(store, out, *, sources, format: str = "zarr", overwrite: bool = False
     ExportInterrupted
         KeyboardInterrupt (Ctrl-C) during the export; completed samples stay.
     """
-    from gtcompile import __version__
     from gtcompile.datasets import split_root
     from gtcompile.locations import is_url
     from gtcompile.sources import recorded_hash
+    from gtcompile.version import __version__
     from gtcompile.store import open_store
 
     t0 = time.perf_counter()

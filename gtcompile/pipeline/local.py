@@ -1,0 +1,121 @@
+"""The local executor: :func:`process_sample` on worker threads of this process; it
+only produces results, in plan order, for the :class:`~gtcompile.pipeline.commit.Committer`
+running in this process (:func:`run_local`)."""
+from __future__ import annotations
+
+import collections
+import logging
+import time
+from typing import Iterator, Sequence
+
+from gtcompile.errors import BuildError
+from gtcompile.pipeline.commit import Committer, _store_oserror
+from gtcompile.pipeline.options import BuildOptions, default_workers
+from gtcompile.pipeline.plan import _Todo
+from gtcompile.pipeline.run import drive
+from gtcompile.pipeline.sample import SampleResult, process_sample
+from gtcompile.pipeline.summary import BuildSummary
+from gtcompile.table import TableParams
+
+__all__ = ["run_local"]
+
+logger = logging.getLogger("gtcompile.build")
+
+
+def run_local(opts: BuildOptions) -> BuildSummary:
+    """Build on ``workers`` threads of this process (``executor="local"``)."""
+    ex = opts.execution
+    for name, value in (("scheduler", ex.scheduler), ("batch_size", ex.batch_size)):
+        if value is not None:
+            raise BuildError(f"{name} is an option of executor='dask' (the local executor "
+                             f"got {name}={value!r})")
+    t_start = time.perf_counter()
+    params = opts.table.params()
+    if ex.workers is not None and int(ex.workers) < 1:
+        raise BuildError(f"workers must be >= 1, got {ex.workers!r}")
+    workers = default_workers() if ex.workers is None else int(ex.workers)
+
+    def execute(plan, summary, options) -> str | None:
+        todo = plan.todo
+        to_prune = list(plan.missing) if opts.output.prune else []
+
+        from gtcompile.store import open_store
+        try:
+            writer = open_store(plan.store, mode="a", params=params, format=plan.format,
+                                overwrite=opts.output.overwrite)
+        except OSError as e:
+            raise _store_oserror(e, plan.store) from None
+        if todo:
+            # once per machine, before the workers start: they all run these kernels
+            # TODO(lead): gtcompile.jit after merge
+            from gtcompile._numba_setup import ensure_kernels
+
+            ensure_kernels(params, notify=opts.callbacks.notify)
+        runner = _Runner(todo, params, root=plan.root, workers=workers, options=options,
+                         codec=writer.codec)
+        summary.workers = runner.workers
+        committer = Committer(writer, plan, summary, opts.commit, total=len(todo),
+                              progress=opts.callbacks.progress, background=True,
+                              on_first_error=runner.stop)
+        try:
+            return committer.run((((res,), None) for res in runner), to_prune)
+        except OSError as e:
+            raise _store_oserror(e, plan.store) from None
+
+    return drive(opts, params, t_start, execute, executor="local", log=logger)
+
+
+class _Runner:
+    """Runs :func:`process_sample` over todo items on ``workers`` threads; yields the
+    results in submission order.
+
+    More than one worker: each thread runs numba's serial kernels (``num_threads=1``:
+    nogil, no thread pool), so the workers together keep every core busy and the
+    reading, hashing and encoding of one sample overlap the clustering of another.
+    One worker: each map's kernels run on numba's thread count of plain threads.
+    """
+
+    def __init__(self, todo: Sequence[_Todo], params: TableParams, *, root: str,
+                 workers: int, options: dict, codec=None):
+        self.todo = todo
+        self.params = params
+        self.root = root
+        self.workers = max(1, min(int(workers), len(todo) or 1))
+        self.options = options
+        self.codec = codec
+        self.stopped = False
+        self.threads = None if self.workers == 1 else 1
+
+    def stop(self) -> None:
+        """Submit nothing more (in-flight samples are still yielded)."""
+        self.stopped = True
+
+    def __iter__(self) -> Iterator[SampleResult]:
+        from concurrent.futures import ThreadPoolExecutor
+
+        ex = ThreadPoolExecutor(max_workers=self.workers, thread_name_prefix="gtcompile-build")
+        window = 2 * self.workers + 2
+        pending: collections.deque = collections.deque()
+        items = iter(self.todo)
+
+        def fill():
+            while not self.stopped and len(pending) < window:
+                t = next(items, None)
+                if t is None:
+                    return
+                pending.append(ex.submit(process_sample, t.sample, self.params, root=self.root,
+                                         expect_hash=t.expect_hash,
+                                         num_threads=self.threads, options=self.options,
+                                         codec=self.codec))
+
+        try:
+            fill()
+            while pending:
+                res = pending.popleft().result()
+                fill()
+                yield res
+        finally:
+            self.stopped = True
+            for f in pending:
+                f.cancel()
+            ex.shutdown(wait=True)
