@@ -260,3 +260,351 @@ def test_mode_weights_default_empty_and_message():
         assert w.shape == (0,) and w.dtype == np.float32
     with pytest.raises(ValueError, match=r"^semantics must be one of \('dbscan', 'reference'\), got 'paper'$"):
         mode_weights(count, offsets, "paper")
+
+
+# ---------------------------------------------- gtcompile.table (ModeTable API)
+# Each expected value below is built from the layout of gtcompile/table.py's module
+# docstring with plain Python loops (naive_table.expected_table, naive_weights), not
+# with ModeTable's own methods.
+def _pixels():
+    # inserted out of order; (0, 5) and (1, 0) are neighbours in y*W+x order only
+    return {(2, 3): ([7.25, 1.0, 30.5], [5, 2, 1]), (0, 5): ([4.0, 12.0], [3, 3]),
+            (1, 0): ([9.5, 2.5], [1, 7]), (0, 0): ([0.5, 60.0, 8.0, 3.0], [2, 1, 1, 4])}
+
+
+def _table(semantics="dbscan", disparity=None):
+    from gtcompile import ModeTable, TableParams
+
+    valid = np.ones((3, 6), bool)
+    valid[1, 4] = valid[2, 5] = False
+    return ModeTable.from_pixels(valid, _pixels(), TableParams(semantics=semantics),
+                                 disparity=disparity)
+
+
+def _disparity():
+    return (np.arange(18, dtype=np.float64).reshape(3, 6) * 1.5 + 0.25)
+
+
+def _assert_table_is(t, expected, disparity=None):
+    for f in ("valid", "index", "offsets", "mu", "count"):
+        got, want = getattr(t, f), getattr(expected, f)
+        assert got.dtype == want.dtype and got.shape == want.shape, f
+        np.testing.assert_array_equal(got, want, err_msg=f)
+    if disparity is None:
+        assert t.disparity is None
+    else:
+        assert t.disparity.dtype == np.float32
+        np.testing.assert_array_equal(t.disparity, np.asarray(disparity, np.float32))
+
+
+def test_table_from_pixels_layout_and_properties():
+    from naive_table import expected_table
+    from gtcompile import ModeTable, TableParams
+
+    t = _table(disparity=_disparity())
+    _assert_table_is(t, expected_table(t.valid, _pixels()), _disparity())
+    assert t.shape == (3, 6) and t.num_kept == 4 and t.num_mode_entries == 11
+    assert t.k.tolist() == [4, 2, 2, 3] and t.k.dtype == np.int64 and t.kmax == 4
+    assert t.semantics == "dbscan" and _table("reference").semantics == "reference"
+    # scalars, 2-D lists and the "no pixel" case
+    s = ModeTable.from_pixels([[1, 1], [0, 1]], {(1, 1): (3.0, 4), (0, 1): ([[1.0, 2.0]], [[1, 1]])},
+                              TableParams())
+    _assert_table_is(s, expected_table(np.array([[1, 1], [0, 1]], bool),
+                                       {(0, 1): ([1.0, 2.0], [1, 1]), (1, 1): ([3.0], [4])}))
+    e = ModeTable.from_pixels(np.ones((2, 3), bool), {}, TableParams())
+    _assert_table_is(e, expected_table(np.ones((2, 3), bool), {}))
+    assert e.kmax == 1 and e.k.shape == (0,)
+    with pytest.raises(ValueError, match="every kept pixel must be a valid pixel"):
+        ModeTable.from_pixels(np.eye(2, dtype=bool), {(0, 1): ([1.0], [1])}, TableParams())
+
+
+def test_table_empty_and_constructor_conversions():
+    from naive_table import expected_table
+    from gtcompile import ModeTable, TableParams
+
+    p = TableParams(window=(3, 5), eps=2.0)
+    e = ModeTable.empty([[1, 0, 1]], p)
+    _assert_table_is(e, expected_table(np.array([[1, 0, 1]], bool), {}))
+    assert e.params == p and e.kmax == 1
+    # any array-like of the right values is converted to the documented dtypes,
+    # C-contiguous; params may come as the dict of TableParams.to_dict
+    t = _table()
+    src = np.zeros((3, 12), np.int8)
+    src[:, ::2] = t.valid
+    u = ModeTable(src[:, ::2], t.index.astype(np.int32), t.offsets.astype(np.int16).tolist(),
+                  t.mu.astype(np.float64), t.count.astype(np.int64), p.to_dict(),
+                  disparity=_disparity())
+    for f in ("valid", "index", "offsets", "mu", "count"):
+        a = getattr(u, f)
+        assert a.dtype == getattr(t, f).dtype and a.flags.c_contiguous, f
+        np.testing.assert_array_equal(a, getattr(t, f))
+    assert u.params == p and u.disparity.dtype == np.float32
+    # check=False takes broken arrays as they are (the kernel's fast path) ...
+    broken = ModeTable(t.valid, t.index[::-1], t.offsets, t.mu, t.count, t.params, check=False)
+    assert broken.index[0] == t.index[-1]
+    # ... and check() finds the break later
+    with pytest.raises(ValueError, match="^index must be strictly ascending$"):
+        broken.check()
+
+
+def test_table_check_messages():
+    from gtcompile import ModeTable
+
+    t = _table()
+    v, i, o, m, c, p = t.valid, t.index, t.offsets, t.mu, t.count, t.params
+
+    def mk(**kw):
+        f = dict(valid=v, index=i, offsets=o, mu=m, count=c)
+        f.update(kw)
+        return ModeTable(f["valid"], f["index"], f["offsets"], f["mu"], f["count"], p,
+                         kw.get("disparity"))
+
+    cases = [
+        (dict(valid=v.reshape(-1)), r"valid must be 2-D \(H, W\), got shape \(18,\)"),
+        (dict(valid=v[None]), r"valid must be 2-D \(H, W\), got shape \(1, 3, 6\)"),
+        (dict(offsets=o[:-1]), r"offsets must have shape \(P\+1,\) = \(5,\), got \(4,\)"),
+        (dict(index=i[:, None]), r"offsets must have shape \(P\+1,\) = \(5,\), got \(5,\)"),
+        (dict(count=c[:-1]), r"mu and count must be 1-D of equal length, got \(11,\) and \(10,\)"),
+        (dict(mu=m[:, None], count=c[:, None]),
+         r"mu and count must be 1-D of equal length, got \(11, 1\) and \(11, 1\)"),
+        (dict(offsets=o + 1), r"offsets must run from 0 to M=11, got 1\.\.12"),
+        (dict(offsets=np.r_[o[:-1], 10]), r"offsets must run from 0 to M=11, got 0\.\.10"),
+        (dict(offsets=np.array([0, 4, 4, 8, 11])), "every kept pixel must have at least one mode"),
+        (dict(index=np.array([0, 5, 5, 15])), "index must be strictly ascending"),
+        (dict(index=np.array([-1, 5, 6, 15])), r"index out of range for shape \(3, 6\)"),
+        (dict(index=np.array([0, 5, 6, 18])), r"index out of range for shape \(3, 6\)"),
+        (dict(index=np.array([0, 5, 6, 17])), "every kept pixel must be a valid pixel"),
+        (dict(index=np.array([0, 5, 10, 15])), "every kept pixel must be a valid pixel"),
+        (dict(disparity=np.zeros((6, 3))), r"disparity must have shape \(3, 6\), got \(6, 3\)"),
+    ]
+    for kw, msg in cases:
+        with pytest.raises(ValueError, match=f"^{msg}$"):
+            mk(**kw)
+    # the edges of the valid range pass: the first and the last pixel of the map
+    mk(index=np.array([0, 5, 6, 17]), valid=np.ones((3, 6), bool)).check()
+    # a P = 0 table with M = 0 is fine; with a stray mode it is not
+    ModeTable(v, [], [0], [], [], p)
+    with pytest.raises(ValueError, match=r"^offsets must run from 0 to M=1, got 0\.\.0$"):
+        ModeTable(v, [], [0], [1.0], [1], p)
+
+
+def test_table_num_modes_modes_mode_pixel_and_rank():
+    from gtcompile import ModeTable, TableParams
+
+    t = _table(disparity=_disparity())
+    pix = _pixels()
+    H, W = t.shape
+    want = np.zeros((H, W), np.uint8)
+    for y in range(H):
+        for x in range(W):
+            if t.valid[y, x]:
+                want[y, x] = len(pix[(y, x)][0]) if (y, x) in pix else 1
+    nm = t.num_modes()
+    assert nm.dtype == np.uint8
+    np.testing.assert_array_equal(nm, want)
+    for y in range(H):
+        for x in range(W):
+            mu, cnt = t.modes(y, x)
+            assert mu.dtype == np.float32 and cnt.dtype == np.uint16
+            if not t.valid[y, x]:
+                assert mu.shape == cnt.shape == (0,)
+            elif (y, x) in pix:
+                np.testing.assert_array_equal(mu, np.float32(pix[(y, x)][0]))
+                np.testing.assert_array_equal(cnt, pix[(y, x)][1])
+            else:
+                assert mu.tolist() == [np.float32(_disparity()[y, x])] and cnt.tolist() == [0]
+    mu, cnt = t.modes(0, 0)
+    mu[:] = -1
+    cnt[:] = 99
+    assert t.modes(0, 0)[0][0] == 0.5 and t.modes(0, 0)[1][0] == 2   # copies
+    for y, x in ((-1, 0), (0, -1), (H, 0), (0, W)):
+        with pytest.raises(IndexError, match=rf"^pixel \({y}, {x}\) outside table of shape \(3, 6\)$"):
+            t.modes(y, x)
+    # plain pixels after the last kept one, and without a disparity: NaN
+    bare = _table()
+    assert np.isnan(bare.modes(2, 4)[0]).all() and bare.modes(2, 4)[1].tolist() == [0]
+    # K clipped at 255 in num_modes only
+    big = ModeTable.from_pixels(np.ones((1, 2), bool), {(0, 1): (np.arange(300.0), np.ones(300))},
+                                TableParams())
+    assert big.num_modes().tolist() == [[1, 255]] and big.kmax == 300
+    # mode_pixel / mode_rank against a loop over the CSR offsets
+    mp, mr = [], []
+    for i, k in enumerate(len(pix[key][0]) for key in sorted(pix, key=lambda yx: yx[0] * W + yx[1])):
+        mp += [i] * k
+        mr += list(range(k))
+    assert t.mode_pixel().tolist() == mp and t.mode_rank().tolist() == mr
+    assert t.mode_pixel().dtype == t.mode_rank().dtype == np.int64
+
+
+def _crop_oracle(valid, pixels, disp, y0, y1, x0, x1):
+    from naive_table import expected_table
+
+    H, W = valid.shape
+    y0, y1, x0, x1 = max(0, y0), min(H, y1), max(0, x0), min(W, x1)
+    sub = {(y - y0, x - x0): v for (y, x), v in pixels.items() if y0 <= y < y1 and x0 <= x < x1}
+    return (expected_table(valid[y0:y1, x0:x1], sub),
+            None if disp is None else disp[y0:y1, x0:x1])
+
+
+def test_table_crop_against_a_loop():
+    t = _table(disparity=_disparity())
+    for box in [(0, 3, 0, 6), (1, 3, 0, 4), (0, 1, 1, 6), (-5, 2, 3, 60), (2, 2, 0, 6),
+                (0, 3, 6, 6), (1, 2, 0, 1), (0, 3, 5, 6), (np.int64(0), np.int32(2), 0, 6)]:
+        c = t.crop(*box)
+        want, wd = _crop_oracle(t.valid, _pixels(), _disparity(), *(int(b) for b in box))
+        _assert_table_is(c, want, wd)
+        assert c.params == t.params
+        c.check()
+    assert _table().crop(0, 2, 0, 2).disparity is None
+    with pytest.raises(ValueError, match=r"^crop must be integers, got \(0, 2\.5, 0, 3\)$"):
+        t.crop(0, 2.5, 0, 3)
+    with pytest.raises(ValueError, match=r"^crop must be integers, got \(0, 2, None, 3\)$"):
+        t.crop(0, 2, None, 3)
+    with pytest.raises(ValueError, match=r"^empty or inverted crop \(2, 1, 0, 6\)$"):
+        t.crop(2, 1, 0, 6)
+    with pytest.raises(ValueError, match=r"^empty or inverted crop \(0, 3, 4, 3\)$"):
+        t.crop(0, 3, 4, 3)
+
+
+def test_table_flip_lr_against_a_loop():
+    from naive_table import expected_table
+    from gtcompile import ModeTable, TableParams
+
+    t = _table("reference", disparity=_disparity())
+    H, W = t.shape
+    f = t.flip_lr()
+    want = expected_table(t.valid[:, ::-1], {(y, W - 1 - x): v for (y, x), v in _pixels().items()})
+    _assert_table_is(f, want, _disparity()[:, ::-1])
+    assert f.params == t.params and f.valid.flags.c_contiguous
+    f.check()
+    assert _table().flip_lr().disparity is None
+    z = ModeTable.empty(np.ones((3, 0), bool), TableParams()).flip_lr()
+    assert z.shape == (3, 0) and z.num_kept == 0
+
+
+@pytest.mark.parametrize("semantics", ["dbscan", "reference"])
+def test_table_to_dense_against_a_loop(semantics):
+    from naive_weights import weights as loop_weights
+
+    t = _table(semantics, disparity=_disparity())
+    pix = _pixels()
+    H, W = t.shape
+    for alpha, kmax in ((0.8, None), (0.6, 6)):
+        K = kmax or 4
+        d = t.to_dense(alpha, kmax) if kmax else t.to_dense()
+        assert sorted(d) == ["count", "mu", "num_modes", "weight"]
+        assert d["mu"].dtype == np.float32 and d["weight"].dtype == np.float32
+        assert d["count"].dtype == np.uint16 and d["num_modes"].dtype == np.uint8
+        for key in ("mu", "count", "weight"):
+            assert d[key].shape == (H, W, K), key
+        np.testing.assert_array_equal(d["num_modes"], t.num_modes())
+        for y in range(H):
+            for x in range(W):
+                mu, cnt, wt = d["mu"][y, x], d["count"][y, x], d["weight"][y, x]
+                if not t.valid[y, x]:
+                    n, emu, ecnt, ewt = 0, [], [], []
+                elif (y, x) in pix:
+                    emu, ecnt = pix[(y, x)]
+                    n, ewt = len(emu), loop_weights(ecnt, semantics, alpha)
+                else:
+                    n, emu, ecnt, ewt = 1, [_disparity()[y, x]], [0], [1.0]
+                np.testing.assert_array_equal(mu[:n], np.float32(emu))
+                assert np.isnan(mu[n:]).all()
+                np.testing.assert_array_equal(cnt, list(ecnt) + [0] * (K - n))
+                np.testing.assert_allclose(wt, list(ewt) + [0.0] * (K - n), rtol=1e-6, atol=1e-7)
+    # without a disparity plain pixels get NaN, weight 1
+    bare = _table(semantics).to_dense()
+    assert np.isnan(bare["mu"][0, 1, 0]) and bare["weight"][0, 1, 0] == 1.0
+    with pytest.raises(ValueError, match=r"^kmax=3 is smaller than the table's largest K=4$"):
+        t.to_dense(kmax=3)
+    # the default alpha is 0.8
+    np.testing.assert_array_equal(t.to_dense()["weight"], t.to_dense(0.8)["weight"])
+
+
+def test_table_with_disparity_contract():
+    from gtcompile import ModeTable
+
+    t = _table()
+    mu = t.mu.copy()
+    mu[[0, 6]] = np.nan                  # pixels (0, 0) and (1, 0): stored without gt
+    stored = ModeTable(t.valid, t.index, t.offsets, mu, t.count, t.params)
+    d = _disparity()
+    got = stored.with_disparity(d)
+    want = t.mu.copy()
+    want[0], want[6] = np.float32(d[0, 0]), np.float32(d[1, 0])
+    np.testing.assert_array_equal(got.mu, want)
+    assert got.disparity.dtype == np.float32 and got.params == t.params
+    np.testing.assert_array_equal(got.index, t.index)
+    np.testing.assert_array_equal(got.count, t.count)
+    np.testing.assert_array_equal(got.valid, t.valid)
+    assert np.isnan(stored.mu[[0, 6]]).all()      # the original is untouched
+    # None drops the disparity and leaves the means as they are
+    none = got.with_disparity(None)
+    assert none.disparity is None
+    np.testing.assert_array_equal(none.mu, got.mu)
+    with pytest.raises(ValueError, match=r"^disparity must have shape \(3, 6\), got \(6, 3\)$"):
+        stored.with_disparity(d.T)
+
+
+@pytest.mark.xfail(strict=True, reason="with_disparity checks the shape only when the table "
+                   "has kept pixels (table.py: `if disparity is not None and self.num_kept`), "
+                   "then builds the copy with check=False: a table with no kept pixel takes a "
+                   "disparity of the wrong shape silently")
+def test_table_with_disparity_rejects_a_wrong_shape_without_kept_pixels():
+    from gtcompile import ModeTable, TableParams
+
+    e = ModeTable.empty(np.ones((3, 6), bool), TableParams())
+    with pytest.raises(ValueError, match="disparity must have shape"):
+        e.with_disparity(np.zeros((2, 2), np.float32))
+
+
+def test_table_equality_and_repr():
+    from gtcompile import ModeTable, TableParams
+
+    t = _table()
+
+    def with_(**kw):
+        f = {k: getattr(t, k) for k in ("valid", "index", "offsets", "mu", "count", "params")}
+        f.update(kw)
+        return ModeTable(f["valid"], f["index"], f["offsets"], f["mu"], f["count"], f["params"])
+
+    assert t == with_() and not (t != with_())
+    assert (t == 3) is False and t != "table" and t.__eq__(3) is NotImplemented
+    assert t != with_(params=TableParams(eps=2.0))
+    assert t != with_(count=t.count + 1)
+    assert t != with_(mu=np.where(np.arange(11) == 3, np.float32(12.5), t.mu))
+    v = t.valid.copy()
+    v[2, 5] = True
+    assert t != with_(valid=v)
+    # same flat arrays, other shape: (6, 3) holds the same kept indices
+    assert t != ModeTable(np.ones((6, 3), bool), t.index, t.offsets, t.mu, t.count, t.params)
+    moved = with_(index=np.array([0, 5, 6, 14]))
+    assert t != moved
+    assert t != with_(offsets=np.array([0, 3, 6, 8, 11]))
+    # means compare bitwise: NaN equals NaN, -0.0 is not 0.0
+    nan = with_(mu=np.where(np.arange(11) == 0, np.float32("nan"), t.mu))
+    assert nan == with_(mu=nan.mu.copy())
+    zero = with_(mu=np.where(np.arange(11) == 0, np.float32(0.0), t.mu))
+    assert zero != with_(mu=np.where(np.arange(11) == 0, np.float32(-0.0), t.mu))
+    with pytest.raises(TypeError):
+        hash(t)
+    assert repr(t) == ("ModeTable(3x6, valid=16, kept=4 (25.0%), kmax=4, window=1x9, eps=3, "
+                       "semantics='dbscan')")
+    r = ModeTable.empty(np.zeros((2, 5), bool), TableParams(window=(3, 7), eps=2.5,
+                                                            semantics="reference"))
+    assert repr(r) == ("ModeTable(2x5, valid=0, kept=0 (0.0%), kmax=1, window=3x7, eps=2.5, "
+                       "semantics='reference')")
+
+
+def test_concat_ranges_against_a_loop():
+    from gtcompile.table import concat_ranges
+
+    rng = np.random.default_rng(5)
+    for _ in range(30):
+        n = int(rng.integers(0, 6))
+        s = rng.integers(-3, 20, n)
+        e = s + rng.integers(-3, 5, n)
+        want = [v for a, b in zip(s, e) for v in range(a, b)]
+        got = concat_ranges(s.astype(np.int32), e.tolist())
+        assert got.dtype == np.int64 and got.tolist() == want
+    assert concat_ranges([3, 7], [3, 2]).tolist() == [] and concat_ranges([3], [3]).dtype == np.int64
