@@ -68,21 +68,43 @@ bench: $(STAMP)
 clean:
 	rm -rf $(VENV) $(LATEST) $(DEMO) .pytest_cache
 
-# Mutation testing (NOT part of `make test`; see docs/testing.md): mutmut over the
-# numeric Python modules, one worker, one module at a time, each mutant checked by
-# the fast tests that cover it ([tool.mutmut] in pyproject.toml). Takes long (hours
-# on 2 shared cores); each module's run re-tests all of its mutants. The results stay
-# in mutants/ (`$(BIN)/mutmut results`, `$(BIN)/mutmut show NAME`); `$(BIN)/mutmut run`
-# without names resumes only the mutants not checked yet.
+# Mutation testing (NOT part of `make test`; see docs/testing.md section 3): mutmut over
+# the numeric Python modules, one module at a time, at most $(MUTATION_CHILDREN) workers under
+# `nice`, each mutant checked by the fast tests that cover it. The test files are
+# [tool.mutmut]'s selection in pyproject.toml; table.py's and loss.py's runs deselect
+# the slow files that do not test them (PYTEST_ADDOPTS), so their stats are collected
+# afresh (mutants/mutmut-stats.json removed) before and after. loss.py: only its torch
+# path (LOSS_TORCH_PATH); the numba kernels are never mutated (decorated) and the CPU
+# glue around them is out of scope. Takes hours on 2 shared cores; each module's run
+# re-tests all of its mutants. The results stay in mutants/ (`$(BIN)/mutmut results`,
+# `$(BIN)/mutmut show NAME`); the summary's "not checked" for loss.py are the out-of-scope
+# mutants.
 MUTMUT_PIN ?= mutmut==3.10.0
-MUTATION_MODULES ?= gtcompile.torch.estimators gtcompile.targets gtcompile.torch.batch \
-                    gtcompile.table gtcompile.torch.loss
+MUTATION_CHILDREN ?= 1
+MUTMUT_RUN = OMP_NUM_THREADS=1 NUMBA_NUM_THREADS=1 MKL_NUM_THREADS=1 nice -n 10 \
+             $(BIN)/mutmut run --max-children $(MUTATION_CHILDREN)
+MUTATION_SKIP_TABLE := tests/test_torch_loss.py tests/test_targets.py tests/test_estimators.py \
+                       tests/test_estimators_oracle.py
+MUTATION_SKIP_LOSS := tests/test_table.py tests/test_estimators.py tests/test_estimators_oracle.py
+# loss.py's torch path: the functions a non-CPU device runs, their checks, the dense
+# target and the baselines (docs/testing.md says why each is in or out)
+LOSS_TORCH_PATH := band_radius _shape _check_b _check_gt _check_modes _check_x _check_mask \
+                   _valid_mask _reduce _laplacians target_distribution _per_pixel_torch adl_loss \
+                   unimodal_laplacian_ce smooth_l1_soft_argmax smooth_l1_disparity multi_head_loss
+LOSS_MUTANTS := $(foreach f,$(LOSS_TORCH_PATH),"gtcompile.torch.loss.x_$(f)__mutmut_*") \
+                "gtcompile.torch.loss.x?ADLLoss?*"
 .PHONY: mutation
 mutation: $(STAMP)
 	$(BIN)/python -m pip install --quiet "$(MUTMUT_PIN)"
-	set -e; for m in $(MUTATION_MODULES); do \
-	    OMP_NUM_THREADS=1 NUMBA_NUM_THREADS=1 $(BIN)/mutmut run --max-children 1 "$$m.*"; \
-	done
+	rm -f mutants/mutmut-stats.json
+	$(MUTMUT_RUN) "gtcompile.torch.estimators.*"
+	$(MUTMUT_RUN) "gtcompile.targets.*"
+	$(MUTMUT_RUN) "gtcompile.torch.batch.*"
+	rm -f mutants/mutmut-stats.json
+	PYTEST_ADDOPTS="$(addprefix --deselect ,$(MUTATION_SKIP_TABLE))" $(MUTMUT_RUN) "gtcompile.table.*"
+	rm -f mutants/mutmut-stats.json
+	PYTEST_ADDOPTS="$(addprefix --deselect ,$(MUTATION_SKIP_LOSS))" $(MUTMUT_RUN) $(LOSS_MUTANTS)
+	rm -f mutants/mutmut-stats.json
 	@$(BIN)/mutmut results --all true | awk '/__mutmut_/ { n = $$1; sub(/:$$/, "", n); \
 	    sub(/\.x(_|\xc7\x81).*/, "", n); st[n, $$2]++; tot[n]++ } \
 	    END { for (m in tot) printf "%-28s %4d mutants: %4d killed, %3d survived, %3d timeout, %3d not checked\n", \

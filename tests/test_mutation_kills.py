@@ -423,6 +423,16 @@ def test_table_num_modes_modes_mode_pixel_and_rank():
     # plain pixels after the last kept one, and without a disparity: NaN
     bare = _table()
     assert np.isnan(bare.modes(2, 4)[0]).all() and bare.modes(2, 4)[1].tolist() == [0]
+    assert bare.modes(2, 4)[0].dtype == np.float32 and bare.modes(2, 4)[1].dtype == np.uint16
+    # weights: the documented default alpha = 0.8, the table's own semantics
+    from naive_weights import weights as loop_weights
+    for sem in ("dbscan", "reference"):
+        ts = _table(sem)
+        want = [w for key in sorted(pix, key=lambda yx: yx[0] * W + yx[1])
+                for w in loop_weights(pix[key][1], sem, 0.8)]
+        assert ts.weights().dtype == np.float32
+        np.testing.assert_allclose(ts.weights(), want, rtol=1e-6)
+        np.testing.assert_array_equal(ts.weights(), ts.weights(0.8))
     # K clipped at 255 in num_modes only
     big = ModeTable.from_pixels(np.ones((1, 2), bool), {(0, 1): (np.arange(300.0), np.ones(300))},
                                 TableParams())
@@ -519,6 +529,17 @@ def test_table_to_dense_against_a_loop(semantics):
         t.to_dense(kmax=3)
     # the default alpha is 0.8
     np.testing.assert_array_equal(t.to_dense()["weight"], t.to_dense(0.8)["weight"])
+    # K = 1: kept pixels whose one mode is not at the pixel's gt (a reference table)
+    from gtcompile import ModeTable, TableParams
+    one = ModeTable.from_pixels(np.ones((2, 2), bool), {(0, 1): ([3.5], [2]), (1, 0): ([8.0], [1])},
+                                TableParams(semantics=semantics), disparity=np.full((2, 2), 4.0))
+    d1 = one.to_dense(0.7)
+    assert d1["mu"].shape == (2, 2, 1)
+    assert d1["mu"][..., 0].tolist() == [[4.0, 3.5], [8.0, 4.0]]
+    assert d1["count"][..., 0].tolist() == [[0, 2], [1, 0]]
+    np.testing.assert_allclose(d1["weight"][..., 0], [[1.0, loop_weights([2], semantics, 0.7)[0]],
+                                                      [loop_weights([1], semantics, 0.7)[0], 1.0]],
+                               rtol=1e-6)
 
 
 def test_table_with_disparity_contract():
@@ -544,6 +565,15 @@ def test_table_with_disparity_contract():
     np.testing.assert_array_equal(none.mu, got.mu)
     with pytest.raises(ValueError, match=r"^disparity must have shape \(3, 6\), got \(6, 3\)$"):
         stored.with_disparity(d.T)
+
+
+@pytest.mark.xfail(strict=True, reason="from_pixels never checks 0 <= x < W: (0, W + 1) is "
+                   "stored as the flat index of (1, 1), another pixel, silently")
+def test_table_from_pixels_rejects_a_column_outside_the_map():
+    from gtcompile import ModeTable, TableParams
+
+    with pytest.raises((ValueError, IndexError)):
+        ModeTable.from_pixels(np.ones((2, 6), bool), {(0, 7): ([1.0, 5.0], [1, 1])}, TableParams())
 
 
 @pytest.mark.xfail(strict=True, reason="with_disparity checks the shape only when the table "
@@ -608,3 +638,344 @@ def test_concat_ranges_against_a_loop():
         got = concat_ranges(s.astype(np.int32), e.tolist())
         assert got.dtype == np.int64 and got.tolist() == want
     assert concat_ranges([3, 7], [3, 2]).tolist() == [] and concat_ranges([3], [3]).dtype == np.int64
+    # any integer dtype, unsigned 64-bit too (which numpy does not mix with int64)
+    for dt in (np.uint64, np.uint32, np.int16):
+        got = concat_ranges(np.array([0, 5, 9], dt), np.array([2, 5, 12], dt))
+        assert got.dtype == np.int64 and got.tolist() == [0, 1, 9, 10, 11], dt
+        assert concat_ranges(np.array([4], dt), [6]).tolist() == [4, 5]
+        assert concat_ranges([4], np.array([6], dt)).tolist() == [4, 5]
+
+
+# ------------------------------------------- gtcompile.torch.loss (the torch path)
+# The oracle is naive_training (loops over pixels, modes and candidates, from the
+# paper's eq. 5/6 and docs/training.md); the gradient of -sum_d t(d) log p(d) is
+# written from calculus: logits p * sum(t) - t, probabilities -t / (x + 1e-30).
+def _loss_case(D=9, semantics="dbscan", seed=0):
+    """gt (2, 3, 4) float64 with every kind of invalid pixel, tables whose kept pixels
+    include one whose gt is invalid, one masked out, modes beyond [0, D-1] and at its
+    ends, and the ModeBatch."""
+    from gtcompile import ModeTable, TableParams
+    from gtcompile.torch import collate_modes
+
+    rng = np.random.default_rng(seed)
+    gt = rng.uniform(0.3, D - 0.3, (2, 3, 4))
+    gt[0, 0, 0], gt[0, 0, 1], gt[0, 0, 2], gt[1, 2, 3] = 0.0, float(D), np.nan, np.inf
+    gt[1, 0, 0] = D - 0.05                     # valid, beyond the last candidate
+    gt[1, 1, 1] = 1e-3                         # valid, just above 0
+    p = TableParams(semantics=semantics, max_disp=None)
+    t0 = ModeTable.from_pixels(np.ones((3, 4), bool), {
+        (0, 2): ([3.0, 5.5], [2, 2]),                  # gt NaN here: the pixel is invalid
+        (1, 1): ([gt[0, 1, 1], -4.0, D + 3.0], [4, 1, 2]),
+        (2, 3): ([gt[0, 2, 3], 0.0, D - 1.0], [1, 3, 3]),
+        (2, 0): ([gt[0, 2, 0], 2.5], [3, 5])}, p)      # masked out below
+    t1 = ModeTable.from_pixels(np.ones((3, 4), bool), {
+        (1, 0): ([gt[1, 1, 0], 0.4], [1, 1]),
+        (0, 0): ([gt[1, 0, 0], 1.0, 4.2, 7.7], [2, 1, 1, 1])}, p)
+    mask = np.ones((2, 3, 4), bool)
+    mask[0, 2, 0] = mask[1, 2, 2] = False
+    return gt, [t0, t1], collate_modes([t0, t1]), mask
+
+
+def _oracle_per_pixel(x, gt, tables, D, alpha, b, mask, from_logits):
+    import naive_training as naive
+
+    t = naive.target(gt, tables, D, alpha, b, mask)
+    xn = x.detach().double().numpy()
+    if from_logits:
+        logp = np.zeros_like(xn)
+        for bi in range(xn.shape[0]):
+            for y in range(xn.shape[2]):
+                for xx in range(xn.shape[3]):
+                    logp[bi, :, y, xx] = naive.log_softmax(list(xn[bi, :, y, xx]))
+    else:
+        logp = np.log(xn + 1e-30)
+    return t, naive.cross_entropy(t, logp)
+
+
+def _valid_loop(gt, D, mask):
+    import math as m
+
+    return np.array([[[m.isfinite(g) and 0 < g < D and bool(k) for g, k in zip(r, kr)]
+                      for r, kr in zip(b, kb)] for b, kb in zip(gt, mask)])
+
+
+@pytest.mark.parametrize("semantics,D,b,alpha", [("dbscan", 9, 0.8, 0.8), ("reference", 9, 1.7, 0.6),
+                                                 ("dbscan", 3, 2.5, 0.7), ("reference", 2, 0.3, 0.9)])
+@pytest.mark.parametrize("from_logits", [True, False])
+def test_adl_torch_path_against_loop_oracle(semantics, D, b, alpha, from_logits):
+    from gtcompile.torch import adl_loss
+
+    gt, tables, mb, mask = _loss_case(D, semantics)
+    rng = np.random.default_rng(1)
+    raw = rng.normal(size=(2, D, 3, 4)) * 2
+    if not from_logits:
+        raw = np.exp(raw) / np.exp(raw).sum(1, keepdims=True)
+    valid = _valid_loop(gt, D, mask)
+    g = torch.from_numpy(gt)
+    mt = torch.from_numpy(mask)
+    for dtype, rtol in ((torch.float64, 1e-10), (torch.float32, 2e-5)):
+        x = torch.tensor(raw, dtype=dtype, requires_grad=True)
+        t, want = _oracle_per_pixel(x, gt, tables, D, alpha, b, mask, from_logits)
+        kw = dict(alpha=alpha, b=b, mask=mt, from_logits=from_logits, implementation="torch")
+        per = adl_loss(x, g, mb, reduction="none", **kw)
+        assert per.dtype == dtype and per.shape == (2, 3, 4)
+        np.testing.assert_allclose(per.detach().double().numpy(), want, rtol=rtol, atol=1e-12)
+        assert (per.detach().numpy()[~valid] == 0).all()
+        total = adl_loss(x, g, mb, reduction="sum", **kw)
+        mean = adl_loss(x, g, mb, **kw)
+        assert total.dtype == mean.dtype == dtype
+        np.testing.assert_allclose(total.item(), want.sum(), rtol=rtol)
+        np.testing.assert_allclose(mean.item(), want.sum() / valid.sum(), rtol=rtol)
+        # gradient of the mean, from calculus
+        mean.backward()
+        xn = x.detach().double().numpy()
+        if from_logits:
+            sm = np.exp(xn - xn.max(1, keepdims=True))
+            sm /= sm.sum(1, keepdims=True)
+            grad = sm * t.sum(1, keepdims=True) - t
+        else:
+            grad = -t / (xn + 1e-30)
+        np.testing.assert_allclose(x.grad.double().numpy(), grad / valid.sum(), rtol=max(rtol, 1e-9),
+                                   atol=1e-6 if dtype == torch.float32 else 1e-12)
+
+
+def test_adl_torch_path_defaults_dtypes_and_dispatch():
+    from gtcompile.torch import adl_loss, band_radius
+
+    gt, tables, mb, mask = _loss_case()
+    g = torch.from_numpy(gt)
+    x = torch.randn(2, 9, 3, 4, dtype=torch.float64)
+    # the defaults: alpha = b = 0.8, logits, mean
+    _, want = _oracle_per_pixel(x, gt, tables, 9, 0.8, 0.8, np.ones_like(mask), True)
+    valid = _valid_loop(gt, 9, np.ones_like(mask))
+    for impl in ("torch", "auto", "numba"):
+        got = adl_loss(x, g, mb, implementation=impl)
+        np.testing.assert_allclose(got.item(), want.sum() / valid.sum(), rtol=1e-10)
+    # no modes: every valid pixel uni-modal
+    _, uni = _oracle_per_pixel(x, gt, None, 9, 0.8, 0.8, np.ones_like(mask), True)
+    np.testing.assert_allclose(adl_loss(x, g, None, implementation="torch", reduction="none").numpy(),
+                               uni, rtol=1e-10, atol=1e-12)
+    # a mask of 0/1 integers is a mask; nothing valid gives 0 (not NaN)
+    m8 = torch.from_numpy(mask.astype(np.uint8))
+    np.testing.assert_array_equal(adl_loss(x, g, mb, mask=m8, implementation="torch").numpy(),
+                                  adl_loss(x, g, mb, mask=torch.from_numpy(mask), implementation="torch").numpy())
+    none = adl_loss(x, g, mb, mask=torch.zeros(2, 3, 4, dtype=torch.bool), implementation="torch")
+    assert none.item() == 0.0 and none.dtype == torch.float64
+    # float16 / bfloat16 are computed in float32; the gradient keeps x's dtype
+    for low in (torch.float16, torch.bfloat16):
+        xl = x.to(low).requires_grad_(True)
+        out = adl_loss(xl, g, mb, implementation="torch")
+        assert out.dtype == torch.float32
+        np.testing.assert_allclose(out.item(), adl_loss(xl.detach().float(), g, mb,
+                                                        implementation="torch").item(), rtol=1e-6)
+        out.backward()
+        assert xl.grad.dtype == low
+    # a float32 gt with a float64 volume, an integer gt
+    assert adl_loss(x, g.float(), mb, implementation="torch").dtype == torch.float64
+    np.testing.assert_allclose(
+        adl_loss(x, torch.full((2, 3, 4), 4), None, implementation="torch").item(),
+        adl_loss(x, torch.full((2, 3, 4), 4.0, dtype=torch.float64), None, implementation="torch").item(),
+        rtol=1e-12)
+    assert [band_radius(v) for v in (0.8, 1.0, 0.01, 2)] == [24, 30, 1, 60]
+    with pytest.raises(ValueError, match=r"^implementation must be 'auto', 'numba' or 'torch', got 'cuda'$"):
+        adl_loss(x, g, mb, implementation="cuda")
+    with pytest.raises(ValueError, match=r"^implementation='numba' needs CPU tensors, x is on meta$"):
+        adl_loss(x.to("meta"), g, None, implementation="numba")
+
+
+def test_loss_argument_messages():
+    from gtcompile.torch import adl_loss, smooth_l1_soft_argmax, target_distribution
+
+    gt, _, mb, _ = _loss_case()
+    g = torch.from_numpy(gt)
+    x = torch.randn(2, 9, 3, 4, dtype=torch.float64)
+    cases = [
+        (TypeError, lambda: adl_loss([1.0], g), "^x must be a torch.Tensor, got list$"),
+        (TypeError, lambda: adl_loss(x, gt), "^gt must be a torch.Tensor, got ndarray$"),
+        (ValueError, lambda: adl_loss(x, g[0]), r"^expected gt of shape \(B, H, W\) = \(2, 3, 4\), got \(3, 4\)$"),
+        (ValueError, lambda: adl_loss(x[None], g), r"^expected x of shape \(B, D, H, W\), got \(1, 2, 9, 3, 4\)$"),
+        (ValueError, lambda: adl_loss(x[:, 0], g),
+         r"^expected x of shape \(B, D, H, W\), got \(2, 3, 4\) \(a \(B, H, W\) disparity map needs a "
+         r"disparity loss such as smooth_l1_disparity; multi_head_loss takes one loss per head\)$"),
+        (ValueError, lambda: adl_loss(x[:, :0], g), r"^expected x of shape \(B, D, H, W\) with D >= 1, got \(2, 0, 3, 4\)$"),
+        (ValueError, lambda: adl_loss(x.int(), g), "^x must be a floating-point tensor, got torch.int32$"),
+        (ValueError, lambda: adl_loss(x[:, :1], g), r"^x has shape \(2, 1, 3, 4\): D = 1 disparity candidate\. adl_loss expects"),
+        (ValueError, lambda: smooth_l1_soft_argmax(x[:, :1], g),
+         r"^x has shape \(2, 1, 3, 4\): D = 1 disparity candidate\. smooth_l1_soft_argmax expects"),
+        (TypeError, lambda: adl_loss(x, g, "modes"),
+         "^modes must be a ModeBatch \\(see collate_modes\\) or None, got str$"),
+        (ValueError, lambda: adl_loss(x, g, mb.to("meta")),
+         r"^modes is on meta but x is on cpu; call modes\.to\(x\.device\)$"),
+        (TypeError, lambda: adl_loss(x, g, mask=np.ones((2, 3, 4), bool)),
+         "^mask must be a bool torch.Tensor or None, got ndarray$"),
+        (ValueError, lambda: adl_loss(x, g, mask=torch.ones(2, 4, 3, dtype=torch.bool)),
+         r"^expected mask of shape \(B, H, W\) = \(2, 3, 4\), got \(2, 4, 3\)$"),
+        (ValueError, lambda: adl_loss(x, g, reduction="avg"),
+         r"^reduction must be one of \('none', 'mean', 'sum'\), got 'avg'$"),
+        (ValueError, lambda: adl_loss(x, g, alpha=1.5), r"^alpha must lie in \[0, 1\], got 1\.5$"),
+        (ValueError, lambda: smooth_l1_soft_argmax(x, g, reduction="all"),
+         r"^reduction must be one of \('none', 'mean', 'sum'\), got 'all'$"),
+        (ValueError, lambda: smooth_l1_soft_argmax(x, g[:, :2]),
+         r"^expected gt of shape \(B, H, W\) = \(2, 3, 4\), got \(2, 2, 4\)$"),
+        (ValueError, lambda: target_distribution(gt, max_disp=9), "^expected gt of shape \\(B, H, W\\), got ndarray$"),
+        (ValueError, lambda: target_distribution(g[0], max_disp=9), r"^expected gt of shape \(B, H, W\), got \(3, 4\)$"),
+        (ValueError, lambda: target_distribution(g, max_disp=9, b=-1), r"^b must be a finite number > 0, got -1\.0$"),
+        (TypeError, lambda: target_distribution(g, [1], max_disp=9), "^modes must be a ModeBatch"),
+    ]
+    for b in (0, -0.5, float("inf"), float("nan")):
+        cases.append((ValueError, lambda b=b: adl_loss(x, g, b=b), rf"^b must be a finite number > 0, got {float(b)!r}$"))
+    for exc, call, msg in cases:
+        with pytest.raises(exc, match=msg):
+            call()
+    # the edges of the accepted ranges
+    for a in (0.0, 1.0):
+        assert torch.isfinite(adl_loss(x, g, mb, alpha=a, implementation="torch"))
+    assert torch.isfinite(adl_loss(x[:, :2], g, None, implementation="torch"))
+
+
+@pytest.mark.parametrize("semantics", ["dbscan", "reference"])
+def test_target_distribution_against_loop_oracle(semantics):
+    import naive_training as naive
+    from gtcompile.torch import collate_modes, target_distribution
+
+    gt, tables, mb, mask = _loss_case(9, semantics)
+    g = torch.from_numpy(gt)
+    for alpha, b, m in ((0.8, 0.8, None), (0.55, 1.9, mask)):
+        kw = {} if (alpha, b) == (0.8, 0.8) else dict(alpha=alpha, b=b)
+        got = target_distribution(g, mb, max_disp=9, mask=None if m is None else torch.from_numpy(m), **kw)
+        want = naive.target(gt, tables, 9, alpha, b, m)
+        assert got.shape == (2, 9, 3, 4) and got.dtype == torch.float64 and got.is_contiguous()
+        np.testing.assert_allclose(got.numpy(), want, rtol=1e-12, atol=1e-15)
+    # modes=None and a batch without kept pixels are the uni-modal target
+    from gtcompile import ModeTable, TableParams
+    empty = collate_modes([ModeTable.empty(np.ones((3, 4), bool), TableParams(semantics=semantics))] * 2)
+    uni = naive.target(gt, None, 9, 0.8, 0.8)
+    for modes in (None, empty):
+        np.testing.assert_allclose(target_distribution(g, modes, max_disp=9).numpy(), uni, rtol=1e-12, atol=1e-15)
+    # the result's dtype: gt's when floating, else float32, or the one asked for
+    assert target_distribution(g.float(), mb, max_disp=9).dtype == torch.float32
+    ig = torch.full((2, 3, 4), 3, dtype=torch.int64)
+    ti = target_distribution(ig, None, max_disp=9)
+    assert ti.dtype == torch.float32
+    np.testing.assert_allclose(ti.numpy(), naive.target(np.full((2, 3, 4), 3.0), None, 9, 0.8, 0.8), rtol=1e-6)
+    assert target_distribution(g, mb, max_disp=9, dtype=torch.float16).dtype == torch.float16
+    # computed in float64 whatever gt's dtype: a float32 gt gives the float64 result rounded once
+    g32 = g.float()
+    np.testing.assert_array_equal(target_distribution(g32, mb, max_disp=9).numpy(),
+                                  target_distribution(g32.double(), mb, max_disp=9).float().numpy())
+
+
+def test_adl_module_and_uni_modal_baseline():
+    from gtcompile.torch import ADLLoss, adl_loss, unimodal_laplacian_ce
+
+    gt, tables, mb, mask = _loss_case()
+    g, mt = torch.from_numpy(gt), torch.from_numpy(mask)
+    x = torch.randn(2, 9, 3, 4, dtype=torch.float64)
+    p = torch.softmax(x, 1)
+    crit = ADLLoss()
+    assert (crit.alpha, crit.b, crit.from_logits, crit.reduction) == (0.8, 0.8, True, "mean")
+    assert crit.extra_repr() == "alpha=0.8, b=0.8, from_logits=True, reduction='mean'"
+    assert torch.equal(crit(x, g, mb), adl_loss(x, g, mb))
+    c2 = ADLLoss(alpha=0.6, b=1.5, from_logits=False, reduction="none")
+    assert repr(c2) == "ADLLoss(alpha=0.6, b=1.5, from_logits=False, reduction='none')"
+    _, want = _oracle_per_pixel(p, gt, tables, 9, 0.6, 1.5, mask, False)
+    np.testing.assert_allclose(c2(p, g, mb, mask=mt).numpy(), want, rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(c2(p, g, mb).numpy(),
+                               _oracle_per_pixel(p, gt, tables, 9, 0.6, 1.5, np.ones_like(mask), False)[1],
+                               rtol=1e-10, atol=1e-12)
+    # UM: ADL without modes, whatever the arguments
+    valid = _valid_loop(gt, 9, np.ones_like(mask))
+    _, uni = _oracle_per_pixel(x, gt, None, 9, 0.8, 0.8, np.ones_like(mask), True)
+    np.testing.assert_allclose(unimodal_laplacian_ce(x, g).item(), uni.sum() / valid.sum(), rtol=1e-10)
+    _, uni2 = _oracle_per_pixel(p, gt, None, 9, 0.8, 1.3, mask, False)
+    np.testing.assert_allclose(
+        unimodal_laplacian_ce(p, g, b=1.3, mask=mt, from_logits=False, reduction="none").numpy(),
+        uni2, rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(unimodal_laplacian_ce(x, g, reduction="sum").item(), uni.sum(), rtol=1e-10)
+
+
+def _sl1(e, beta):
+    e = abs(e)
+    return 0.5 * e * e / beta if e < beta else e - 0.5 * beta
+
+
+def test_smooth_l1_soft_argmax_against_a_loop():
+    from gtcompile.torch import smooth_l1_soft_argmax
+
+    gt, _, _, mask = _loss_case()
+    g, mt = torch.from_numpy(gt), torch.from_numpy(mask)
+    rng = np.random.default_rng(7)
+    x = torch.tensor(rng.normal(size=(2, 9, 3, 4)) * 3, requires_grad=True)
+    for from_logits in (True, False):
+        xin = x if from_logits else torch.softmax(x, 1)
+        xn = xin.detach().numpy()
+        for beta, m in ((1.0, None), (0.3, mask), (4.0, None)):
+            valid = _valid_loop(gt, 9, np.ones_like(mask) if m is None else m)
+            want = np.zeros((2, 3, 4))
+            for bi, y, xx in np.argwhere(valid):
+                v = xn[bi, :, y, xx]
+                pr = np.exp(v - v.max()) / np.exp(v - v.max()).sum() if from_logits else v
+                want[bi, y, xx] = _sl1(sum(d * pr[d] for d in range(9)) - gt[bi, y, xx], beta)
+            kw = dict(from_logits=from_logits, mask=None if m is None else mt)
+            if beta != 1.0:
+                kw["beta"] = beta
+            per = smooth_l1_soft_argmax(xin, g, reduction="none", **kw)
+            np.testing.assert_allclose(per.detach().numpy(), want, rtol=1e-10, atol=1e-14)
+            np.testing.assert_allclose(smooth_l1_soft_argmax(xin, g, reduction="sum", **kw).item(),
+                                       want.sum(), rtol=1e-10)
+            np.testing.assert_allclose(smooth_l1_soft_argmax(xin, g, **kw).item(),
+                                       want.sum() / valid.sum(), rtol=1e-10)
+    # invalid pixels (NaN, inf, 0, D) put nothing into the gradient, and no NaN
+    x.grad = None
+    smooth_l1_soft_argmax(x, g).backward()
+    assert torch.isfinite(x.grad).all()
+    bad = ~torch.from_numpy(_valid_loop(gt, 9, np.ones_like(mask)))
+    assert (x.grad.permute(0, 2, 3, 1)[bad] == 0).all()
+    assert smooth_l1_soft_argmax(x, g, mask=torch.zeros_like(mt)).item() == 0.0
+
+
+def test_multi_head_loss_contract():
+    from gtcompile.torch import adl_loss, multi_head_loss, smooth_l1_disparity
+
+    gt, _, mb, mask = _loss_case()
+    g, mt = torch.from_numpy(gt), torch.from_numpy(mask)
+    rng = np.random.default_rng(8)
+    outs = [torch.tensor(rng.normal(size=(2, 9, 3, 4))) for _ in range(3)]
+    want = sum(w * adl_loss(o, g, mb, b=1.2, mask=mt).item() for w, o in zip((0.5, 0.7, 1.0), outs))
+    np.testing.assert_allclose(multi_head_loss(outs, g, mb, b=1.2, mask=mt).item(), want, rtol=1e-12)
+    np.testing.assert_allclose(multi_head_loss(tuple(outs[:1]), g, mb, weights=[2.0]).item(),
+                               2.0 * adl_loss(outs[0], g, mb).item(), rtol=1e-12)
+    calls = []
+
+    def no_modes(out, gt_, **kw):             # a baseline without a modes parameter
+        calls.append(kw)
+        return out.sum() * 0 + 1.0
+
+    assert multi_head_loss(outs[:2], g, None, weights=(3.0, 4.0), loss_fn=no_modes, k=1).item() == 7.0
+    assert calls == [{"k": 1}, {"k": 1}]
+    # one function per head (a list, or an nn.ModuleList of loss modules)
+    from gtcompile.torch import ADLLoss
+    disp = torch.tensor(rng.uniform(0, 9, (2, 1, 3, 4)))
+    mixed = multi_head_loss([outs[0], disp], g, mb, weights=(1.0, 0.5),
+                            loss_fn=[adl_loss, smooth_l1_disparity], mask=mt)
+    np.testing.assert_allclose(mixed.item(), adl_loss(outs[0], g, mb, mask=mt).item()
+                               + 0.5 * smooth_l1_disparity(disp, g, mask=mt).item(), rtol=1e-12)
+    ml = torch.nn.ModuleList([ADLLoss(b=2.0), ADLLoss(alpha=0.5)])
+    np.testing.assert_allclose(multi_head_loss(outs[:2], g, mb, weights=(1.0, 1.0), loss_fn=ml).item(),
+                               adl_loss(outs[0], g, mb, b=2.0).item()
+                               + adl_loss(outs[1], g, mb, alpha=0.5).item(), rtol=1e-12)
+    cases = [
+        (TypeError, dict(outputs=outs[0]), "^outputs must be a sequence of tensors \\(one per head\\), "
+                                            "got one tensor; wrap it in a list$"),
+        (ValueError, dict(outputs=[], weights=()), "^outputs is empty$"),
+        (ValueError, dict(outputs=outs, weights=(1.0,)), "^got 3 outputs but 1 weights$"),
+        (TypeError, dict(outputs=outs[:1], weights=(1.0,), loss_fn=3),
+         "^loss_fn must be a callable or a sequence of callables \\(one per head\\), got int$"),
+        (ValueError, dict(outputs=outs[:2], weights=(1.0, 1.0), loss_fn=[adl_loss]),
+         "^got 2 outputs but 1 loss functions; pass one loss function per head, or a single one for all$"),
+        (TypeError, dict(outputs=outs[:2], weights=(1.0, 1.0), loss_fn=[adl_loss, "adl"]),
+         r"^loss_fn\[1\] must be callable, got str$"),
+    ]
+    for exc, kw, msg in cases:
+        with pytest.raises(exc, match=msg):
+            multi_head_loss(kw.pop("outputs"), g, mb, **kw)
