@@ -72,7 +72,8 @@ clean:
 # the numeric Python modules, one module at a time, at most $(MUTATION_CHILDREN) workers under
 # `nice`, each mutant checked by the fast tests that cover it. The test files are
 # [tool.mutmut]'s selection in pyproject.toml; table.py's and loss.py's runs deselect
-# the slow files that do not test them (PYTEST_ADDOPTS), so their stats are collected
+# the slow tests that do not test them (PYTEST_ADDOPTS; loss.py's slowest tests check the
+# numba path, which is out of scope; docs/testing.md), so their stats are collected
 # afresh (mutants/mutmut-stats.json removed) before and after. loss.py: only its torch
 # path (LOSS_TORCH_PATH); the numba kernels are never mutated (decorated) and the CPU
 # glue around them is out of scope. Takes hours on 2 shared cores; each module's run
@@ -85,7 +86,11 @@ MUTMUT_RUN = OMP_NUM_THREADS=1 NUMBA_NUM_THREADS=1 MKL_NUM_THREADS=1 nice -n 10 
              $(BIN)/mutmut run --max-children $(MUTATION_CHILDREN)
 MUTATION_SKIP_TABLE := tests/test_torch_loss.py tests/test_targets.py tests/test_estimators.py \
                        tests/test_estimators_oracle.py
-MUTATION_SKIP_LOSS := tests/test_table.py tests/test_estimators.py tests/test_estimators_oracle.py
+MUTATION_SKIP_LOSS := tests/test_table.py tests/test_estimators.py tests/test_estimators_oracle.py \
+                      tests/test_torch_loss.py::test_loss_equals_dense_cross_entropy_random_tables \
+                      tests/test_torch_loss.py::test_function_equals_module_and_repeated_backward \
+                      tests/test_torch_loss.py::test_loss_on_motorcycle_tables \
+                      tests/test_targets.py::test_numpy_twin_equals_torch_target
 # loss.py's torch path: the functions a non-CPU device runs, their checks, the dense
 # target and the baselines (docs/testing.md says why each is in or out)
 LOSS_TORCH_PATH := band_radius _shape _check_b _check_gt _check_modes _check_x _check_mask \

@@ -260,6 +260,19 @@ def test_mode_weights_default_empty_and_message():
         assert w.shape == (0,) and w.dtype == np.float32
     with pytest.raises(ValueError, match=r"^semantics must be one of \('dbscan', 'reference'\), got 'paper'$"):
         mode_weights(count, offsets, "paper")
+    # the documented edge case of the dbscan rule, N = 1 gives w_1 = 1 (and N = 0 the
+    # equation's 1), next to ordinary pixels; alpha may be 0 or 1 (the closed interval)
+    from naive_weights import weights as loop_weights
+    count = np.array([1, 3, 2, 0, 5], np.uint16)
+    offsets = np.array([0, 1, 3, 4, 5], np.int64)
+    for sem in ("dbscan", "reference"):
+        for alpha in (0.0, 0.35, 1.0):
+            w = mode_weights(count, offsets, sem, alpha)
+            want = [v for a, b in zip(offsets[:-1], offsets[1:])
+                    for v in loop_weights(count[a:b].tolist(), sem, alpha)]
+            assert w.dtype == np.float32
+            np.testing.assert_allclose(w, want, rtol=1e-6, atol=1e-7)
+    assert mode_weights(count, offsets, "dbscan")[[0, 3]].tolist() == [1.0, 1.0]
 
 
 # ---------------------------------------------- gtcompile.table (ModeTable API)
@@ -331,7 +344,7 @@ def test_table_empty_and_constructor_conversions():
     t = _table()
     src = np.zeros((3, 12), np.int8)
     src[:, ::2] = t.valid
-    u = ModeTable(src[:, ::2], t.index.astype(np.int32), t.offsets.astype(np.int16).tolist(),
+    u = ModeTable(src[:, ::2], t.index.astype(np.int32), t.offsets.astype(np.int16),
                   t.mu.astype(np.float64), t.count.astype(np.int64), p.to_dict(),
                   disparity=_disparity())
     for f in ("valid", "index", "offsets", "mu", "count"):
@@ -979,3 +992,30 @@ def test_multi_head_loss_contract():
     for exc, kw, msg in cases:
         with pytest.raises(exc, match=msg):
             multi_head_loss(kw.pop("outputs"), g, mb, **kw)
+
+
+def test_smooth_l1_losses_keep_the_prediction_dtype_and_edges():
+    from gtcompile.torch import smooth_l1_disparity, smooth_l1_soft_argmax
+
+    gt, _, _, _ = _loss_case()
+    g = torch.from_numpy(gt)                           # float64 ground truth
+    rng = np.random.default_rng(11)
+    x = torch.tensor(rng.normal(size=(2, 9, 3, 4)), dtype=torch.float32)
+    pred = torch.tensor(rng.uniform(0, 9, (2, 3, 4)), dtype=torch.float32)
+    # a float32 network's loss stays float32 next to a float64 gt (and equals the loss
+    # against the gt rounded to float32)
+    for fn, inp in ((smooth_l1_soft_argmax, x), (smooth_l1_disparity, pred)):
+        per = fn(inp, g, reduction="none")
+        assert per.dtype == torch.float32, fn
+        torch.testing.assert_close(per, fn(inp, g.float(), reduction="none"), rtol=0, atol=0)
+        assert fn(inp, g).dtype == torch.float32
+    # max_disp = 1 is a valid bound: only gt in (0, 1) is valid
+    gt1 = torch.tensor([[[0.5, 1.0, 3.0]]], dtype=torch.float64)
+    p1 = torch.tensor([[[0.25, 1.0, 1.0]]], dtype=torch.float64)
+    per = smooth_l1_disparity(p1, gt1, max_disp=1, reduction="none")
+    assert per.tolist() == [[[_sl1(0.25 - 0.5, 1.0), 0.0, 0.0]]]
+    for bad in (0, 1.0, 2.5, -3):
+        with pytest.raises(ValueError, match=rf"^max_disp must be a positive int or None, got {bad!r}$"):
+            smooth_l1_disparity(p1, gt1, max_disp=bad)
+    with pytest.raises(TypeError, match="^pred must be a torch.Tensor, got list$"):
+        smooth_l1_disparity([[0.5]], gt1)
