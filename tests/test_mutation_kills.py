@@ -1019,3 +1019,86 @@ def test_smooth_l1_losses_keep_the_prediction_dtype_and_edges():
             smooth_l1_disparity(p1, gt1, max_disp=bad)
     with pytest.raises(TypeError, match="^pred must be a torch.Tensor, got list$"):
         smooth_l1_disparity([[0.5]], gt1)
+
+
+def test_adl_torch_path_edges_of_the_band_and_of_the_input():
+    import naive_training as naive
+    from gtcompile import ModeTable, TableParams
+    from gtcompile.torch import adl_loss, collate_modes
+
+    D, b = 40, 0.3
+    gt = np.array([[[5.0, 20.0, np.nan]]])
+    g = torch.from_numpy(gt)
+    t = ModeTable.from_pixels(np.ones((1, 3), bool), {
+        (0, 1): ([20.0, -5000.0, D + 5000.0], [3, 2, 2]),   # centres far outside [0, D-1]
+        (0, 2): ([7.0, 30.0], [2, 2])}, TableParams(max_disp=None))   # gt NaN: invalid
+    mb = collate_modes([t])
+    # the documented "Laplacian of the nearest end" for the far centres
+    near = ModeTable.from_pixels(np.ones((1, 3), bool), {
+        (0, 1): ([20.0, 0.0, D - 1.0], [3, 2, 2]), (0, 2): ([7.0, 30.0], [2, 2])},
+        TableParams(max_disp=None))
+    # logits: 0, except -1e4 from 7 candidates right of each centre and -inf at the
+    # invalid pixel: the band must reach every weight above exp(-30) of its mode, and
+    # an invalid pixel must add nothing whatever x holds there
+    x = np.zeros((1, D, 1, 3))
+    x[0, 12:, 0, 0] = -1e4
+    x[0, 27:, 0, 1] = -1e4
+    x[0, :3, 0, 1] = -1e4
+    x[0, 5:9, 0, 2] = -np.inf
+    logp = np.zeros_like(x)
+    for i in range(3):
+        col = x[0, :, 0, i]
+        logp[0, :, 0, i] = naive.log_softmax(list(np.where(np.isinf(col), -1e300, col)))
+    want = naive.cross_entropy(naive.target(gt, [near], D, 0.8, b), logp)
+    for dtype in (torch.float64, torch.float32):
+        xt = torch.tensor(x, dtype=dtype)
+        per = adl_loss(xt, g, mb, b=b, implementation="torch", reduction="none")
+        assert torch.isfinite(per).all(), per
+        assert per[0, 0, 2] == 0
+        if dtype == torch.float64:
+            np.testing.assert_allclose(per.numpy(), want, rtol=1e-10)
+    # probabilities with exact zeros: log(p + 1e-30), as in the authors' code
+    p = np.full((1, D, 1, 3), 1.0 / (D - 4))
+    p[0, 18:22, 0, 1] = 0.0
+    p[0, 3:7, 0, 0] = 0.0
+    want = naive.cross_entropy(naive.target(gt, [near], D, 0.8, b), np.log(p + 1e-30))
+    for dtype in (torch.float64, torch.float32):
+        per = adl_loss(torch.tensor(p, dtype=dtype), g, mb, b=b, from_logits=False,
+                       implementation="torch", reduction="none")
+        np.testing.assert_allclose(per.double().numpy(), want, rtol=1e-10 if dtype == torch.float64 else 2e-5)
+
+
+def test_loss_masks_reductions_and_dispatch_contract():
+    from gtcompile.torch import (adl_loss, smooth_l1_disparity, smooth_l1_soft_argmax,
+                                 target_distribution)
+
+    gt, _, mb, mask = _loss_case()
+    g = torch.from_numpy(gt)
+    rng = np.random.default_rng(12)
+    x = torch.tensor(rng.normal(size=(2, 9, 3, 4)))
+    pred = torch.tensor(rng.uniform(0, 9, (2, 1, 3, 4)))
+    volume = dict(adl=lambda **kw: adl_loss(x, g, mb, implementation="torch", **kw),
+                  sl1=lambda **kw: smooth_l1_soft_argmax(x, g, **kw),
+                  disp=lambda **kw: smooth_l1_disparity(pred, g, **kw))
+    one = torch.zeros(2, 3, 4, dtype=torch.bool)
+    one[1, 1, 2] = True                               # a single valid pixel
+    for name, fn in volume.items():
+        # "mean" over one valid pixel is that pixel's loss
+        per = fn(mask=one, reduction="none")
+        assert fn(mask=one).item() == per.sum().item() == per[1, 1, 2].item() != 0, name
+        # an integer mask means mask != 0 (torch's bool conversion)
+        m = torch.from_numpy(mask)
+        torch.testing.assert_close(fn(mask=m.to(torch.uint8) * 2), fn(mask=m), rtol=0, atol=0)
+        # every loss checks its mask, whichever path it takes
+        with pytest.raises(ValueError, match=r"^expected mask of shape \(B, H, W\) = \(2, 3, 4\), got \(1, 3, 4\)$"):
+            fn(mask=m[:1])
+        with pytest.raises(TypeError, match="^mask must be a bool torch.Tensor or None, got ndarray$"):
+            fn(mask=mask)
+    with pytest.raises(ValueError, match=r"^expected mask of shape \(B, H, W\) = \(2, 3, 4\), got \(1, 3, 4\)$"):
+        target_distribution(g, mb, max_disp=9, mask=torch.from_numpy(mask[:1]))
+    # implementation="auto" on CPU is the numba kernel (docstring), to the bit
+    for dtype in (torch.float32, torch.float64):
+        xd = x.to(dtype)
+        for kw in ({}, dict(reduction="none"), dict(from_logits=False)):
+            xin = torch.softmax(xd, 1) if kw.get("from_logits") is False else xd
+            assert torch.equal(adl_loss(xin, g, mb, **kw), adl_loss(xin, g, mb, implementation="numba", **kw))
