@@ -1102,3 +1102,19 @@ def test_loss_masks_reductions_and_dispatch_contract():
         for kw in ({}, dict(reduction="none"), dict(from_logits=False)):
             xin = torch.softmax(xd, 1) if kw.get("from_logits") is False else xd
             assert torch.equal(adl_loss(xin, g, mb, **kw), adl_loss(xin, g, mb, implementation="numba", **kw))
+
+
+def test_adl_torch_path_under_torch_compile():
+    # while compiling, the torch path gives every pixel an entry (no nonzero); the same
+    # numbers as the loop oracle. backend="eager": dynamo traces, nothing is code-generated
+    from gtcompile.torch import adl_loss
+
+    gt, tables, mb, mask = _loss_case()
+    g, mt = torch.from_numpy(gt), torch.from_numpy(mask)
+    x = torch.tensor(np.random.default_rng(13).normal(size=(2, 9, 3, 4)))
+    torch._dynamo.reset()
+    step = torch.compile(lambda x, g, m, mask: adl_loss(x, g, m, mask=mask, b=1.1, implementation="torch",
+                                                        reduction="none"),
+                         backend="eager", fullgraph=True)
+    _, want = _oracle_per_pixel(x, gt, tables, 9, 0.8, 1.1, mask, True)
+    np.testing.assert_allclose(step(x, g, mb, mt).numpy(), want, rtol=1e-10, atol=1e-12)
