@@ -1118,3 +1118,7 @@ def test_adl_torch_path_under_torch_compile():
                          backend="eager", fullgraph=True)
     _, want = _oracle_per_pixel(x, gt, tables, 9, 0.8, 1.1, mask, True)
     np.testing.assert_allclose(step(x, g, mb, mt).numpy(), want, rtol=1e-10, atol=1e-12)
+    # a float32 volume with a float64 gt: computed, and returned, in float32
+    per = step(x.float(), g, mb, mt)
+    assert per.dtype == torch.float32
+    np.testing.assert_allclose(per.numpy(), want, rtol=2e-5, atol=1e-6)
