@@ -281,10 +281,11 @@ class ModeTable:
         truth, since the store does not repeat it -- are set to ``disparity`` there.
         """
         mu = self.mu
-        if disparity is not None and self.num_kept:
+        if disparity is not None:
             d = np.asarray(disparity, dtype=np.float32)
             if d.shape != self.shape:
                 raise ValueError(f"disparity must have shape {self.shape}, got {d.shape}")
+        if disparity is not None and self.num_kept:
             first = self.offsets[:-1]
             missing = np.isnan(mu[first])
             if missing.any():
@@ -306,11 +307,21 @@ class ModeTable:
         """Build from ``{(y, x): (mu_list, count_list)}`` for the kept pixels (slow;
         for oracles, tests and hand-made tables)."""
         valid = np.asarray(valid, dtype=bool)
-        W = valid.shape[1]
+        if valid.ndim != 2:
+            raise ValueError(f"valid must be 2-D, got shape {valid.shape}")
+        H, W = valid.shape
+        for (y, x), (_, c) in pixel_modes.items():
+            if not (0 <= y < H and 0 <= x < W):
+                raise ValueError(f"pixel ({y}, {x}) lies outside the {H}x{W} map")
+            c = np.asarray(c).reshape(-1)
+            if c.size and (c.dtype.kind not in "iuf" or not np.all(np.isfinite(c))
+                           or np.any(c != np.round(c)) or c.min() < 0 or c.max() > 0xFFFF):
+                raise ValueError(f"pixel ({y}, {x}): counts must be integers in "
+                                 f"[0, 65535], got {c[:8].tolist()}")
         items = sorted(pixel_modes.items(), key=lambda kv: kv[0][0] * W + kv[0][1])
         index = [y * W + x for (y, x), _ in items]
         mus = [np.asarray(m, np.float32).reshape(-1) for _, (m, _) in items]
-        cnts = [np.asarray(c, np.uint16).reshape(-1) for _, (_, c) in items]
+        cnts = [np.asarray(c).reshape(-1).astype(np.uint16) for _, (_, c) in items]
         offsets = np.zeros(len(items) + 1, np.int64)
         offsets[1:] = np.cumsum([len(m) for m in mus]) if items else []
         mu = np.concatenate(mus) if items else np.zeros(0, np.float32)

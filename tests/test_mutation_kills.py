@@ -580,19 +580,22 @@ def test_table_with_disparity_contract():
         stored.with_disparity(d.T)
 
 
-@pytest.mark.xfail(strict=True, reason="from_pixels never checks 0 <= x < W: (0, W + 1) is "
-                   "stored as the flat index of (1, 1), another pixel, silently")
-def test_table_from_pixels_rejects_a_column_outside_the_map():
+def test_table_from_pixels_rejects_a_pixel_outside_the_map_and_counts_out_of_range():
+    # (0, W + 1) once became the flat index of (1, 1), another pixel, silently; and a
+    # count of 70000 given as a numpy array wrapped around to 4464
     from gtcompile import ModeTable, TableParams
 
-    with pytest.raises((ValueError, IndexError)):
-        ModeTable.from_pixels(np.ones((2, 6), bool), {(0, 7): ([1.0, 5.0], [1, 1])}, TableParams())
+    valid, p = np.ones((2, 6), bool), TableParams()
+    for yx in [(0, 7), (0, 6), (2, 0), (-1, 0), (0, -1)]:
+        with pytest.raises(ValueError, match=r"outside the 2x6 map"):
+            ModeTable.from_pixels(valid, {yx: ([1.0, 5.0], [1, 1])}, p)
+    for bad in [np.array([70000, 1]), [1, -1], np.array([1.5, 1.0])]:
+        with pytest.raises(ValueError, match=r"counts must be integers"):
+            ModeTable.from_pixels(valid, {(1, 5): ([1.0, 5.0], bad)}, p)
+    t = ModeTable.from_pixels(valid, {(1, 5): ([1.0, 5.0], np.array([65535, 2]))}, p)
+    assert t.count.tolist() == [65535, 2] and t.index.tolist() == [11]
 
 
-@pytest.mark.xfail(strict=True, reason="with_disparity checks the shape only when the table "
-                   "has kept pixels (table.py: `if disparity is not None and self.num_kept`), "
-                   "then builds the copy with check=False: a table with no kept pixel takes a "
-                   "disparity of the wrong shape silently")
 def test_table_with_disparity_rejects_a_wrong_shape_without_kept_pixels():
     from gtcompile import ModeTable, TableParams
 
