@@ -51,6 +51,13 @@ ZSTD_LEVEL = 3
 #: Any zstd decoder reads all of them.
 RAW_SHARE = 0.85
 FAST_LEVEL = -7
+#: A chunk of the low mean bytes (see :meth:`ChunkCodec.encode`) whose
+#: :data:`FAST_LEVEL` frame is larger than this share of the chunk is stored as that
+#: frame without trying :data:`ZSTD_LEVEL`: zstd found no match in it, so the chunk
+#: is noise-like and level 3 would only have spent ~0.1 ms to land above
+#: :data:`RAW_SHARE` too (on ``sceneflow_like`` maps 2 of 337 chunks would have come
+#: out of level 3 at or below it; those are stored ~15% larger).
+RAWISH_SHARE = 0.97
 
 
 _LOCAL = threading.local()
@@ -117,27 +124,42 @@ class ChunkCodec:
     def n_chunks(self, nbytes: int) -> int:
         return -(-int(nbytes) // self.chunk)
 
-    def encode(self, segment: np.ndarray) -> tuple:
+    def encode(self, segment: np.ndarray, noise_from: int | None = None) -> tuple:
         """Compressed chunks of ``segment`` (uint8), the last one zero-padded to a full
         chunk (so that the next segment starts on a chunk boundary); see
-        :data:`RAW_SHARE` for chunks that compress by only a few per cent."""
+        :data:`RAW_SHARE` for chunks that compress by only a few per cent.
+
+        ``noise_from``: where the low mean bytes start (``meta.band_off[-1]``), if
+        known. The chunks wholly after it are compressed at :data:`FAST_LEVEL` first,
+        and at :data:`ZSTD_LEVEL` only when that frame shows something to gain
+        (:data:`RAWISH_SHARE`); the others at :data:`ZSTD_LEVEL` first. Each chunk is
+        compressed twice only where the first frame does not settle it (a
+        compressible chunk of low bytes, or a band chunk above :data:`RAW_SHARE`)."""
         c = self.chunk
         n = segment.shape[0]
         full = n // c
         enc = zstd_compressor(self.level).compress
         fast = zstd_compressor(FAST_LEVEL).compress
         limit = RAW_SHARE * c
+        rawish = RAWISH_SHARE * c
+        first_noise = n if noise_from is None else -(-int(noise_from) // c)
 
-        def one(data) -> bytes:
+        def one(data, i: int) -> bytes:
+            if i >= first_noise:
+                f = fast(data)
+                if len(f) > rawish:
+                    return f
+                g = enc(data)
+                return g if len(g) <= limit else f
             f = enc(data)
             return f if len(f) <= limit else fast(data)
 
         mv = memoryview(np.ascontiguousarray(segment, np.uint8))
-        out = [one(mv[i * c:(i + 1) * c]) for i in range(full)]
+        out = [one(mv[i * c:(i + 1) * c], i) for i in range(full)]
         if n > full * c:
             last = np.zeros(c, np.uint8)
             last[:n - full * c] = segment[full * c:]
-            out.append(one(memoryview(last)))
+            out.append(one(memoryview(last), full))
         return tuple(out)
 
 PART_FORMAT = "gtcompile-mode-part"
@@ -196,7 +218,7 @@ class EncodedSample(NamedTuple):
         if self.segment is None:
             raise ValueError(f"sample {self.key!r}: its chunks were made by {self.codec}, "
                              f"the store needs {codec.tag}, and its segment is gone")
-        return codec.encode(self.segment)
+        return codec.encode(self.segment, int(self.meta.band_off[-1]))
 
 
 def check_provenance(key: str, provenance) -> dict:
@@ -228,8 +250,8 @@ def encode_sample(key, table, provenance, params: TableParams, *,
     checksum = segment_checksum(segment, meta)
     if codec is None:
         return EncodedSample(key, segment, meta, checksum, provenance)
-    return EncodedSample(key, None, meta, checksum, provenance, codec.encode(segment),
-                         codec.tag)
+    return EncodedSample(key, None, meta, checksum, provenance,
+                         codec.encode(segment, int(meta.band_off[-1])), codec.tag)
 
 
 def assemble_part(name: str, part_id: str, params: TableParams,
