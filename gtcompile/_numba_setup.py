@@ -61,7 +61,7 @@ def _build_kernels(params, *, store: bool = True) -> list:
     if store:
         from gtcompile.store import _kernels as s
 
-        out.append(s._encode_bands)
+        out.append(s._fill_bands)
     return out
 
 
@@ -259,7 +259,7 @@ def _compile_locked(params, store: bool) -> None:
         if store:
             from gtcompile.store import _kernels
 
-            encoder = not _cached(_kernels._encode_bands)
+            encoder = not _cached(_kernels._fill_bands)
         # The helper compiles _compact and the encoder (~0.5 + 3 s) while this process
         # compiles the row kernels (~4.5 s); with no encoder to compile it takes
         # _span_modes.

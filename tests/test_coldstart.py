@@ -70,7 +70,7 @@ def test_cold_build_says_so_once_warm_build_does_not(cold_build):
 def test_cold_build_compiles_only_what_a_1x9_build_uses(cold_build):
     _first, _second, files, _cache = cold_build
     names = {k.split(".")[-1] for k in files}
-    assert {"_rows_1d", "_row_spans", "_span_modes", "_compact", "_encode_bands"} <= names
+    assert {"_rows_1d", "_row_spans", "_span_modes", "_compact", "_fill_bands"} <= names
     # the other row kinds, the general DBSCAN and the decoders are never compiled
     assert not names & {"_rows_steps", "_rows_general", "_row_general", "_row_steps",
                         "_cluster_window", "_prep_rows", "_block_rows", "_decode_bands"}

@@ -284,7 +284,7 @@ def _oracle_segment(table, bh=16):  # docs/format.md §5: "writers use bh = 16"
     return seg, (cs, ks, ns), band_off, band_rest
 
 
-def test_numba_encoder_matches_numpy_oracle():
+def test_encoder_matches_numpy_oracle():
     tables = list(_tables(5).values())
     rng = np.random.default_rng(6)
     tables += [random_table(rng, int(rng.integers(0, 30)), int(rng.integers(0, 50)),

@@ -172,10 +172,11 @@ def encode_table(table: ModeTable, band_rows: int = BAND_ROWS
                  ) -> tuple[np.ndarray, SampleMeta]:
     """Encode ``table`` into its segment (uint8 ``(nbytes,)``) and decoding metadata.
 
-    One pass of a numba kernel (:func:`gtcompile.store._kernels._encode_bands`) over
-    the kept pixels; ``tests/test_store.py`` holds the numpy oracle.
+    The row pointers and the band directory come from numpy (a few vectorised passes);
+    one pass of a numba kernel (:func:`gtcompile.store._kernels._fill_bands`) over the
+    kept pixels writes the bytes. ``tests/test_store.py`` holds the numpy oracle.
     """
-    from gtcompile.store._kernels import _encode_bands
+    from gtcompile.store._kernels import _fill_bands
 
     H, W = table.shape
     P, M = table.num_kept, table.num_mode_entries
@@ -183,7 +184,9 @@ def encode_table(table: ModeTable, band_rows: int = BAND_ROWS
         raise ValueError(f"table too large to store: {P} kept pixels, {M} modes (max 2**32-1)")
     if int(band_rows) < 1:
         raise ValueError(f"band_rows must be >= 1, got {band_rows!r}")
-    offsets = table.offsets
+    index, offsets = table.index, table.offsets
+    if P and (index[0] < 0 or index[-1] >= H * W or not (index[1:] > index[:-1]).all()):
+        raise ValueError("table index is not ascending within the image (not a valid table)")
     cs = 2 if W <= 0x10000 else 4
     ks = _width(int(np.max(offsets[1:] - offsets[:-1])) if P else 0)
     ns = _width(int(table.count.max()) if M else 0)
@@ -191,12 +194,29 @@ def encode_table(table: ModeTable, band_rows: int = BAND_ROWS
     bh = int(band_rows)
     rows_full = table.valid.all(axis=1) if W else np.ones(H, bool)
     full = np.logical_and.reduceat(rows_full, np.arange(0, H, bh)) if H else np.zeros(0, bool)
-    seg, off, rest, ok = _encode_bands(vbits, full, table.index, offsets,
-                                       table.mu.view(np.uint32), table.count, H, W, bh,
-                                       cs, ks, ns)
-    if not ok:
-        raise ValueError("table index is not ascending within the image (not a valid table)")
+    # kept pixels and mode entries before each row, then each band's size (§5)
+    rp = np.searchsorted(index, np.arange(H + 1, dtype=np.int64) * W)
+    mp = offsets[rp]
+    r0 = np.arange(0, H, bh, dtype=np.int64)
+    r1 = np.minimum(H, r0 + bh)
+    nb = r1 - r0
+    Pb, Mb = rp[r1] - rp[r0], mp[r1] - mp[r0]
+    size = (1 + np.where(full, 0, nb * ((W + 7) // 8)) + 8 * (nb + 1) + _field_size(cs, Pb)
+            + _field_size(ks, Pb) + _field_size(ns, Mb) + 2 * (Mb - Pb))
+    off = np.zeros(r0.shape[0] + 1, np.int64)
+    np.cumsum(size, out=off[1:])
+    rest = np.empty(r0.shape[0] + 1, np.int64)
+    rest[:-1] = mp[r0] - rp[r0]
+    rest[-1] = M - P
+    seg = np.empty(int(off[-1]) + 2 * (M - P), np.uint8)
+    _fill_bands(seg, vbits, full, index, offsets, table.mu.view(np.uint32), table.count, rp,
+                mp, off, W, bh, cs, ks, ns)
     return seg, SampleMeta(H, W, P, M, cs, ks, ns, int(seg.shape[0]), bh, off, rest)
+
+
+def _field_size(size: int, n):
+    """Bytes of fields of ``n`` values of ``size`` bytes (0: 4 bits, two to a byte)."""
+    return (n + 1) >> 1 if size == 0 else size * n
 
 
 def field_bytes(segment: np.ndarray, meta: SampleMeta) -> dict:

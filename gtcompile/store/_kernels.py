@@ -1,7 +1,7 @@
 """Numba kernels of the sample codec (format 3: row bands, see ``docs/format.md`` §5).
 
-``_encode_bands`` writes a table's segment in one pass after computing its row
-pointers; ``_decode_bands`` decodes the rows and columns of a crop straight from the
+``_fill_bands`` writes a table's segment in one pass (its row pointers and band
+directory come from numpy); ``_decode_bands`` decodes the rows and columns of a crop straight from the
 bytes of the bands it touches and of the low bytes of its means, checking the
 stream for consistency as it goes (a non-zero return code names what is wrong);
 ``_num_modes_bands`` reads only the valid bits, columns and mode counts. The Python
@@ -82,50 +82,21 @@ def _band_size(nb, Wb, full, cs, ks, ns, Pb, Mb):
 
 
 @njit(cache=True, nogil=True)
-def _encode_bands(vbits, full, index, offsets, bits, count, H, W, bh, cs, ks, ns):
-    """The segment of a table (``vbits`` = ``np.packbits(valid, axis=1)``; ``full[b]``:
-    band ``b`` is all valid; ``index``, ``offsets`` int64, ``bits`` uint32 means,
-    ``count`` uint16) in bands of ``bh`` rows: ``(segment, band_off, band_rest, ok)``;
-    ``ok`` is False when ``index`` is not strictly ascending within ``[0, H*W)``.
-    Layout: ``docs/format.md`` §5."""
-    P = index.shape[0]
-    M = bits.shape[0]
-    R = M - P
-    Wb = (W + 7) // 8
-    B = (H + bh - 1) // bh
-    rp = np.empty(H + 1, np.int64)
-    mp = np.empty(H + 1, np.int64)
-    i = 0
-    ok = True
-    for y in range(H):
-        rp[y] = i
-        mp[y] = offsets[i]
-        end = (y + 1) * W
-        prev = np.int64(-1)
-        while i < P and index[i] < end:
-            if index[i] <= prev or index[i] < y * W:
-                ok = False
-            prev = index[i]
-            i += 1
-    rp[H] = i
-    mp[H] = offsets[i]
-    band_off = np.empty(B + 1, np.int64)
-    band_rest = np.empty(B + 1, np.int64)
-    pos = 0
-    for b in range(B):
-        r0 = b * bh
-        r1 = min(H, r0 + bh)
-        band_off[b] = pos
-        band_rest[b] = mp[r0] - rp[r0]
-        pos += _band_size(r1 - r0, Wb, full[b], cs, ks, ns, rp[r1] - rp[r0],
-                          mp[r1] - mp[r0])
-    band_off[B] = pos
-    band_rest[B] = R
-    if i != P or not ok:
-        # (np.empty of the segment's own type, not np.zeros: one allocator compiled)
-        return np.empty(0, np.uint8), band_off, band_rest, False
-    lo = pos  # the low two bytes of the means follow the bands, as pairs
-    seg = np.empty(pos + 2 * R, np.uint8)
+def _fill_bands(seg, vbits, full, index, offsets, bits, count, rp, mp, band_off, W, bh,
+                cs, ks, ns):
+    """Write the segment of a table into ``seg`` (allocated by the caller, of the
+    length the band directory gives): ``vbits`` = ``np.packbits(valid, axis=1)``;
+    ``full[b]``: band ``b`` is all valid; ``index``, ``offsets`` int64, ``bits``
+    uint32 means, ``count`` uint16; ``rp``/``mp`` (H + 1): kept pixels / mode entries
+    before each row; ``band_off`` (B + 1): each band's first byte, the last one where
+    the low mean bytes start. Layout: ``docs/format.md`` §5. The row pointers and the
+    band directory are numpy's (:func:`gtcompile.store._codec.encode_table`): the
+    kernel holds only the per-pixel pass, and no allocation (each ``np.empty`` type is
+    a compiled function of its own)."""
+    H = rp.shape[0] - 1
+    Wb = vbits.shape[1]
+    B = band_off.shape[0] - 1
+    lo = band_off[B]  # the low two bytes of the means follow the bands, as pairs
     for b in range(B):
         r0 = b * bh
         r1 = min(H, r0 + bh)
@@ -180,7 +151,6 @@ def _encode_bands(vbits, full, index, offsets, bits, count, H, W, bh, cs, ks, ns
                     seg[np.uint64(o_hi + Rb + g - q0)] = np.uint8(d >> np.uint32(24))
         _put(seg, o_rows, n1, nb, Pb, w4)
         _put(seg, o_mrows, n1, nb, Mb, w4)
-    return seg, band_off, band_rest, True
 
 
 @njit(cache=True, nogil=True, inline="always")
