@@ -13,9 +13,9 @@ the ``torch`` extra.
 import sys as _sys
 import types as _types
 
-from gtcompile import _numba_setup
+from gtcompile import jit as _jit
 
-_numba_setup.configure()
+_jit.configure()
 
 from gtcompile import io  # noqa: E402
 from gtcompile.errors import *  # noqa: E402,F401,F403

@@ -169,7 +169,7 @@ def test_the_inspect_package_imports_no_private_name_but_the_tree_module(module)
 
 def test_params_and_locations_are_leaves():
     # imported by every layer, so they import no gtcompile module themselves
-    for m in ("gtcompile.params", "gtcompile.locations"):
+    for m in ("gtcompile.params", "gtcompile.locations", "gtcompile.jit"):
         assert [s for s, _ in imports_of(ALL[m]) if s.startswith("gtcompile")] == []
 
 
@@ -230,12 +230,12 @@ def test_the_cycle_finder_finds_a_cycle():
 
 
 def test_the_new_homes_are_in_no_import_cycle():
-    # (build <-> distributed, torch.loss <-> torch._ops and cluster <-> _numba_setup,
-    # where window_modes asks ensure_kernels to compile a cold cache in two processes,
-    # remain: #13's pipeline work, docs/architecture.md)
+    # (build <-> distributed and torch.loss <-> torch._ops remain: #13's pipeline
+    # work, docs/architecture.md)
     in_cycle = set().union(*cycles(import_graph()))
     new = {m for m in ALL if m.startswith(("gtcompile.params", "gtcompile.locations",
                                            "gtcompile.targets", "gtcompile.inspect",
                                            "gtcompile.report", "gtcompile.table",
-                                           "gtcompile.datasets"))}
+                                           "gtcompile.datasets", "gtcompile.jit",
+                                           "gtcompile.cluster"))}
     assert new and not (new & in_cycle)

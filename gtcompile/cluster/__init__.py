@@ -67,11 +67,11 @@ def window_modes(disparity, *, window=(1, 9), eps: float = 3.0, min_pts: int = 1
     if not np.issubdtype(d.dtype, np.number):
         raise ValueError(f"disparity must be numeric, got dtype {d.dtype}")
     d = np.ascontiguousarray(d, dtype=np.float32)
-    from gtcompile._numba_setup import ensure_kernels
+    from gtcompile.cluster import warmup
 
     # an empty kernel cache: the kernels compile in two processes at once (a set
     # look-up once they are ready)
-    ensure_kernels(params, store=False)
+    warmup.ensure(params)
     md = np.inf if params.max_disp is None else params.max_disp
     from gtcompile.cluster._dbscan import clean_map, dbscan_modes, default_threads
 

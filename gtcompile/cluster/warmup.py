@@ -1,0 +1,126 @@
+"""What a first clustering call compiles (a :class:`gtcompile.jit.KernelSet` per
+parameter set): exactly the kernels and specialisations its window kind uses.
+
+For the paper's 1-row windows (``min_pts = 1``) the biggest kernel, ``_span_modes``
+(~2-3 s), compiles in a helper process while this one compiles ``_row_spans`` and
+``_compact``; the row driver ``_rows_1d`` then compiles here, loading
+``_span_modes`` from the cache. ``window_modes`` calls :func:`ensure` before its
+first kernel call; a build calls ``gtcompile.jit.ensure_kernels`` with this set and
+the store's (``gtcompile.store.warmup``), so both compile at the same time.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from gtcompile import jit
+
+__all__ = ["kernel_set", "ensure"]
+
+_SETS: dict = {}
+
+
+def _kind(params) -> str:
+    m, _n = params.window
+    if params.semantics != "dbscan":
+        return "reference"
+    if m == 1 and params.min_pts <= 1:
+        return "1d"
+    return "steps" if params.min_pts <= 1 else "general"
+
+
+def _kernels(params) -> list:
+    """The top-level kernels a call with ``params`` runs (the callees are inside
+    their compiled code): the row driver of its window kind and the compaction."""
+    from gtcompile.cluster import _dbscan as k
+
+    kind = _kind(params)
+    if kind == "reference":
+        from gtcompile.cluster import _reference as r
+
+        return [k._clean_rows, r._block_rows]
+    if kind == "1d":
+        return [k._rows_1d, k._compact]
+    if kind == "steps":
+        return [k._prep_rows, k._rows_steps, k._compact]
+    return ([] if params.window[0] == 1 else [k._prep_rows]) + [k._rows_general, k._compact]
+
+
+def _exercise(params) -> None:
+    """Cluster a tiny map with ``params``: compiles exactly the specialisations a call
+    uses (the types do not depend on the map's size). Calls the kernels' Python
+    drivers, as :func:`gtcompile.cluster.window_modes` does."""
+    from gtcompile.cluster import _dbscan as k
+
+    d = np.full((6, 24), 10.0, np.float32)
+    d[:, 12:] = 30.0          # a depth edge: edge windows take every slow path
+    d[2, 3] = np.nan          # a hole
+    m, n = params.window
+    md = np.inf if params.max_disp is None else params.max_disp
+    if params.semantics == "dbscan":
+        k.dbscan_modes(d, md, m, n, params.eps, params.min_pts, 1)
+    else:
+        from gtcompile.cluster._reference import reference_modes
+
+        _clean, valid = k.clean_map(d, md, 1)
+        zeroed = np.where(valid, d, np.float32(0)).astype(np.float32)
+        reference_modes(zeroed, valid, m, n, params.eps, params.min_pts, md, 1)
+
+
+#: What the helper process runs to compile ``_span_modes`` with exactly the argument
+#: types ``_rows_1d`` passes it, on arguments that make it return at once (an empty
+#: span).
+SPAN_CODE = """\
+import numpy as np
+from gtcompile.cluster import _dbscan as k
+W = 8
+f8 = np.zeros((3, W))
+i8 = np.zeros((2, W), np.int64)
+k._span_modes(np.zeros(W, np.float32), 1, 0, 0, 3.0, np.zeros(3, np.int64), np.int64(0),
+              np.int64(0), np.zeros((6, W)), np.zeros((5, W), np.int64), f8[0], f8[1], f8[2],
+              i8[0], i8[1], np.zeros(W, np.int32), np.zeros(W, np.int32),
+              np.zeros(W, np.float32), np.zeros(W, np.uint16))
+"""
+
+
+def _span_helper() -> str | None:
+    from gtcompile.cluster import _dbscan as k
+
+    if jit.is_cached(k._span_modes) or jit.is_cached(k._rows_1d):
+        return None
+    return SPAN_CODE
+
+
+def _row_spans_and_compact() -> None:
+    """Compile ``_row_spans`` and ``_compact`` with the types the 1-row path uses
+    (on a one-row map), while the helper compiles ``_span_modes``."""
+    from gtcompile.cluster import _dbscan as k
+
+    if jit.is_cached(k._rows_1d) and jit.is_cached(k._compact):
+        return
+    W = 8
+    flags = np.empty(W, np.uint8)
+    k._row_spans(np.ones((1, W), np.float32), np.float32(192.0), np.empty((1, W), np.bool_),
+                 0, 1, 3.0, np.empty(W, np.float32), flags, flags.view(np.uint64),
+                 np.empty((2, W), np.int64))
+    z = np.zeros(1, np.int64)
+    k._compacted(0, W, np.empty(W, np.int32), np.empty(W, np.int32), np.empty(W, np.float32),
+                 np.empty(W, np.uint16), z, z.copy(), z.copy(), z.copy())
+
+
+def kernel_set(params) -> jit.KernelSet:
+    """The :class:`~gtcompile.jit.KernelSet` of clustering with ``params``
+    (a :class:`~gtcompile.params.TableParams`)."""
+    key = ("cluster", _kind(params), params.window, params.min_pts, params.semantics)
+    got = _SETS.get(key)
+    if got is None:
+        one_d = _kind(params) == "1d"
+        got = _SETS[key] = jit.KernelSet(
+            key=key, kernels=lambda: _kernels(params), exercise=lambda: _exercise(params),
+            helper_code=_span_helper if one_d else (lambda: None),
+            compile_here=_row_spans_and_compact if one_d else (lambda: None))
+    return got
+
+
+def ensure(params, notify=None) -> bool:
+    """:func:`gtcompile.jit.ensure_kernels` of the clustering kernels alone."""
+    return jit.ensure_kernels(kernel_set(params), notify=notify)
