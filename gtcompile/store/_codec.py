@@ -190,10 +190,13 @@ def encode_table(table: ModeTable, band_rows: int = BAND_ROWS
     cs = 2 if W <= 0x10000 else 4
     ks = _width(int(np.max(offsets[1:] - offsets[:-1])) if P else 0)
     ns = _width(int(table.count.max()) if M else 0)
-    vbits = np.packbits(table.valid, axis=1).reshape(H, (W + 7) // 8)
     bh = int(band_rows)
     rows_full = table.valid.all(axis=1) if W else np.ones(H, bool)
     full = np.logical_and.reduceat(rows_full, np.arange(0, H, bh)) if H else np.zeros(0, bool)
+    if full.all():  # no band stores its valid bits (most SceneFlow maps): none packed
+        vbits = np.zeros((H, (W + 7) // 8), np.uint8)
+    else:
+        vbits = np.packbits(table.valid, axis=1).reshape(H, (W + 7) // 8)
     # kept pixels and mode entries before each row, then each band's size (§5)
     rp = np.searchsorted(index, np.arange(H + 1, dtype=np.int64) * W)
     mp = offsets[rp]
