@@ -8,7 +8,9 @@ timed in the same run, so the machine's speed cancels):
 1. **bare pipeline**: CPU per map of ``read_disparity`` + ``window_modes(num_threads=1)``
    (one thread), and its maps/s on as many threads as cores (one map per thread);
 2. **per-map CPU split** of ``process_sample`` (read, hash, decode, cluster, encode,
-   checksum, compress), from a profile of the library call over the small set;
+   checksum, compress), from a profile of the library call over the small set, and
+   the CPU of committing those results (the store writer's ``put_encoded``, flushes
+   and close);
 3. **CLI builds** (``gtcompile build``, a subprocess, warm kernel cache) of the small
    and the big set with ``--workers 1``: *marginal* CPU per map = (CPU of the big
    build - CPU of the small one) / (maps between them), so start-up cancels, divided
@@ -143,6 +145,9 @@ SPLIT = [  # (label, [builtin-name substrings or (file, function)]); cumulative 
     ("checksum", [("_codec.py", "segment_checksum")]),
     ("compress", [("_parts.py", "encode")]),
 ]
+#: The writer's side of a build (the store writer's thread): what ``put_encoded`` and
+#: the flushes (part files, manifest) cost per map.
+COMMIT = [("_store.py", "put_encoded"), ("_store.py", "flush"), ("_store.py", "close")]
 
 
 def _matches(key, pats) -> bool:
@@ -156,12 +161,14 @@ def _matches(key, pats) -> bool:
     return False
 
 
-def cpu_split(paths, fmt="zarr") -> tuple[float, list]:
-    """(ms per map of process_sample, [(label, ms per map)]) from a profile of the
-    library call (1 thread): where a map's CPU goes."""
+def cpu_split(paths, where, fmt="zarr") -> tuple[float, list, float]:
+    """(ms per map of process_sample, [(label, ms per map)], commit ms per map) from
+    a profile of the library call (1 thread), then of committing its results into a
+    store of ``fmt`` under ``where`` (``put_encoded`` + the flushes a build makes,
+    every 64 maps here, and the close): where a map's CPU goes."""
     from gtcompile.build import process_sample
     from gtcompile.datasets import discover
-    from gtcompile.store import chunk_codec
+    from gtcompile.store import chunk_codec, open_store
     from gtcompile.table import TableParams
 
     root = os.path.dirname(paths[0])
@@ -171,11 +178,13 @@ def cpu_split(paths, fmt="zarr") -> tuple[float, list]:
     params, codec = TableParams(), chunk_codec(fmt)
     process_sample(samples[0], params, root=root, num_threads=1, codec=codec)
     prof = cProfile.Profile(time.process_time)  # CPU, not wall: the machine is shared
+    results = []
     c0 = time.process_time()
     prof.enable()
     for s in samples:
         r = process_sample(s, params, root=root, num_threads=1, codec=codec)
         assert r.ok, r.error
+        results.append(r)
     prof.disable()
     total = (time.process_time() - c0) / len(samples) * 1e3
     st = pstats.Stats(prof)
@@ -186,7 +195,18 @@ def cpu_split(paths, fmt="zarr") -> tuple[float, list]:
             if _matches(key, pats):
                 ms += ct
         rows.append((label, ms / len(samples) * 1e3))
-    return total, rows
+    store = os.path.join(where, f"split.{fmt}")
+    shutil.rmtree(store, ignore_errors=True)
+    w = open_store(store, mode="a", params=params, format=fmt)
+    c0 = time.process_time()
+    for i, r in enumerate(results):
+        w.put_encoded(r.encoded)
+        if i % 64 == 63:
+            w.flush()
+    w.close(compact="auto")
+    commit = (time.process_time() - c0) / len(samples) * 1e3
+    shutil.rmtree(store, ignore_errors=True)
+    return total, rows, commit
 
 
 # ------------------------------------------------------------------------ helpers
@@ -313,11 +333,15 @@ def main(argv=None) -> int:
     try:
         bc = bare_cpu(paths[:big])
         log(f"bare pipeline: {bc:.1f} ms CPU/map (1 thread, {big} maps)")
-        total, rows = cpu_split(paths[:small])
-        log(f"process_sample CPU split ({small} maps, 1 thread, profiled): {total:.1f} ms/map")
+        total, rows, commit = cpu_split(paths[:small], work)
+        log(f"process_sample CPU split ({small} maps, 1 thread, profiled): {total:.1f} ms/map,"
+            f" then the commit")
         for label, ms in rows:
             log(f"  {label:<12} {ms:6.2f} ms")
         log(f"  {'other':<12} {total - sum(ms for _, ms in rows):6.2f} ms")
+        log(f"  {'commit':<12} {commit:6.2f} ms   (put_encoded + flushes + close, not profiled)")
+        log(f"  {'= total':<12} {total + commit:6.2f} ms per map = "
+            f"{(total + commit) / bc:.2f}x the bare pipeline (profiled: an upper bound)")
 
         rs, rb = root_of(paths, small, work), root_of(paths, big, work)
         st = os.path.join(work, "b.zarr")
