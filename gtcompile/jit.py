@@ -119,19 +119,41 @@ def machine_lock(path: str | None):
             f.close()  # releases the lock
 
 
-def start_helper(code: str | None):
-    """A second process running ``python -c code`` (its output discarded), or None on
-    a single core, for no code, or where no process can be started."""
-    import subprocess
-    import sys
+#: ``GTCOMPILE_COMPILE_HELPERS``: ``auto`` (default) starts helper processes only
+#: where a core is idle, ``1`` wherever there are two cores, ``0`` never.
+HELPERS_ENV = "GTCOMPILE_COMPILE_HELPERS"
 
-    if not code:
-        return None
+
+def helpers_help() -> bool:
+    """Whether a compile helper process can shorten a first run here: two cores or
+    more, and (``auto``) at least one of them idle over the last minute (load average
+    <= cores - 1). On a busy machine a helper only adds its own start-up (~1 s CPU:
+    numpy, numba and gtcompile imported again) to what every process waits for."""
+    mode = os.environ.get(HELPERS_ENV, "auto").strip().lower()
+    if mode in ("0", "no", "false", "off"):
+        return False
     try:
         cores = len(os.sched_getaffinity(0))
     except (AttributeError, OSError):
         cores = os.cpu_count() or 1
     if cores < 2:
+        return False
+    if mode in ("1", "yes", "true", "on"):
+        return True
+    try:
+        return os.getloadavg()[0] <= cores - 1
+    except (AttributeError, OSError):
+        return True
+
+
+def start_helper(code: str | None):
+    """A second process running ``python -c code`` (its output discarded), or None
+    for no code, where :func:`helpers_help` says no, or where no process can be
+    started."""
+    import subprocess
+    import sys
+
+    if not code or not helpers_help():
         return None
     try:
         return subprocess.Popen([sys.executable, "-c", code], stdin=subprocess.DEVNULL,

@@ -146,7 +146,9 @@ def test_first_window_modes_compiles_in_two_processes(tmp_path):
                 t.mu.view(np.int32), t.count]).astype(np.int64))
         print(" ".join(sorted(set(compiled))))
     """)
-    env = dict(os.environ, NUMBA_CACHE_DIR=str(tmp_path / "cache"))
+    # (helpers forced on: by default none starts on a machine without an idle core)
+    env = dict(os.environ, NUMBA_CACHE_DIR=str(tmp_path / "cache"),
+               GTCOMPILE_COMPILE_HELPERS="1")
     runs = []
     for i in range(2):
         out = subprocess.run([sys.executable, "-c", code, str(tmp_path / f"{i}.npy")],
@@ -181,3 +183,23 @@ def test_threads_do_not_change_tables_and_start_no_numba_pool():
                          timeout=600)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "False"
+
+
+def test_helper_processes_only_where_a_core_is_idle(monkeypatch):
+    from gtcompile import jit
+
+    monkeypatch.setattr(jit.os, "sched_getaffinity", lambda _pid: {0, 1}, raising=False)
+    monkeypatch.setattr(jit.os, "getloadavg", lambda: (0.4, 0.4, 0.4))
+    monkeypatch.delenv(jit.HELPERS_ENV, raising=False)
+    assert jit.helpers_help()
+    monkeypatch.setattr(jit.os, "getloadavg", lambda: (3.5, 3.0, 2.0))
+    assert not jit.helpers_help()  # both cores busy: a helper only adds its start-up
+    monkeypatch.setenv(jit.HELPERS_ENV, "1")
+    assert jit.helpers_help()
+    monkeypatch.setenv(jit.HELPERS_ENV, "0")
+    monkeypatch.setattr(jit.os, "getloadavg", lambda: (0.0, 0.0, 0.0))
+    assert not jit.helpers_help()
+    assert jit.start_helper("print(1)") is None
+    monkeypatch.setenv(jit.HELPERS_ENV, "1")
+    monkeypatch.setattr(jit.os, "sched_getaffinity", lambda _pid: {0}, raising=False)
+    assert not jit.helpers_help()  # one core: never
