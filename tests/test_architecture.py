@@ -215,7 +215,7 @@ def test_the_public_only_list_holds_the_datasets_package():
 
 def test_params_and_locations_are_leaves():
     # imported by every layer, so they import no gtcompile module themselves
-    for m in ("gtcompile.params", "gtcompile.locations"):
+    for m in ("gtcompile.params", "gtcompile.locations", "gtcompile.jit"):
         assert [s for s, _ in imports_of(ALL[m]) if s.startswith("gtcompile")] == []
 
 
@@ -276,15 +276,14 @@ def test_the_cycle_finder_finds_a_cycle():
 
 
 def test_the_new_homes_are_in_no_import_cycle():
-    # (torch.loss <-> torch._ops and cluster <-> _numba_setup, where window_modes asks
-    # ensure_kernels to compile a cold cache in two processes, remain: #13's work,
-    # docs/architecture.md)
+    # (torch.loss <-> torch._ops remains: #13's torch work, docs/architecture.md)
     in_cycle = set().union(*cycles(import_graph()))
     new = {m for m in ALL if m.startswith(("gtcompile.params", "gtcompile.locations",
                                            "gtcompile.targets", "gtcompile.inspect",
                                            "gtcompile.report", "gtcompile.table",
                                            "gtcompile.datasets", "gtcompile.sources",
-                                           "gtcompile.io", "gtcompile.export"))}
+                                           "gtcompile.io", "gtcompile.export",
+                                           "gtcompile.jit", "gtcompile.cluster"))}
     assert new and not (new & in_cycle)
 
 
@@ -389,7 +388,7 @@ PIPELINE = sorted(m for m in ALL if m.startswith(("gtcompile.pipeline", "gtcompi
 #: are not merged yet (#13): gtcompile.sources, datasets.open_tree/discover_with_tree
 #: and detection, gtcompile.store's URL helpers, gtcompile.jit. Each is imported
 #: under a ``TODO(lead)`` comment; empty this tuple when the branches meet.
-PIPELINE_PENDING = ("gtcompile.store._remote.", "gtcompile._numba_setup.ensure_kernels")
+PIPELINE_PENDING = ("gtcompile.store._remote.",)
 #: Import edges that close a cycle until detection leaves build.py (the datasets
 #: branch moves it into datasets/): the plan reaches it in build.py meanwhile.
 PENDING_EDGES: set[tuple[str, str]] = set()

@@ -70,7 +70,7 @@ def test_cold_build_says_so_once_warm_build_does_not(cold_build):
 def test_cold_build_compiles_only_what_a_1x9_build_uses(cold_build):
     _first, _second, files, _cache = cold_build
     names = {k.split(".")[-1] for k in files}
-    assert {"_rows_1d", "_row_spans", "_span_modes", "_compact", "_encode_bands"} <= names
+    assert {"_rows_1d", "_row_spans", "_span_modes", "_compact", "_fill_bands"} <= names
     # the other row kinds, the general DBSCAN and the decoders are never compiled
     assert not names & {"_rows_steps", "_rows_general", "_row_general", "_row_steps",
                         "_cluster_window", "_prep_rows", "_block_rows", "_decode_bands"}
@@ -82,11 +82,15 @@ def test_cold_build_compiles_only_what_a_1x9_build_uses(cold_build):
 def test_warm_cache_is_detected_cheaply(cold_build):
     _first, _second, _files, cache = cold_build
     code = textwrap.dedent("""
-        from gtcompile import _numba_setup as ns
+        from gtcompile import jit
+        from gtcompile.cluster import warmup as cw
+        from gtcompile.store import warmup as sw
         from gtcompile.table import TableParams
-        print(ns.kernels_cold(TableParams(window=(1, 9), eps=3.0)),
-              ns.kernels_cold(TableParams(window=(3, 9), eps=3.0)),
-              ns.kernels_cold(TableParams(window=(1, 9), eps=3.0, min_pts=2)))
+        def cold(p):
+            return jit.kernels_cold(cw.kernel_set(p), sw.kernel_set())
+        print(cold(TableParams(window=(1, 9), eps=3.0)),
+              cold(TableParams(window=(3, 9), eps=3.0)),
+              cold(TableParams(window=(1, 9), eps=3.0, min_pts=2)))
     """)
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          env=dict(os.environ, NUMBA_CACHE_DIR=str(cache)), timeout=300)
@@ -108,9 +112,10 @@ def test_processes_of_one_machine_compile_once(tmp_path):
             def on_end(self, ev):
                 pass
         event.register("numba:compile", L())
-        from gtcompile import _numba_setup as ns
+        from gtcompile import jit
+        from gtcompile.cluster import warmup as cw
         from gtcompile.table import TableParams
-        did = ns.ensure_kernels(TableParams(window=(1, 5), eps=2.0), store=False)
+        did = jit.ensure_kernels(cw.kernel_set(TableParams(window=(1, 5), eps=2.0)))
         print(int("_rows_1d" in compiled), int(did))
     """)
     env = dict(os.environ, NUMBA_CACHE_DIR=str(tmp_path))
@@ -146,7 +151,9 @@ def test_first_window_modes_compiles_in_two_processes(tmp_path):
                 t.mu.view(np.int32), t.count]).astype(np.int64))
         print(" ".join(sorted(set(compiled))))
     """)
-    env = dict(os.environ, NUMBA_CACHE_DIR=str(tmp_path / "cache"))
+    # (helpers forced on: by default none starts on a machine without an idle core)
+    env = dict(os.environ, NUMBA_CACHE_DIR=str(tmp_path / "cache"),
+               GTCOMPILE_COMPILE_HELPERS="1")
     runs = []
     for i in range(2):
         out = subprocess.run([sys.executable, "-c", code, str(tmp_path / f"{i}.npy")],
@@ -181,3 +188,23 @@ def test_threads_do_not_change_tables_and_start_no_numba_pool():
                          timeout=600)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "False"
+
+
+def test_helper_processes_only_where_a_core_is_idle(monkeypatch):
+    from gtcompile import jit
+
+    monkeypatch.setattr(jit.os, "sched_getaffinity", lambda _pid: {0, 1}, raising=False)
+    monkeypatch.setattr(jit.os, "getloadavg", lambda: (0.4, 0.4, 0.4))
+    monkeypatch.delenv(jit.HELPERS_ENV, raising=False)
+    assert jit.helpers_help()
+    monkeypatch.setattr(jit.os, "getloadavg", lambda: (3.5, 3.0, 2.0))
+    assert not jit.helpers_help()  # both cores busy: a helper only adds its start-up
+    monkeypatch.setenv(jit.HELPERS_ENV, "1")
+    assert jit.helpers_help()
+    monkeypatch.setenv(jit.HELPERS_ENV, "0")
+    monkeypatch.setattr(jit.os, "getloadavg", lambda: (0.0, 0.0, 0.0))
+    assert not jit.helpers_help()
+    assert jit.start_helper("print(1)") is None
+    monkeypatch.setenv(jit.HELPERS_ENV, "1")
+    monkeypatch.setattr(jit.os, "sched_getaffinity", lambda _pid: {0}, raising=False)
+    assert not jit.helpers_help()  # one core: never

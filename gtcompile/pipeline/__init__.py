@@ -41,7 +41,7 @@ In outline (the local executor):
    pickling and no second copy of numba; one worker runs each map's kernels on
    numba's thread count of plain threads instead. Before the workers start, the
    kernels the parameters need are compiled into numba's cache if it lacks them
-   (:func:`gtcompile._numba_setup.ensure_kernels`: once per machine, announced
+   (:func:`gtcompile.pipeline.kernels.ensure_build_kernels`: once per machine, announced
    through ``notify``). At most ``2 * workers + 2`` samples are in flight, and
    results are written in plan (key) order.
 3. **Write**: the calling process is the store's only writer (on a thread of its

@@ -214,12 +214,11 @@ def run_batch(batch: int, todo: Sequence, params: TableParams, *, root: str, sto
     from gtcompile.store import chunk_codec, write_part
 
     _tune_malloc()
-    # TODO(lead): gtcompile.jit after merge
-    from gtcompile._numba_setup import ensure_kernels
+    from gtcompile.pipeline.kernels import ensure_build_kernels
 
     # a worker whose machine's cache lacks the kernels compiles them; the workers of
     # one machine take turns (a lock beside the cache), so the later ones load them
-    ensure_kernels(params)
+    ensure_build_kernels(params)
     t0 = time.perf_counter()
     threads = _numba_threads(host_threads) if num_threads is None else int(num_threads)
     codec = chunk_codec(format)  # each table is compressed as soon as it is computed:
@@ -438,10 +437,9 @@ def run_dask(opts: BuildOptions) -> BuildSummary:
         if todo and (ex.scheduler is None or _is_local(ex.scheduler)):
             # the workers share this machine's kernel cache: compile into it once, here,
             # before they start (each worker then loads, none compiles)
-            # TODO(lead): gtcompile.jit after merge
-            from gtcompile._numba_setup import ensure_kernels
+            from gtcompile.pipeline.kernels import ensure_build_kernels
 
-            ensure_kernels(params, notify=_note)
+            ensure_build_kernels(params, notify=_note)
         session = _DaskSession(ex.scheduler, workers=ex.workers) if todo else None
         try:
             try:

@@ -47,10 +47,9 @@ def run_local(opts: BuildOptions) -> BuildSummary:
             raise _store_oserror(e, plan.store) from None
         if todo:
             # once per machine, before the workers start: they all run these kernels
-            # TODO(lead): gtcompile.jit after merge
-            from gtcompile._numba_setup import ensure_kernels
+            from gtcompile.pipeline.kernels import ensure_build_kernels
 
-            ensure_kernels(params, notify=opts.callbacks.notify)
+            ensure_build_kernels(params, notify=opts.callbacks.notify)
         runner = _Runner(todo, params, root=plan.root, workers=workers, options=options,
                          codec=writer.codec)
         summary.workers = runner.workers

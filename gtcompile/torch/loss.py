@@ -39,7 +39,7 @@ import torch
 import torch.nn.functional as F
 from numba import njit, prange
 
-from gtcompile._numba_setup import FASTMATH
+from gtcompile.jit import FASTMATH
 from gtcompile.cluster import valid_mask
 from gtcompile.table import mode_weights
 from gtcompile.torch.batch import ModeBatch

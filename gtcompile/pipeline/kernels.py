@@ -1,0 +1,21 @@
+"""The kernels a build runs, compiled once per machine before its workers start.
+
+A build clusters (:mod:`gtcompile.cluster.warmup` names the kernels of its window
+and semantics) and encodes segments (:mod:`gtcompile.store.warmup`);
+:func:`gtcompile.jit.ensure_kernels` compiles the cold ones into the shared cache
+under a machine-wide lock and says so once ("compiling kernels, first run only").
+"""
+from __future__ import annotations
+
+from gtcompile.params import TableParams
+
+
+def ensure_build_kernels(params: TableParams, *, notify=None) -> bool:
+    """Compile (or load) every kernel a build with ``params`` runs; True when some had
+    to be compiled."""
+    from gtcompile import jit
+    from gtcompile.cluster import warmup as cluster_warmup
+    from gtcompile.store import warmup as store_warmup
+
+    return jit.ensure_kernels(cluster_warmup.kernel_set(params), store_warmup.kernel_set(),
+                              notify=notify)
