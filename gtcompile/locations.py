@@ -7,8 +7,10 @@ nor a store backend.
 """
 from __future__ import annotations
 
+from typing import NamedTuple
+
 __all__ = ["LOCAL_PROTOCOLS", "STORE_BACKENDS", "HDF5_SUFFIXES", "is_url", "url_protocol",
-           "names_hdf5", "store_format"]
+           "LocationParts", "split_location", "names_hdf5", "store_format"]
 
 #: Protocols whose URLs are local paths (``file://``).
 LOCAL_PROTOCOLS = ("file", "local")
@@ -24,10 +26,38 @@ def is_url(path) -> bool:
     return isinstance(path, str) and ("://" in path or "::" in path)
 
 
+class LocationParts(NamedTuple):
+    """What :func:`split_location` reads from a location."""
+
+    #: a URL (``proto://...`` or a ``::`` chain), not a plain path
+    url: bool
+    #: the protocol of the URL's first link as written (``"S3"`` for ``S3://b/k``);
+    #: ``""`` for a plain path
+    protocol: str
+    #: the URL chains file systems (``simplecache::s3://...``)
+    chained: bool
+
+
+def split_location(path) -> LocationParts:
+    """The parts of a location (a path or an fsspec URL): whether it is a URL, its
+    first link's protocol as written, and whether it is a ``::`` chain.
+
+    The one parser of locations: the store (:func:`gtcompile.store.parse_location`)
+    and the dataset side each decide from these parts what is local, with their own
+    rule for the protocol's case and their own error. The protocol is what fsspec's
+    ``get_protocol`` gives: the text before the first ``::`` or ``://``.
+    """
+    if not is_url(path):
+        return LocationParts(False, "", False)
+    head = path.split("::", 1)[0]
+    protocol = head.split("://", 1)[0] if "://" in head else head
+    return LocationParts(True, protocol, "::" in path)
+
+
 def url_protocol(url: str) -> str:
-    """The protocol of ``url``'s first link, lower-case (``"s3"`` for ``S3://b/k``)."""
-    head = url.split("::", 1)[0]
-    return head.split("://", 1)[0].lower() if "://" in head else head.lower()
+    """The protocol of ``url``'s first link, lower-case (``"s3"`` for ``S3://b/k``;
+    ``""`` for a plain path)."""
+    return split_location(url).protocol.lower()
 
 
 def names_hdf5(path) -> bool:

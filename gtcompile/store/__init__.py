@@ -25,8 +25,10 @@ in the client. The on-disk format is specified in ``docs/format.md``.
 from gtcompile.store._codec import sample_checksum
 from gtcompile.store._keys import validate_key
 from gtcompile.store._parts import ChunkCodec, EncodedSample, encode_sample
-from gtcompile.store._store import (PartInfo, Store, StoreWriter, chunk_codec, open_store,
-                                    write_part)
+from gtcompile.store._remote import HDF5_URL_MESSAGE, parse_location
+from gtcompile.store._store import (PartInfo, Store, StoreWriter, bytes_on_disk, chunk_codec,
+                                    open_store, store_exists, write_part)
 
 __all__ = ["open_store", "Store", "StoreWriter", "write_part", "PartInfo", "sample_checksum",
-           "validate_key", "chunk_codec", "ChunkCodec", "EncodedSample", "encode_sample"]
+           "validate_key", "chunk_codec", "ChunkCodec", "EncodedSample", "encode_sample",
+           "parse_location", "HDF5_URL_MESSAGE", "store_exists", "bytes_on_disk"]

@@ -32,7 +32,7 @@ import weakref
 from pathlib import PurePosixPath
 
 from gtcompile.errors import StoreError, StoreFormatError, StoreLockedError
-from gtcompile.locations import LOCAL_PROTOCOLS, is_url
+from gtcompile.locations import LOCAL_PROTOCOLS, split_location
 from gtcompile.store import _safe
 from gtcompile.store._codec import CorruptData
 from gtcompile.store._parts import PartMissing
@@ -67,18 +67,21 @@ def _fsspec():
 
 def parse_location(path) -> tuple[bool, object]:
     """``(True, url)`` for a URL of a non-local fsspec file system, else
-    ``(False, local path)`` (``file://`` URLs become their path)."""
+    ``(False, local path)`` (``file://`` URLs become their path).
+
+    The parts come from :func:`gtcompile.locations.split_location`; the store's rule
+    on them: the protocol is compared as written (``FILE://`` is not local), a
+    ``::`` chain is never local, and a missing fsspec is a :class:`StoreError`.
+    """
     if not isinstance(path, str):
         if isinstance(path, os.PathLike):
             return False, path
         path = str(path)
-    if not is_url(path):
+    parts = split_location(path)
+    if not parts.url:
         return False, path
     fsspec = _fsspec()
-    from fsspec.utils import get_protocol
-
-    proto = get_protocol(path)
-    if proto in LOCAL_PROTOCOLS and "::" not in path:
+    if parts.protocol in LOCAL_PROTOCOLS and not parts.chained:
         _fs, local = fsspec.core.url_to_fs(path)
         return False, local
     return True, path.rstrip("/")

@@ -41,11 +41,12 @@ from gtcompile.store._parts import (STORE_FORMAT, ZSTD_LEVEL, ChunkCodec, Encode
 from gtcompile.store._safe import part_name
 from gtcompile.store._remote import HDF5_URL_MESSAGE, RemoteZarrBackend, parse_location
 from gtcompile.store._zarr import ZarrBackend
-from gtcompile.locations import HDF5_SUFFIXES, STORE_BACKENDS, names_hdf5
+from gtcompile.locations import STORE_BACKENDS, is_url, names_hdf5, store_format
 from gtcompile.params import params_text
 from gtcompile.table import FORMAT_VERSION, ModeTable, TableParams
 
-__all__ = ["open_store", "Store", "StoreWriter", "write_part", "PartInfo", "chunk_codec"]
+__all__ = ["open_store", "Store", "StoreWriter", "write_part", "PartInfo", "chunk_codec",
+           "store_exists", "bytes_on_disk"]
 
 #: Default part size limits of a writer (a part is flushed when either is reached).
 PART_SAMPLES = 256
@@ -234,8 +235,48 @@ def _select_backend(path, format: str | None):
         on_disk = None
     if on_disk and format and on_disk != format:
         raise StoreError(f"{path} holds a {on_disk} store, but format={format!r} was asked")
-    kind = on_disk or format or ("hdf5" if path.suffix.lower() in HDF5_SUFFIXES else "zarr")
+    # a new store: the name's rule, the one the build applies (locations.store_format;
+    # given the name as passed, so "x.h5/" is a Zarr folder and ".h5" an HDF5 file)
+    kind = on_disk or store_format(os.fspath(where), format)
     return (ZarrBackend if kind == "zarr" else Hdf5Backend)(path)
+
+
+def store_exists(location) -> bool:
+    """Whether anything is at the store location ``location`` (a local path: a file
+    or folder of that name; an fsspec URL: an object or prefix), as a build asks
+    before it plans. A location as :func:`parse_location` returns it."""
+    if not is_url(location):
+        return os.path.exists(location)
+    b = RemoteZarrBackend(location)
+    return b.fs.exists(b.root)
+
+
+def bytes_on_disk(location) -> int:
+    """Bytes the store at ``location`` takes: a local file's size, or the sizes of a
+    local folder's regular files summed (no link followed or counted, unreadable
+    entries skipped); for an fsspec URL, its objects summed (0 if there is none)."""
+    if is_url(location):
+        return RemoteZarrBackend(location).bytes_on_disk()
+    path = os.fspath(location)
+    if os.path.isfile(path):
+        return os.path.getsize(path)
+    total = 0
+    stack = [path]
+    while stack:
+        try:
+            it = os.scandir(stack.pop())
+        except OSError:
+            continue
+        with it:
+            for e in it:
+                try:
+                    if e.is_dir(follow_symlinks=False):
+                        stack.append(e.path)
+                    elif e.is_file(follow_symlinks=False):
+                        total += e.stat(follow_symlinks=False).st_size
+                except OSError:
+                    pass
+    return total
 
 
 def open_store(path, mode: str = "r", *, params: TableParams | None = None,
