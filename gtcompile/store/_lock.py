@@ -129,6 +129,10 @@ class WriteLock:
                              f"remove {self.lock_path}")
         return fd
 
+    def check(self) -> None:
+        """(Before every commit.) Nothing to check: a ``flock`` stays held until its
+        holder releases it or dies, and cannot be taken over meanwhile."""
+
     def release(self) -> None:
         fd, self._fd = self._fd, None
         _HELD.discard(self)

@@ -31,14 +31,13 @@ import uuid
 import weakref
 from pathlib import PurePosixPath
 
-from gtcompile.errors import StoreError, StoreFormatError, StoreLockedError
+from gtcompile.errors import StoreError, StoreLockedError
 from gtcompile.locations import LOCAL_PROTOCOLS, split_location
-from gtcompile.store import _safe
 from gtcompile.store._codec import CorruptData
 from gtcompile.store._parts import PartMissing
-from gtcompile.store._zarr import ZarrBackend, ZarrPartReader, _group_json, part_files
+from gtcompile.store._zarr import ZarrBackend, ZarrPartReader
 
-__all__ = ["parse_location", "RemoteZarrBackend", "RemotePartReader", "LeaseLock",
+__all__ = ["parse_location", "RemoteZarrBackend", "RemotePartReader", "FsspecFiles", "LeaseLock",
            "LEASE_SECONDS", "HDF5_URL_MESSAGE"]
 
 logger = logging.getLogger("gtcompile.store")
@@ -304,6 +303,113 @@ class LeaseLock:
         self.release()
 
 
+# --------------------------------------------------------------------- the bytes
+class FsspecFiles:
+    """The objects of a store at an fsspec URL: :class:`gtcompile.store._backend.Files`
+    with PUTs and a lease (see the module docstring); the local twin is
+    :class:`gtcompile.store._files.LocalFiles`. Names are relative to the store
+    (``"parts/<name>/zarr.json"``); :meth:`path` is the file system's path of one,
+    :meth:`name` its URL (what messages say)."""
+
+    remote = True
+    #: object storage has no folders of its own: a prefix exists through the objects
+    #: under it, so an empty one is nothing, and a group's ``zarr.json`` marks it
+    folders = False
+
+    def __init__(self, url: str):
+        self.url = str(url).rstrip("/")
+        self.fs, root = url_to_fs(self.url)
+        self.root = root.rstrip("/")
+        self.location = self.url
+
+    # -- names -----------------------------------------------------------------
+    def path(self, rel: str) -> str:
+        # fsspec paths are strings (a Path would fold "proto://" into "proto:/")
+        return f"{self.root}/{rel}" if rel else self.root
+
+    def name(self, rel: str) -> str:
+        return f"{self.url}/{rel}" if rel else self.url
+
+    def entry(self, folder: str, name: str) -> str:
+        return f"{folder}/{name}" if folder else name
+
+    # -- looking ---------------------------------------------------------------
+    def exists(self, rel: str) -> bool:
+        return self.fs.exists(self.path(rel))
+
+    def isfile(self, rel: str) -> bool:
+        return self.fs.isfile(self.path(rel))
+
+    def isdir(self, rel: str) -> bool:
+        return self.fs.isdir(self.path(rel))
+
+    def listdir(self, rel: str) -> list[str]:
+        try:
+            return [PurePosixPath(p.rstrip("/")).name
+                    for p in self.fs.ls(self.path(rel), detail=False)]
+        except (FileNotFoundError, NotADirectoryError):
+            return []
+
+    def check_no_links(self, rels) -> None:  # object stores have no links
+        pass
+
+    def is_scratch(self, name: str) -> bool:  # nothing is staged: parts are PUT in place
+        return False
+
+    def removable(self, rel: str) -> bool:
+        return True
+
+    def scratch(self) -> list[str]:
+        return []
+
+    def temporaries(self, folder: str) -> list[str]:
+        return []
+
+    # -- reading ---------------------------------------------------------------
+    def read(self, rel: str) -> bytes:
+        return self.fs.cat_file(self.path(rel))
+
+    # -- writing ---------------------------------------------------------------
+    def make_root(self) -> None:
+        try:
+            self.fs.makedirs(self.root, exist_ok=True)
+        except (OSError, NotImplementedError):
+            pass  # object stores have no directories
+
+    def mkdir(self, rel: str, *, parents: bool = False) -> None:
+        pass  # (see folders)
+
+    def replace(self, rel: str, data: bytes) -> None:
+        self.fs.pipe_file(self.path(rel), data)
+
+    def publish(self, rel: str, files) -> None:
+        base = self.path(rel)
+        try:
+            for sub, data in files:
+                self.fs.pipe_file(f"{base}/{sub}", data)
+        except BaseException:
+            try:
+                self.fs.rm(base, recursive=True)
+            except Exception:  # noqa: BLE001 - the next writer's gc removes it anyway
+                pass
+            raise
+
+    def remove(self, rel: str) -> None:
+        try:
+            self.fs.rm(self.path(rel), recursive=True)
+        except FileNotFoundError:
+            pass
+
+    def lock(self, rel: str, store) -> "LeaseLock":
+        return LeaseLock(self.fs, self.path(rel), store)
+
+    def size(self) -> int:
+        try:
+            return int(self.fs.du(self.root))
+        except (FileNotFoundError, NotImplementedError):
+            return 0
+
+
 # ------------------------------------------------------------------------ reading
 class RemotePartReader(ZarrPartReader):
     """A part's shard read with ranged GETs (``fs.cat_file(path, start, end)``)."""
@@ -317,6 +423,11 @@ class RemotePartReader(ZarrPartReader):
         self.fs = fs
         self.url = url
         self._nbytes: int | None = None
+
+    @classmethod
+    def for_part(cls, files: "FsspecFiles", rel: str, meta_json: dict) -> "RemotePartReader":
+        """The reader of the part ``rel`` of the store behind ``files``."""
+        return cls(files.fs, files.path(rel), meta_json, files.name(rel))
 
     def _open(self) -> int:
         return 0
@@ -365,154 +476,16 @@ class RemotePartReader(ZarrPartReader):
 
 # ------------------------------------------------------------------------ backend
 class RemoteZarrBackend(ZarrBackend):
-    """A Zarr store at an fsspec URL (see the module docstring)."""
+    """A Zarr store at an fsspec URL (see the module docstring): the Zarr backend on
+    the fsspec byte layer (:class:`FsspecFiles`) with its part reader; nothing else
+    differs."""
 
-    kind = "zarr"
     remote = True
+    _not_a_folder = "a file, not a Zarr store"
 
     def __init__(self, url: str):
-        self.url = str(url).rstrip("/")
-        self.fs, root = url_to_fs(self.url)
-        self.root = root.rstrip("/")
-        self.path = self.url  # what messages and pickled readers name
-        self.manifest_path = f"{self.root}/manifest.json"
-        self.parts_dir = f"{self.root}/parts"
-        self.staging = None
-        self._array_docs: dict[str, dict] = {}
-        self._lock: LeaseLock | None = None
-
-    def _part(self, name: str) -> str:
-        """``parts/<name>`` for a part name writers make (no separator, no dot)."""
-        _safe.part_name(name, f"store {self.url}", "a part")
-        return f"{self.parts_dir}/{name}"
-
-    def exists(self) -> bool:
-        return self.fs.isfile(self.manifest_path)
-
-    def _names(self, path: str) -> list[str]:
-        try:
-            return [PurePosixPath(p.rstrip("/")).name for p in self.fs.ls(path, detail=False)]
-        except (FileNotFoundError, NotADirectoryError):
-            return []
-
-    def is_empty_dir(self) -> bool:
-        names = self._names(self.root)
-        return self.fs.isdir(self.root) and all(n == ".lock" for n in names)
-
-    def prepare(self) -> None:
-        if not self.exists() and self.fs.exists(self.root) and not self.is_empty_dir():
-            self.load_state()  # raises: what is there is not a store, and is left alone
-        try:
-            self.fs.makedirs(self.root, exist_ok=True)
-        except (OSError, NotImplementedError):
-            pass  # object stores have no directories
-
-    def lock(self) -> LeaseLock:
-        self._lock = LeaseLock(self.fs, f"{self.root}/.lock", self.url)
-        return self._lock
-
-    # -- state -----------------------------------------------------------------
-    def load_state(self) -> dict:
-        try:
-            raw = self.fs.cat_file(self.manifest_path)
-        except FileNotFoundError:
-            if self.fs.isfile(self.root):
-                raise StoreFormatError(f"{self.url} is not a gtcompile store (a file, not "
-                                       f"a Zarr store)") from None
-            if not self.fs.exists(self.root) or not self._names(self.root):
-                raise StoreError(f"{self.url}: no such store") from None
-            if self.is_empty_dir():
-                raise StoreError(f"{self.url}: no store there yet (its creation was "
-                                 f"interrupted before the first commit, or is under way)")
-            what = ("a Zarr hierarchy but not a gtcompile store"
-                    if self.fs.exists(f"{self.root}/zarr.json") else "not a gtcompile store")
-            raise StoreFormatError(f"{self.url} is {what} (no manifest.json)") from None
-        try:
-            return json.loads(raw)
-        except ValueError as e:
-            raise StoreFormatError(f"{self.url}/manifest.json is not valid JSON ({e})") from None
-
-    def _put(self, path: str, data: bytes) -> None:
-        self.fs.pipe_file(path, data)
-
-    def create(self, manifest: dict, dumps) -> None:
-        self.commit(manifest, dumps)
-        self.ensure_layout(manifest, force=True)
-
-    def ensure_layout(self, manifest: dict, *, force: bool = False) -> None:
-        from gtcompile.store._parts import STORE_FORMAT
-
-        root = f"{self.root}/zarr.json"
-        if force or not self.fs.isfile(root):
-            self._put(root, _group_json({"gtcompile": {
-                "format": STORE_FORMAT, "format_version": manifest["format_version"],
-                "state": "manifest.json"}}))
-        group = f"{self.parts_dir}/zarr.json"
-        if force or not self.fs.isfile(group):
-            self._put(group, _group_json({}))
-
-    def commit(self, manifest: dict, dumps) -> None:
-        if self._lock is not None:
-            self._lock.check()  # a writer that lost its lease writes no manifest
-        self._put(self.manifest_path, dumps(manifest))
-
-    # -- parts -----------------------------------------------------------------
-    def write_part(self, name: str, chunks, meta: dict, codec) -> dict:
-        """Write an immutable part (lock-free): the shard, then its ``zarr.json``."""
-        if codec.kind != "zstd":
-            raise ValueError(f"a Zarr part needs zstd chunks, got {codec!r}")
-        if not self.fs.isfile(f"{self.parts_dir}/zarr.json"):
-            raise StoreError(f"{self.url}: not a gtcompile Zarr store (no parts/zarr.json)")
-        doc, shard, bare = part_files(chunks, meta, codec)
-        base = self._part(name)
-        try:
-            self._put(f"{base}/c/0", shard)
-            self._put(f"{base}/zarr.json", doc)
-        except BaseException:
-            try:
-                self.fs.rm(base, recursive=True)
-            except Exception:  # noqa: BLE001 - the next writer's gc removes it anyway
-                pass
-            raise
-        self._array_docs[name] = bare
-        return {"disk": len(doc) + len(shard)}
-
-    def part_exists(self, name: str, entry: dict | None = None) -> bool:
-        return self.fs.isfile(f"{self._part(name)}/zarr.json")
-
-    def _part_json_path(self, name: str) -> str:
-        return f"{self._part(name)}/zarr.json"
-
-    def _read_bytes(self, path: str) -> bytes:
-        return self.fs.cat_file(path)
-
-    def part_reader(self, name: str, entry: dict) -> RemotePartReader:
-        doc = self._array_docs.get(name) or self._part_json(name)
-        return RemotePartReader(self.fs, self._part(name), doc, f"{self.url}/parts/{name}")
-
-    def _rm(self, path: str) -> None:
-        try:
-            self.fs.rm(path, recursive=True)
-        except FileNotFoundError:
-            pass
-
-    def remove_parts(self, entries: dict) -> None:
-        for name in entries:
-            self._rm(self._part(name))
-
-    def gc(self, manifest: dict) -> list[str]:
-        """(Under the lock.) Remove parts no state refers to (complete or not)."""
-        removed = []
-        live = manifest["parts"]
-        for name in self._names(self.parts_dir):
-            if name != "zarr.json" and name not in live and "/" not in name \
-                    and name not in ("", ".", ".."):  # a listed entry of parts/
-                self._rm(f"{self.parts_dir}/{name}")
-                removed.append(f"{self.url}/parts/{name}")
-        return removed
-
-    def bytes_on_disk(self) -> int:
-        try:
-            return int(self.fs.du(self.root))
-        except (FileNotFoundError, NotImplementedError):
-            return 0
+        files = FsspecFiles(url)
+        super().__init__(files.url, files=files, reader=RemotePartReader)
+        self.url = files.url
+        self.fs = files.fs
+        self.root = files.root

@@ -23,17 +23,16 @@ from __future__ import annotations
 
 import json
 import os
-import re
-import uuid
 from pathlib import Path
 
 import numpy as np
 
 from gtcompile.errors import StoreError, StoreFormatError
-from gtcompile.store import _fsutil
-from gtcompile.store._codec import CorruptData
 from gtcompile.store import _safe
-from gtcompile.store._lock import WriteLock
+from gtcompile.store._codec import CorruptData
+from gtcompile.store._files import STAGING, LocalFiles
+from gtcompile.store._files import TMP_NAME as _TMP, _write_file  # noqa: F401 (aliases for
+# other branches; removed after merge)
 from gtcompile.store._parts import (STORE_FORMAT, CHUNK_BYTES, MAX_CHUNK_BYTES, ZSTD_MAX_RATIO,
                                     PartMissing, read_ranges, zstd_decompressor)
 
@@ -41,7 +40,6 @@ __all__ = ["ZarrBackend"]
 
 _MAX_U64 = np.uint64(2 ** 64 - 1)
 _MAX_INT = 2 ** 64 - 1
-_TMP = re.compile(r"^\..+\.tmp-\d+-[0-9a-f]+$")  # _fsutil.tmp_name()
 
 
 def _array_json(n: int, shard: int, codec, attributes: dict) -> bytes:
@@ -80,18 +78,6 @@ def part_files(chunks, meta: dict, codec) -> tuple[bytes, bytes, dict]:
     doc = _array_json(n, n_chunks * codec.chunk, codec, {"gtcompile_part": meta})
     bare = json.loads(_array_json(n, n_chunks * codec.chunk, codec, {}))
     return doc, b"".join(list(chunks) + [tail]), bare
-
-
-def _write_file(path: Path, blobs) -> None:
-    """Create ``path`` holding ``blobs`` back to back, durably (fsync)."""
-    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_CLOEXEC, 0o644)
-    try:
-        mv = memoryview(b"".join(blobs))
-        while mv.nbytes:
-            mv = mv[os.write(fd, mv):]
-        os.fsync(fd)
-    finally:
-        os.close(fd)
 
 
 def _group_json(attributes: dict) -> bytes:
@@ -151,6 +137,12 @@ class ZarrPartReader:
         self._index: np.ndarray | None = None
         self._run_lists: tuple | None = None
         self._zarr = None
+
+    @classmethod
+    def for_part(cls, files, rel: str, meta_json: dict) -> "ZarrPartReader":
+        """The reader of the part folder ``rel`` of a store's byte layer ``files``
+        (a :class:`~gtcompile.store._files.LocalFiles`)."""
+        return cls(files.path(rel), meta_json)
 
     # -- file access (a remote reader overrides these three) ---------------------
     def _open(self) -> int:
@@ -329,100 +321,118 @@ class ZarrPartReader:
 
 
 class ZarrBackend:
-    """Zarr v3 directory store (see module docstring)."""
+    """Zarr v3 store (see module docstring): one code path for a local folder and for
+    an fsspec URL. Every byte goes through ``files``, its byte layer
+    (:class:`~gtcompile.store._files.LocalFiles` by default, or
+    :class:`~gtcompile.store._remote.FsspecFiles`), and parts are read by ``reader``'s
+    ``for_part`` (:class:`ZarrPartReader`, or its fsspec twin)."""
 
     kind = "zarr"
+    remote = False
+    #: what load_state says of a store location that is a file
+    _not_a_folder = "not a directory nor an HDF5 file"
 
-    def __init__(self, path):
-        self.path = Path(path)
-        self.manifest_path = self.path / "manifest.json"
-        self.parts_dir = self.path / "parts"
-        self.staging = self.path / ".staging"
+    def __init__(self, path, files=None, reader=None):
+        self.files = LocalFiles(path) if files is None else files
+        self.path = self.files.location  # a Path, or the URL: what messages name
+        self.manifest_path = self.files.path("manifest.json")
+        self.parts_dir = self.files.path("parts")
+        self.staging = self.files.path(STAGING) if self.files.folders else None
+        self._reader = ZarrPartReader if reader is None else reader
         self._array_docs: dict[str, dict] = {}  # part name -> its zarr.json minus attributes
+        self._lock = None
 
     @staticmethod
     def detect(path: Path) -> bool:
         return path.is_dir()
 
     def exists(self) -> bool:
-        return self.manifest_path.is_file()
+        return self.files.isfile("manifest.json")
 
     def is_empty_dir(self) -> bool:
         """True for a directory holding nothing, or only what a writer killed while
         creating the store leaves (its lock, staging area, temporary files)."""
-        if not self.path.is_dir():
+        if not self.files.isdir(""):
             return False
-        return all(p.name in (".lock", ".staging") or _TMP.match(p.name)
-                   for p in self.path.iterdir())
+        return all(n == ".lock" or self.files.is_scratch(n) for n in self.files.listdir(""))
 
-    def lock(self) -> WriteLock:
-        return WriteLock(self.path / ".lock", self.path)
+    def lock(self):
+        self._lock = self.files.lock(".lock", self.path)
+        return self._lock
 
     def check_links(self) -> None:
         """Refuse a store whose own files or folders are symbolic links (naming the
         link): nothing inside a store is followed (``docs/format.md``, trust model)."""
-        for p in (self.manifest_path, self.path / "zarr.json", self.parts_dir,
-                  self.parts_dir / "zarr.json", self.staging, self.path / ".lock"):
-            _safe.check_no_link(p)
+        self.files.check_no_links(["manifest.json", "zarr.json", "parts", "parts/zarr.json",
+                                   STAGING, ".lock"])
 
-    def _part_dir(self, name: str) -> Path:
+    def _part_rel(self, name: str) -> str:
         """``parts/<name>``: a part name writers make, inside the store."""
         _safe.part_name(name, f"store {self.path}", "a part")
-        return _safe.child(self.path, self.parts_dir, name)
+        return self.files.entry("parts", name)
+
+    def _part_dir(self, name: str):
+        return self.files.path(self._part_rel(name))
 
     def prepare(self) -> None:
         """(Before taking the lock.) Refuse a directory that is not a store (it is never
         touched) and create the store directory."""
-        if not self.exists() and self.path.exists() and not self.is_empty_dir():
-            self.load_state()  # raises
-        self.path.mkdir(parents=True, exist_ok=True)
+        if not self.exists() and self.files.exists("") and not self.is_empty_dir():
+            self.load_state()  # raises: what is there is not a store, and is left alone
+        self.files.make_root()
         self.check_links()
 
     # -- state -----------------------------------------------------------------
     def load_state(self) -> dict:
-        if self.path.is_dir():
+        if self.files.folders and self.files.isdir(""):
             self.check_links()
         try:
-            raw = _safe.read_in(self.path, ["manifest.json"])
-        except (FileNotFoundError, NotADirectoryError):
-            if not self.path.exists():
+            raw = self.files.read("manifest.json")
+        except FileNotFoundError:
+            not_a_store = StoreFormatError(f"{self.path} is not a gtcompile store "
+                                           f"({self._not_a_folder})")
+            if self.files.isfile(""):
+                raise not_a_store from None
+            if not self.files.exists("") or (not self.files.folders
+                                             and not self.files.listdir("")):
                 raise StoreError(f"{self.path}: no such store") from None
-            if not self.path.is_dir():
-                raise StoreFormatError(f"{self.path} is not a gtcompile store (not a "
-                                       f"directory nor an HDF5 file)") from None
+            if not self.files.isdir(""):
+                raise not_a_store from None
             if self.is_empty_dir():
                 raise StoreError(f"{self.path}: no store there yet (its creation was "
                                  f"interrupted before the first commit, or is under way)")
             what = ("a Zarr hierarchy but not a gtcompile store"
-                    if (self.path / "zarr.json").exists() else "not a gtcompile store")
+                    if self.files.exists("zarr.json") else "not a gtcompile store")
             raise StoreFormatError(f"{self.path} is {what} (no manifest.json)") from None
         try:
             state = json.loads(raw)
         except ValueError as e:
-            raise StoreFormatError(f"{self.manifest_path} is not valid JSON ({e})") from None
+            raise StoreFormatError(f"{self.files.name('manifest.json')} is not valid JSON "
+                                   f"({e})") from None
         return state
 
     def create(self, manifest: dict, dumps) -> None:
         """(Under the lock.) Make ``manifest`` the state of a new or emptied store."""
-        self.path.mkdir(parents=True, exist_ok=True)
-        _fsutil.atomic_write_bytes(self.manifest_path, dumps(manifest))
+        self.files.mkdir("", parents=True)
+        self.commit(manifest, dumps)
         self.ensure_layout(manifest, force=True)
 
     def ensure_layout(self, manifest: dict, *, force: bool = False) -> None:
         """(Under the lock.) Create ``parts/`` and the group ``zarr.json`` files if they
         are missing (a writer killed right after the first manifest leaves none)."""
         self.check_links()
-        self.parts_dir.mkdir(exist_ok=True)
-        root = self.path / "zarr.json"
-        if force or not root.is_file():
-            _fsutil.atomic_write_bytes(root, _group_json({"gtcompile": {
+        self.files.mkdir("parts")
+        if force or not self.files.isfile("zarr.json"):
+            self.files.replace("zarr.json", _group_json({"gtcompile": {
                 "format": STORE_FORMAT, "format_version": manifest["format_version"],
                 "state": "manifest.json"}}))
-        if force or not (self.parts_dir / "zarr.json").is_file():
-            _fsutil.atomic_write_bytes(self.parts_dir / "zarr.json", _group_json({}))
+        if force or not self.files.isfile("parts/zarr.json"):
+            self.files.replace("parts/zarr.json", _group_json({}))
 
     def commit(self, manifest: dict, dumps) -> None:
-        _fsutil.atomic_write_bytes(self.manifest_path, dumps(manifest))
+        if self._lock is not None:
+            self._lock.check()  # a writer that lost its lease writes no manifest
+        self.files.replace("manifest.json", dumps(manifest))
 
     # -- parts -----------------------------------------------------------------
     def write_part(self, name: str, chunks, meta: dict, codec) -> dict:
@@ -433,29 +443,20 @@ class ZarrBackend:
         The files are exactly what zarr-python writes for a 1-D ``uint8`` array with one
         shard (``sharding_indexed``: inner chunks ``codec.chunk``, ``bytes`` + ``zstd``,
         index ``bytes`` + ``crc32c`` at the end), written directly: the chunks are
-        compressed already and nothing is re-encoded here.
+        compressed already and nothing is re-encoded here. The shard ``c/0`` is
+        written before the array's ``zarr.json``, which completes the part where
+        the byte layer writes in place.
         """
-        if not self.parts_dir.is_dir():
+        if self.files.folders and not self.files.isdir("parts"):
             raise StoreError(f"{self.path}: not a gtcompile Zarr store (no parts/ directory)")
         if codec.kind != "zstd":
             raise ValueError(f"a Zarr part needs zstd chunks, got {codec!r}")
+        if not self.files.folders and not self.files.isfile("parts/zarr.json"):
+            raise StoreError(f"{self.path}: not a gtcompile Zarr store (no parts/zarr.json)")
         self.check_links()
-        final = self._part_dir(name)
-        self.staging.mkdir(exist_ok=True)
-        _safe.check_no_link(self.staging)
-        tmp = _safe.child(self.path, self.staging, f"{name}.{uuid.uuid4().hex[:8]}")
+        rel = self._part_rel(name)
         doc, shard, bare = part_files(chunks, meta, codec)
-        try:
-            (tmp / "c").mkdir(parents=True)
-            _write_file(tmp / "zarr.json", [doc])
-            _write_file(tmp / "c" / "0", [shard])
-            _fsutil.fsync_dir(tmp / "c")
-            _fsutil.fsync_dir(tmp)
-            os.rename(tmp, final)
-        except BaseException:
-            _fsutil.remove_path(tmp)
-            raise
-        _fsutil.fsync_dir(self.parts_dir)
+        self.files.publish(rel, [("c/0", shard), ("zarr.json", doc)])
         self._array_docs[name] = bare
         return {"disk": len(doc) + len(shard)}
 
@@ -488,31 +489,22 @@ class ZarrBackend:
 
     def part_exists(self, name: str, entry: dict | None = None) -> bool:
         try:
-            os.close(_safe.open_in(self.parts_dir, [name, "zarr.json"]))
+            return self.files.isfile(f"{self._part_rel(name)}/zarr.json")
         except (OSError, StoreError):
             return False
-        return True
 
     def _part_json_path(self, name: str) -> str:
-        return str(self._part_dir(name) / "zarr.json")
-
-    def _read_bytes(self, path: str) -> bytes:
-        """A whole file of the store, no link followed (a remote backend reads it from
-        its file system)."""
-        rel = Path(path).relative_to(self.path).parts
-        try:
-            return _safe.read_in(self.path, rel)
-        except NotADirectoryError:
-            raise FileNotFoundError(path) from None
-        except StoreError as e:  # a link, or not a regular file
-            raise CorruptData(str(e)) from None
+        return str(self.files.path(f"{self._part_rel(name)}/zarr.json"))
 
     def _part_json(self, name: str) -> dict:
-        path = self._part_json_path(name)
+        rel = f"{self._part_rel(name)}/zarr.json"
+        path = str(self.files.path(rel))
         try:
-            doc = json.loads(self._read_bytes(path))
+            doc = json.loads(self.files.read(rel))
         except FileNotFoundError:
-            raise PartMissing(str(path)) from None
+            raise PartMissing(path) from None
+        except StoreError as e:  # a link, or not a regular file
+            raise CorruptData(str(e)) from None
         except ValueError as e:
             raise CorruptData(f"{path} is not valid JSON ({e})") from None
         if not isinstance(doc, dict):
@@ -530,14 +522,14 @@ class ZarrBackend:
             raise CorruptData(f"{self._part_json_path(name)} has no "
                               f"attributes.gtcompile_part") from None
 
-    def part_reader(self, name: str, entry: dict) -> ZarrPartReader:
+    def part_reader(self, name: str, entry: dict):
         doc = self._array_docs.get(name) or self._part_json(name)
-        return ZarrPartReader(self._part_dir(name), doc)
+        return self._reader.for_part(self.files, self._part_rel(name), doc)
 
     def remove_parts(self, entries: dict) -> None:
         self.check_links()
         for name in entries:
-            _safe.remove_entry(self.path, self._part_dir(name))
+            self.files.remove(self._part_rel(name))
 
     def gc(self, manifest: dict) -> list[str]:
         """(Under the lock.) Remove staging leftovers and parts no state refers to
@@ -545,20 +537,20 @@ class ZarrBackend:
         from the manifest; a link is removed itself, never followed)."""
         self.check_links()
         removed = []
-        if self.staging.is_dir():
-            for p in self.staging.iterdir():
-                _safe.remove_entry(self.path, p)
-                removed.append(str(p))
-        if self.parts_dir.is_dir():
-            live = manifest["parts"]
-            for p in self.parts_dir.iterdir():
-                if p.name not in live and (p.is_symlink() or p.is_dir()):
-                    _safe.remove_entry(self.path, p)
-                    removed.append(str(p))
-        for d in (self.path, self.parts_dir):
-            for p in d.glob(".*.tmp-*"):
-                _safe.remove_entry(self.path, p)
-                removed.append(str(p))
+        for rel in self.files.scratch():
+            self.files.remove(rel)
+            removed.append(self.files.name(rel))
+        live = manifest["parts"]
+        for name in self.files.listdir("parts"):
+            rel = f"parts/{name}"
+            if name != "zarr.json" and name not in live and "/" not in name \
+                    and name not in ("", ".", "..") and self.files.removable(rel):
+                self.files.remove(rel)
+                removed.append(self.files.name(rel))
+        for folder in ("", "parts"):
+            for rel in self.files.temporaries(folder):
+                self.files.remove(rel)
+                removed.append(self.files.name(rel))
         return removed
 
     def finalize(self, manifest: dict, dumps) -> dict:
@@ -568,7 +560,7 @@ class ZarrBackend:
         pass
 
     def bytes_on_disk(self) -> int:
-        return _fsutil.tree_size(self.path)
+        return self.files.size()
 
     def close(self) -> None:
         pass

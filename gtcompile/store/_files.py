@@ -1,0 +1,153 @@
+"""The byte layer of a local store: its files, with rename, fsync and flock.
+
+:class:`LocalFiles` implements :class:`gtcompile.store._backend.Files` for a folder
+on a local file system (the fsspec twin is :class:`gtcompile.store._remote.FsspecFiles`).
+The Zarr backend (:class:`~gtcompile.store._zarr.ZarrBackend`) talks to the store's
+bytes only through one of the two, by names relative to the store's folder
+(``"manifest.json"``, ``"parts/<name>/zarr.json"``):
+
+* a name read from the store becomes a path here, checked by :mod:`._safe` (no link
+  inside the store is followed; an entry's folder must resolve inside the store);
+* a file is replaced by writing a temporary sibling, ``fsync``, ``os.replace`` and
+  an ``fsync`` of its folder (:func:`._fsutil.atomic_write_bytes`);
+* a new folder (a part) is written completely in the staging folder ``.staging/``,
+  made durable, and renamed into place: it appears whole or not at all;
+* the writer lock is an ``flock`` (:class:`._lock.WriteLock`).
+"""
+from __future__ import annotations
+
+import os
+import re
+import uuid
+from pathlib import Path
+
+from gtcompile.store import _fsutil, _safe
+from gtcompile.store._lock import WriteLock
+
+__all__ = ["LocalFiles"]
+
+#: The names :func:`._fsutil.tmp_name` makes.
+TMP_NAME = re.compile(r"^\..+\.tmp-\d+-[0-9a-f]+$")
+#: Where :meth:`LocalFiles.publish` assembles a folder before renaming it into place.
+STAGING = ".staging"
+
+
+def _write_file(path: Path, blobs) -> None:
+    """Create ``path`` holding ``blobs`` back to back, durably (fsync)."""
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_CLOEXEC, 0o644)
+    try:
+        mv = memoryview(b"".join(blobs))
+        while mv.nbytes:
+            mv = mv[os.write(fd, mv):]
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+class LocalFiles:
+    """The files of the store folder ``root`` (see the module docstring)."""
+
+    remote = False
+    #: a folder exists by itself (it is not only the prefix of the files under it)
+    folders = True
+
+    def __init__(self, root):
+        self.root = Path(root)
+        self.location = self.root
+
+    # -- names -----------------------------------------------------------------
+    def path(self, rel: str) -> Path:
+        return self.root / rel if rel else self.root
+
+    def name(self, rel: str) -> str:
+        return str(self.path(rel))
+
+    def entry(self, folder: str, name: str) -> str:
+        _safe.child(self.root, self.path(folder), name)
+        return f"{folder}/{name}" if folder else name
+
+    # -- looking ---------------------------------------------------------------
+    def exists(self, rel: str) -> bool:
+        return self.path(rel).exists()
+
+    def isfile(self, rel: str) -> bool:
+        return self.path(rel).is_file()
+
+    def isdir(self, rel: str) -> bool:
+        return self.path(rel).is_dir()
+
+    def listdir(self, rel: str) -> list[str]:
+        try:
+            return [p.name for p in self.path(rel).iterdir()]
+        except (FileNotFoundError, NotADirectoryError):
+            return []
+
+    def check_no_links(self, rels) -> None:
+        for rel in rels:
+            _safe.check_no_link(self.path(rel))
+
+    def is_scratch(self, name: str) -> bool:
+        return name == STAGING or TMP_NAME.match(name) is not None
+
+    def removable(self, rel: str) -> bool:
+        p = self.path(rel)
+        return p.is_symlink() or p.is_dir()
+
+    def scratch(self) -> list[str]:
+        return [f"{STAGING}/{n}" for n in self.listdir(STAGING)] \
+            if self.path(STAGING).is_dir() else []
+
+    def temporaries(self, folder: str) -> list[str]:
+        base = self.path(folder)
+        return [str(p.relative_to(self.root)) for p in base.glob(".*.tmp-*")]
+
+    # -- reading ---------------------------------------------------------------
+    def read(self, rel: str) -> bytes:
+        try:
+            return _safe.read_in(self.root, rel.split("/"))
+        except NotADirectoryError:
+            raise FileNotFoundError(self.name(rel)) from None
+
+    # -- writing ---------------------------------------------------------------
+    def make_root(self) -> None:
+        self.root.mkdir(parents=True, exist_ok=True)
+
+    def mkdir(self, rel: str, *, parents: bool = False) -> None:
+        self.path(rel).mkdir(parents=parents, exist_ok=True)
+
+    def replace(self, rel: str, data: bytes) -> None:
+        _fsutil.atomic_write_bytes(self.path(rel), data)
+
+    def publish(self, rel: str, files) -> None:
+        folder, name = rel.rsplit("/", 1)
+        final = self.path(rel)
+        staging = self.path(STAGING)
+        staging.mkdir(exist_ok=True)
+        _safe.check_no_link(staging)
+        tmp = _safe.child(self.root, staging, f"{name}.{uuid.uuid4().hex[:8]}")
+        dirs = [tmp]
+        try:
+            tmp.mkdir()
+            for sub, data in files:
+                target = tmp / sub
+                for d in reversed(target.relative_to(tmp).parents[:-1]):
+                    if not (tmp / d).is_dir():
+                        (tmp / d).mkdir()
+                        dirs.append(tmp / d)
+                _write_file(target, [data])
+            for d in reversed(dirs):
+                _fsutil.fsync_dir(d)
+            os.rename(tmp, final)
+        except BaseException:
+            _fsutil.remove_path(tmp)
+            raise
+        _fsutil.fsync_dir(self.path(folder))
+
+    def remove(self, rel: str) -> None:
+        _safe.remove_entry(self.root, self.path(rel))
+
+    def lock(self, rel: str, store) -> WriteLock:
+        return WriteLock(self.path(rel), store)
+
+    def size(self) -> int:
+        return _fsutil.tree_size(self.root)
