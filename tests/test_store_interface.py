@@ -155,3 +155,239 @@ def test_store_exists_and_bytes_on_disk_at_a_url():
     fs, root = fsspec.core.url_to_fs(url)
     want = sum(fs.size(p) for p in fs.find(root))
     assert store_exists(url) and bytes_on_disk(url) == want > 0
+
+
+# --------------------------------------------------------- the written interface
+from gtcompile.store._backend import Backend, Files, Lock, PartReader  # noqa: E402
+from gtcompile.store._files import LocalFiles  # noqa: E402
+from gtcompile.store._hdf5 import Hdf5Backend, Hdf5FramePartReader, Hdf5PartReader  # noqa: E402
+from gtcompile.store._lock import WriteLock  # noqa: E402
+from gtcompile.store._remote import (FsspecFiles, LeaseLock, RemotePartReader,  # noqa: E402
+                                     RemoteZarrBackend)
+from gtcompile.store._zarr import ZarrBackend, ZarrPartReader  # noqa: E402
+
+
+def protocol_members(proto) -> dict[str, object]:
+    """``{name: what the protocol's body defines}``: its methods, properties and
+    annotated attributes (``__enter__``/``__exit__`` included), read from the class
+    body itself, not from typing's internals."""
+    out = {n: v for n, v in vars(proto).items()
+           if (not n.startswith("_") or n in ("__enter__", "__exit__"))
+           and (callable(v) or isinstance(v, (property, staticmethod)))}
+    out.update({n: None for n in vars(proto).get("__annotations__", {})})
+    return out
+
+
+def compatible(required: inspect.Signature, got: inspect.Signature) -> str | None:
+    """None if a callable of signature ``got`` accepts every call ``required`` allows:
+    the same parameters by name and kind in the same order (``self`` included), and
+    any extra ones optional; else what is wrong."""
+    want = list(required.parameters.values())
+    have = list(got.parameters.values())
+    star = {p.kind for p in have} & {inspect.Parameter.VAR_POSITIONAL}
+    for i, p in enumerate(want):
+        if p.kind is inspect.Parameter.VAR_POSITIONAL:
+            if not star:
+                return f"takes no *{p.name}"
+            continue
+        match = [q for q in have if q.name == p.name]
+        if not match:
+            return f"has no parameter {p.name!r}"
+        q = match[0]
+        if q.kind != p.kind and not (p.kind is inspect.Parameter.KEYWORD_ONLY and
+                                     q.kind is inspect.Parameter.POSITIONAL_OR_KEYWORD):
+            return f"parameter {p.name!r} is {q.kind.description}, not {p.kind.description}"
+        if p.kind is not inspect.Parameter.KEYWORD_ONLY and have.index(q) != i:
+            return f"parameter {p.name!r} is not at position {i}"
+        if p.default is not inspect.Parameter.empty and q.default is inspect.Parameter.empty:
+            return f"parameter {p.name!r} has no default"
+    names = {p.name for p in want}
+    for q in have:
+        if q.name not in names and q.default is inspect.Parameter.empty \
+                and q.kind not in (inspect.Parameter.VAR_POSITIONAL,
+                                   inspect.Parameter.VAR_KEYWORD):
+            return f"needs parameter {q.name!r}, which the protocol does not pass"
+    return None
+
+
+IMPLEMENTATIONS = [(Backend, ZarrBackend), (Backend, RemoteZarrBackend), (Backend, Hdf5Backend),
+                   (PartReader, ZarrPartReader), (PartReader, RemotePartReader),
+                   (PartReader, Hdf5PartReader), (PartReader, Hdf5FramePartReader),
+                   (Lock, WriteLock), (Lock, LeaseLock),
+                   (Files, LocalFiles), (Files, FsspecFiles)]
+
+
+def test_the_signature_check_rejects_incompatible_signatures():
+    # guards the test below: a missing, renamed, reordered or newly required
+    # parameter, or a lost default, is caught; an extra optional one is fine
+    def sig(f):
+        return inspect.signature(f)
+
+    def proto(self, name, entry=None): ...
+
+    assert compatible(sig(proto), sig(lambda self, name, entry=None, *, x=1: 0)) is None
+    for bad in (lambda self, name: 0, lambda self, entry=None, name=0: 0,
+                lambda self, nom, entry=None: 0, lambda self, name, entry: 0,
+                lambda self, name, more, entry=None: 0,
+                lambda self, name, entry=None, *, more: 0):
+        assert compatible(sig(proto), sig(bad)) is not None
+
+
+@pytest.mark.parametrize("proto,cls", IMPLEMENTATIONS,
+                         ids=[f"{c.__name__}" for _, c in IMPLEMENTATIONS])
+def test_each_implementation_provides_every_member_of_its_protocol(proto, cls):
+    members = protocol_members(proto)
+    assert len(members) >= 4
+    for name, spec in members.items():
+        if spec is None:  # a data member: set by __init__, checked on instances below
+            continue
+        assert hasattr(cls, name), f"{cls.__name__} lacks {name}"
+        got = inspect.getattr_static(cls, name)
+        if isinstance(spec, property):
+            assert isinstance(got, property), f"{cls.__name__}.{name} is not a property"
+            continue
+        if isinstance(spec, staticmethod):
+            assert isinstance(got, staticmethod), f"{cls.__name__}.{name} is not static"
+            spec, got = spec.__func__, got.__func__
+        problem = compatible(inspect.signature(spec), inspect.signature(getattr(cls, name)
+                                                                        if not isinstance(got, staticmethod) else got))
+        assert problem is None, f"{cls.__name__}.{name}{inspect.signature(getattr(cls, name))} {problem}"
+
+
+# ------------------------------------------------------------------ the contract
+@pytest.fixture
+def no_settle(monkeypatch):
+    import gtcompile.store._remote as remote
+
+    monkeypatch.setattr(remote, "SETTLE_SECONDS", 0.0)
+
+
+def _make(kind, tmp_path):
+    if kind == "local zarr":
+        return lambda: ZarrBackend(tmp_path / "s.zarr")
+    if kind == "memory zarr":
+        url = _url()
+        return lambda: RemoteZarrBackend(url)
+    return lambda: Hdf5Backend(tmp_path / "s.h5")
+
+
+def _dumps(m):
+    return json.dumps(m, separators=(",", ":")).encode()
+
+
+def _part(backend, name, seeds):
+    from gtcompile.store import chunk_codec, encode_sample
+    from gtcompile.store._parts import assemble_part
+
+    codec = chunk_codec(backend.kind)
+    samples = [encode_sample(f"k{s}", _table(s), {"seed": s}, PARAMS, codec=codec)
+               for s in seeds]
+    chunks, meta = assemble_part(name, name, PARAMS, samples, codec)
+    return codec, chunks, meta
+
+
+def _without(state, *fields):
+    return {k: v for k, v in state.items() if k not in fields}
+
+
+@pytest.mark.parametrize("kind", ["local zarr", "memory zarr", "hdf5"])
+def test_every_backend_keeps_the_contract(kind, tmp_path, no_settle):
+    import zstandard
+
+    from gtcompile.errors import StoreLockedError
+    from gtcompile.store._store import _new_manifest
+
+    new = _make(kind, tmp_path)
+    b = new()
+    assert isinstance(b, Backend) and b.kind in ("zarr", "hdf5")
+    assert isinstance(b.path, (Path, str))
+    if b.kind == "zarr":  # the Zarr backend's bytes: one of the two byte layers
+        assert isinstance(b.files, Files) and b.files.location == b.path
+        assert b.files.remote == (kind == "memory zarr") == (not b.files.folders)
+    assert not b.exists()
+    with pytest.raises(StoreError, match="no such store"):
+        b.load_state()
+
+    # one writer: the lock excludes a second one until released
+    b.prepare()
+    lock = b.lock()
+    assert isinstance(lock, Lock) and not lock.held
+    lock.acquire()
+    assert lock.held
+    lock.check()
+    other = new()
+    with pytest.raises(StoreLockedError):
+        other.lock().acquire()
+
+    # create: the first state, read back as written
+    m1 = _new_manifest(PARAMS, 1)
+    b.create(m1, _dumps)
+    b.ensure_layout(m1)
+    b.ensure_layout(m1)  # idempotent
+    assert b.exists() and new().exists()
+    assert _without(new().load_state(), "base_generation") == m1
+
+    # a part is invisible until a commit names it
+    codec, chunks, meta = _part(b, "aaaa000011112222", [0, 1])
+    extra = b.write_part("aaaa000011112222", chunks, meta, codec)
+    assert type(extra["disk"]) is int and extra["disk"] > 0
+    entry = {"n": 2, "nbytes": int(meta["nbytes"]), **extra}
+    assert b.part_exists("aaaa000011112222", entry)
+    assert _without(new().load_state(), "base_generation") == m1
+
+    m2 = dict(m1, generation=2, parts={"aaaa000011112222": entry},
+              samples={"k0": ["aaaa000011112222", 0], "k1": ["aaaa000011112222", 1]})
+    b.commit(m2, _dumps)
+    reader_side = new()
+    assert _without(reader_side.load_state(), "base_generation") == m2
+    # the part reads back: its metadata as written, its bytes those of the chunks
+    assert reader_side.part_meta("aaaa000011112222", entry) == json.loads(json.dumps(meta))
+    whole = b"".join(zstandard.ZstdDecompressor().decompress(c) for c in chunks)
+    r = reader_side.part_reader("aaaa000011112222", entry)
+    assert isinstance(r, PartReader) and r.length == len(whole)
+    spans = [(0, r.length), (5, 5), (r.chunk - 3, r.chunk + 4), (r.length - 1, r.length)]
+    for (s, e), got in zip(spans, r.read(spans)):
+        assert bytes(got) == whole[s:e]
+    r.close()
+    assert b.raw_chunks("aaaa000011112222", entry, codec, [(0, len(chunks)), (1, 1)]) \
+        == [tuple(chunks), ()]
+
+    # gc removes a written part no state names, and nothing a state names
+    codec, chunks3, meta3 = _part(b, "bbbb000011112222", [2])
+    e3 = {"n": 1, "nbytes": int(meta3["nbytes"]),
+          **b.write_part("bbbb000011112222", chunks3, meta3, codec)}
+    assert b.part_exists("bbbb000011112222", e3)
+    removed = b.gc(m2)
+    assert removed and not b.part_exists("bbbb000011112222", e3)
+    assert b.part_exists("aaaa000011112222", entry)
+    assert b.gc(m2) == []
+
+    # a commit that drops the part, then remove_parts
+    codec, chunks4, meta4 = _part(b, "cccc000011112222", [3])
+    e4 = {"n": 1, "nbytes": int(meta4["nbytes"]),
+          **b.write_part("cccc000011112222", chunks4, meta4, codec)}
+    m3 = dict(m2, generation=3, parts={"cccc000011112222": e4},
+              samples={"k3": ["cccc000011112222", 0]})
+    b.commit(m3, _dumps)
+    b.remove_parts({"aaaa000011112222": entry})
+    assert not b.part_exists("aaaa000011112222", entry)
+    assert _without(new().load_state(), "base_generation") == m3
+
+    # at rest: the state finalize returns is the one a reader then loads
+    m4 = b.finalize(m3, _dumps)
+    assert _without(new().load_state(), "base_generation") == m4
+    assert m4["samples"] == m3["samples"] and set(m4["parts"]) == {"cccc000011112222"}
+    r = new()
+    r.load_state()
+    rd = r.part_reader("cccc000011112222", m4["parts"]["cccc000011112222"])
+    whole = b"".join(zstandard.ZstdDecompressor().decompress(c) for c in chunks4)
+    assert bytes(rd.read([(0, rd.length)])[0]) == whole
+    rd.close()
+    r.close()
+    assert b.bytes_on_disk() > 0
+    b.close()
+    lock.release()
+    assert not lock.held
+    again = new().lock()
+    again.acquire()
+    again.release()
