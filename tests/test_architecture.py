@@ -64,6 +64,10 @@ def test_the_walk_finds_the_package():
     ("SEMANTICS", "gtcompile.params"),
     ("FORMAT_VERSION", "gtcompile.table"),
     ("LAYOUTS", "gtcompile.datasets"),
+    ("HDF5_URL_MESSAGE", "gtcompile.store._remote"),
+    ("LEASE_SECONDS", "gtcompile.store._remote"),
+    ("STAGING", "gtcompile.store._files"),
+    ("TMP_NAME", "gtcompile.store._files"),
 ])
 def test_each_constant_is_assigned_in_exactly_one_module(name, home):
     where = sorted(m for m, tree in ALL.items() if name in top_level_assignments(tree))
@@ -88,6 +92,16 @@ def test_the_store_format_string_is_written_once():
     ("mode_weights", "gtcompile.table"),
     ("mode_weights_torch", "gtcompile.torch.batch"),
     ("valid_mask", "gtcompile.cluster"),
+    ("split_location", "gtcompile.locations"),
+    ("names_hdf5", "gtcompile.locations"),
+    ("parse_location", "gtcompile.store._remote"),
+    ("url_to_fs", "gtcompile.store._remote"),
+    ("store_exists", "gtcompile.store._store"),
+    ("bytes_on_disk", "gtcompile.store._store"),
+    ("Backend", "gtcompile.store._backend"),
+    ("Files", "gtcompile.store._backend"),
+    ("LocalFiles", "gtcompile.store._files"),
+    ("FsspecFiles", "gtcompile.store._remote"),
 ])
 def test_each_rule_and_formula_is_defined_in_exactly_one_module(name, home):
     where = sorted(m for m, tree in ALL.items() if name in defined_functions(tree))
@@ -239,3 +253,58 @@ def test_the_new_homes_are_in_no_import_cycle():
                                            "gtcompile.report", "gtcompile.table",
                                            "gtcompile.datasets"))}
     assert new and not (new & in_cycle)
+
+
+# ------------------------------------------------------------------------ the store
+STORE = sorted(m for m in ALL if m.startswith("gtcompile.store"))
+#: The one edge that still puts the store in a cycle: ``_store._version`` reads
+#: ``gtcompile.__version__`` (and ``gtcompile/__init__`` opens stores lazily). It goes
+#: when ``gtcompile/version.py`` lands (#13's pipeline work).
+STORE_VERSION_EDGE = ("gtcompile.store._store", "gtcompile")
+
+
+def names_used(tree: ast.Module) -> set[str]:
+    return {n.id for n in ast.walk(tree) if isinstance(n, ast.Name)} | \
+        {a.name if a.asname is None else a.asname
+         for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) for a in n.names}
+
+
+def test_the_store_modules_are_in_no_import_cycle():
+    graph = import_graph()
+    assert STORE_VERSION_EDGE[1] in graph[STORE_VERSION_EDGE[0]]  # (drop it once gone)
+    graph[STORE_VERSION_EDGE[0]].discard(STORE_VERSION_EDGE[1])
+    in_cycle = set().union(*cycles(graph))
+    assert STORE and not (set(STORE) & in_cycle)
+
+
+@pytest.mark.parametrize("module", STORE)
+def test_the_store_imports_no_private_name_of_another_package(module):
+    assert private_uses(ALL[module], module) == []
+
+
+def test_a_new_stores_backend_is_chosen_by_one_rule():
+    # the suffixes are read by locations alone, and the store asks store_format
+    users = sorted(m for m, t in ALL.items() if "HDF5_SUFFIXES" in names_used(t))
+    assert users == ["gtcompile.locations"]
+    select = next(n for n in ALL["gtcompile.store._store"].body
+                  if isinstance(n, ast.FunctionDef) and n.name == "_select_backend")
+    calls = {c.func.id for c in ast.walk(select)
+             if isinstance(c, ast.Call) and isinstance(c.func, ast.Name)}
+    assert {"store_format", "parse_location"} <= calls
+
+
+def test_local_and_fsspec_zarr_share_one_code_path():
+    # RemoteZarrBackend only configures the shared ZarrBackend: it overrides nothing
+    cls = next(n for n in ALL["gtcompile.store._remote"].body
+               if isinstance(n, ast.ClassDef) and n.name == "RemoteZarrBackend")
+    assert [b.id for b in cls.bases] == ["ZarrBackend"]
+    assert {n.name for n in cls.body if isinstance(n, ast.FunctionDef)} == {"__init__"}
+
+
+def test_the_store_side_parses_locations_with_the_shared_parser():
+    # no second parser: the store reads a location's parts from locations.split_location
+    src = {m: t for m, t in ALL.items() if m.startswith("gtcompile.store")}
+    assert not any(isinstance(n, ast.Constant) and n.value in ("://", "::")
+                   for t in src.values() for n in ast.walk(t))
+    assert not any("get_protocol" in names_used(t) for t in src.values())
+    assert "split_location" in names_used(ALL["gtcompile.store._remote"])
