@@ -20,7 +20,12 @@ Encoding elsewhere (a build worker thread)::
     w.put_encoded(enc)                                 # no encoding in the writer
 
 Distributed builds: :func:`write_part` in the workers, :meth:`StoreWriter.commit_part`
-in the client. The on-disk format is specified in ``docs/format.md``.
+in the client. The on-disk format is specified in ``docs/format.md``; what a backend
+must do, in ``gtcompile/store/_backend.py``.
+
+Locations: :func:`parse_location` (local path or fsspec URL), :func:`store_exists` and
+:func:`bytes_on_disk` answer the build's questions about a store location before one
+is opened; an HDF5 store at a URL is refused with :data:`HDF5_URL_MESSAGE`.
 """
 from gtcompile.store._codec import sample_checksum
 from gtcompile.store._keys import validate_key
