@@ -10,7 +10,6 @@ detection (:func:`detect_dataset`) lives in :mod:`gtcompile.datasets`.
 from __future__ import annotations
 
 from gtcompile.datasets import LAYOUTS, detect_dataset  # noqa: F401
-from gtcompile.disk import disk_usage  # noqa: F401
 from gtcompile.locations import store_format  # noqa: F401
 from gtcompile.pipeline.api import build  # noqa: F401
 from gtcompile.pipeline.commit import save_and_release  # noqa: F401
@@ -21,6 +20,7 @@ from gtcompile.pipeline.plan import BuildPlan, plan_build  # noqa: F401
 from gtcompile.pipeline.run import MAX_DISP_WARN_SHARE  # noqa: F401
 from gtcompile.pipeline.sample import SampleResult, file_sha256, process_sample  # noqa: F401
 from gtcompile.pipeline.summary import BuildSummary  # noqa: F401
+from gtcompile.store import bytes_on_disk as disk_usage  # noqa: F401
 
 __all__ = ["build", "plan_build", "process_sample", "BuildPlan", "BuildSummary",
            "SampleResult", "DATASETS", "detect_dataset", "store_format", "file_sha256",

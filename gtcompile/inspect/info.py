@@ -15,7 +15,7 @@ __all__ = ["store_info", "format_info"]
 
 def store_info(path) -> dict[str, Any]:
     """Parameters, counts, sizes, provenance summary and failures of a store."""
-    from gtcompile.disk import disk_usage
+    from gtcompile.store import bytes_on_disk
 
     store = _open(path)
     try:
@@ -46,7 +46,7 @@ def store_info(path) -> dict[str, Any]:
         "params": params.to_dict(),
         "samples": len(keys),
         "failures": [{"key": k, "error": m} for k, m in failures],
-        "bytes_on_disk": disk_usage(path),
+        "bytes_on_disk": bytes_on_disk(path),
         "source_bytes": source_bytes,
         "provenance": {
             "datasets": dict(sorted(datasets.items())),

@@ -16,9 +16,11 @@ def store_location(store) -> str:
     ...). An HDF5 store at a URL is refused."""
     if not is_url(store):
         return os.fspath(store)
-    remote, where = _parse_location(store)
+    from gtcompile.store import HDF5_URL_MESSAGE, parse_location
+
+    remote, where = parse_location(store)
     if remote and names_hdf5(where):
-        raise BuildError(_hdf5_url_message().format(url=where))
+        raise BuildError(HDF5_URL_MESSAGE.format(url=where))
     return os.fspath(where)
 
 
@@ -53,32 +55,3 @@ def _root_text(root) -> str:
     """A root as the provenance records it: absolute path, or the URL."""
     root = os.fspath(root)
     return root.rstrip("/") if is_url(root) else os.path.abspath(root)
-
-
-# ----------------------------------------------------------------------------------
-# The build's one door to the store's URL helpers, which gtcompile.store does not
-# export yet (another branch adds them).
-def _parse_location(store) -> tuple[bool, str]:
-    """``(remote, where)`` of a store location."""
-    # TODO(lead): use gtcompile.store.parse_location after merge
-    from gtcompile.store._remote import parse_location
-
-    return parse_location(store)
-
-
-def _hdf5_url_message() -> str:
-    """The refusal of an HDF5 store at a URL (``{url}`` to format)."""
-    # TODO(lead): use gtcompile.store.HDF5_URL_MESSAGE after merge
-    from gtcompile.store._remote import HDF5_URL_MESSAGE
-
-    return HDF5_URL_MESSAGE
-
-
-def _store_exists(store: str) -> bool:
-    if not is_url(store):
-        return os.path.exists(store)
-    # TODO(lead): use gtcompile.store.store_exists after merge
-    from gtcompile.store._remote import RemoteZarrBackend
-
-    b = RemoteZarrBackend(store)
-    return b.fs.exists(b.root)

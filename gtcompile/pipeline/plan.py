@@ -10,7 +10,7 @@ from typing import Any, Sequence
 from gtcompile.datasets import LAYOUTS
 from gtcompile.errors import BuildError, DatasetLayoutError
 from gtcompile.locations import store_format
-from gtcompile.pipeline.paths import _relpath, _store_exists, dataset_root, store_location
+from gtcompile.pipeline.paths import _relpath, dataset_root, store_location
 from gtcompile.pipeline.summary import _params_text
 from gtcompile.table import TableParams
 
@@ -103,6 +103,7 @@ def plan_build(root, store, *, dataset: str | None = None, params: TableParams |
     """
     from gtcompile.datasets import detect_with_tree, discover_with_tree, open_tree
     from gtcompile.sources import recorded_hash, same_stamp
+    from gtcompile.store import store_exists
 
     params = params or TableParams()
     root = dataset_root(root)
@@ -130,7 +131,7 @@ def plan_build(root, store, *, dataset: str | None = None, params: TableParams |
                      overwrite=overwrite)
     plan.sparse = any(bool(getattr(s, "sparse", False)) for s in samples)
     prov_all: dict = {}
-    if _store_exists(store):
+    if store_exists(store):
         from gtcompile.store import open_store
         plan.store_exists = True
         reader = open_store(store, mode="r")

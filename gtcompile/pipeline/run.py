@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import time
 
-from gtcompile.disk import disk_usage
+from gtcompile.store import bytes_on_disk
 from gtcompile.errors import BuildError
 from gtcompile.pipeline.options import BuildOptions
 from gtcompile.pipeline.plan import BuildPlan, plan_build
@@ -46,7 +46,7 @@ def _plan_and_summary(root, store, params: TableParams, select: dict, *, overwri
             overwrite and plan.store_exists and plan.store_params != params):
         finished = True
     if finished:
-        summary.bytes_on_disk = disk_usage(plan.store) if plan.store_exists else 0
+        summary.bytes_on_disk = bytes_on_disk(plan.store) if plan.store_exists else 0
         summary.elapsed = time.perf_counter() - t_start
     return plan, summary, finished
 
@@ -55,7 +55,7 @@ def _finish(summary: BuildSummary, params: TableParams, plan: BuildPlan, *, warn
             t_start: float, warnings_seen: list) -> None:
     """Time, size and the end-of-build warnings (both executors)."""
     summary.elapsed = time.perf_counter() - t_start
-    summary.bytes_on_disk = disk_usage(plan.store)
+    summary.bytes_on_disk = bytes_on_disk(plan.store)
     if summary.empty:
         warn(f"{len(summary.empty)} map(s) have no valid pixel and were stored as empty "
              f"tables: {', '.join(summary.empty[:5])}" + (" ..." if len(summary.empty) > 5 else ""))

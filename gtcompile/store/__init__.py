@@ -20,13 +20,20 @@ Encoding elsewhere (a build worker thread)::
     w.put_encoded(enc)                                 # no encoding in the writer
 
 Distributed builds: :func:`write_part` in the workers, :meth:`StoreWriter.commit_part`
-in the client. The on-disk format is specified in ``docs/format.md``.
+in the client. The on-disk format is specified in ``docs/format.md``; what a backend
+must do, in ``gtcompile/store/_backend.py``.
+
+Locations: :func:`parse_location` (local path or fsspec URL), :func:`store_exists` and
+:func:`bytes_on_disk` answer the build's questions about a store location before one
+is opened; an HDF5 store at a URL is refused with :data:`HDF5_URL_MESSAGE`.
 """
 from gtcompile.store._codec import sample_checksum
 from gtcompile.store._keys import validate_key
 from gtcompile.store._parts import ChunkCodec, EncodedSample, encode_sample
-from gtcompile.store._store import (PartInfo, Store, StoreWriter, chunk_codec, open_store,
-                                    write_part)
+from gtcompile.store._remote import HDF5_URL_MESSAGE, parse_location
+from gtcompile.store._store import (PartInfo, Store, StoreWriter, bytes_on_disk, chunk_codec,
+                                    open_store, store_exists, write_part)
 
 __all__ = ["open_store", "Store", "StoreWriter", "write_part", "PartInfo", "sample_checksum",
-           "validate_key", "chunk_codec", "ChunkCodec", "EncodedSample", "encode_sample"]
+           "validate_key", "chunk_codec", "ChunkCodec", "EncodedSample", "encode_sample",
+           "parse_location", "HDF5_URL_MESSAGE", "store_exists", "bytes_on_disk"]
