@@ -730,27 +730,23 @@ def test_detect_dataset_documents_every_detected_layout():
 
 
 def test_the_0_4_names_stay_importable():
-    # the package split kept every public name of datasets.py (and _fs.py's, for the
-    # branches still merging), and a Sample pickled by 0.4 names gtcompile.datasets.Sample
+    # the package split kept every public name of datasets.py, and a Sample pickled
+    # by 0.4 names gtcompile.datasets.Sample
     import pickle
 
     import gtcompile.datasets as ds
     from gtcompile.build import detect_dataset
-    from gtcompile import _fs, sources
 
     for name in ("discover", "load_disparity", "Sample", "Layout", "LAYOUTS",
                  "DatasetOptionError", "DatasetLayoutError", "GtcompileError", "SPLITS",
                  "VIEWS", "KITTI_GT", "PASSES", "SceneFlowLayout", "Kitti2015Layout",
                  "Kitti2012Layout", "MiddleburyLayout", "Eth3dLayout", "ListLayout",
-                 "GlobLayout", "_tree_for", "_discover"):
+                 "GlobLayout"):
         assert hasattr(ds, name), name
     assert [type(lay).__name__ for lay in ds.LAYOUTS.values()] == [
         "SceneFlowLayout", "Kitti2015Layout", "Kitti2012Layout", "MiddleburyLayout",
         "Eth3dLayout", "ListLayout", "GlobLayout"]
     assert detect_dataset is ds.detect_dataset
-    for name in _fs.__all__:
-        assert hasattr(_fs, name), name
-    assert _fs.source_stamp is sources.source_stamp and _fs.RemoteTree is ds.RemoteTree
     s = Sample("a.pfm", "/r/a.pfm", "glob", "left", ".", None)
     now = pickle.dumps(s, protocol=0)  # text opcodes: the class is named as "module\nname"
     assert b"gtcompile.datasets.layout\nSample\n" in now

@@ -57,7 +57,3 @@ __all__ = [
     "detect_dataset",
     "detect_with_tree",
 ]
-
-# alias for other branches; removed after merge
-_tree_for = open_tree
-_discover = discover_with_tree

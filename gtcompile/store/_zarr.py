@@ -31,8 +31,6 @@ from gtcompile.errors import StoreError, StoreFormatError
 from gtcompile.store import _safe
 from gtcompile.store._codec import CorruptData
 from gtcompile.store._files import STAGING, LocalFiles
-from gtcompile.store._files import TMP_NAME as _TMP, _write_file  # noqa: F401 (aliases for
-# other branches; removed after merge)
 from gtcompile.store._parts import (STORE_FORMAT, CHUNK_BYTES, MAX_CHUNK_BYTES, ZSTD_MAX_RATIO,
                                     PartMissing, read_ranges, zstd_decompressor)
 
