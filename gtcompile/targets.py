@@ -25,7 +25,7 @@ import numpy as np
 from gtcompile.cluster import valid_mask
 from gtcompile.table import ModeTable
 
-__all__ = ["mixture_np", "laplacian_np", "target_distribution_np"]
+__all__ = ["mixture_np", "laplacian_np", "target_distribution_np", "check_num_disp"]
 
 
 def _check_b(b: float) -> float:
@@ -35,12 +35,18 @@ def _check_b(b: float) -> float:
     return b
 
 
-def _check_num_disp(max_disp) -> int:
+def check_num_disp(max_disp) -> int:
+    """``max_disp`` as the number of disparity candidates D (an int >= 1), else a
+    ValueError; the one check of D for the numpy and the torch targets."""
     if max_disp is None or isinstance(max_disp, bool) or int(max_disp) != max_disp \
             or int(max_disp) < 1:
         raise ValueError(f"max_disp must be the number of disparity candidates D "
                          f"(an integer >= 1), got {max_disp!r}")
     return int(max_disp)
+
+
+#: alias for other branches; removed after merge
+_check_num_disp = check_num_disp
 
 
 def mixture_np(mu, weights, num_disp: int, *, b: float) -> np.ndarray:
@@ -92,7 +98,7 @@ def laplacian_np(mu, num_disp: int, *, b: float = 0.8) -> np.ndarray:
         ``softmax_d(-|d - mu| / b)``.
     """
     b = _check_b(b)
-    D = _check_num_disp(num_disp)
+    D = check_num_disp(num_disp)
     mu = np.asarray(mu, dtype=np.float64)[..., None]
     return mixture_np(mu, np.ones_like(mu), D, b=b)  # one mode of weight 1 each
 
@@ -156,7 +162,7 @@ def target_distribution_np(gt, tables: ModeTable | Sequence[ModeTable] | None = 
     >>> p.shape, round(float(p[:, 0, 0].sum()), 6)
     ((16, 2, 3), 1.0)
     """
-    D = _check_num_disp(max_disp)
+    D = check_num_disp(max_disp)
     b = _check_b(b)
     g = np.asarray(gt, dtype=np.float64)
     m = None if mask is None else np.asarray(mask, dtype=bool)

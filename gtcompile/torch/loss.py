@@ -211,9 +211,9 @@ def target_distribution(gt: torch.Tensor, modes: ModeBatch | None = None, *, max
     tensor([[[1., 1.],
              [1., 1.]]])
     """
-    from gtcompile.targets import _check_num_disp
+    from gtcompile.targets import check_num_disp
 
-    D = _check_num_disp(max_disp)
+    D = check_num_disp(max_disp)
     b = _check_b(b)
     if not isinstance(gt, torch.Tensor) or gt.ndim != 3:
         raise ValueError(f"expected gt of shape (B, H, W), got "
