@@ -3,7 +3,7 @@
 Dynamo cannot trace numpy or numba code, so under ``torch.compile`` :func:`adl_loss`
 (CPU, ``implementation="numba"`` or ``"auto"``) calls :func:`adl_band_ce` instead of
 the eager ``autograd.Function``. The op runs the same kernels (``_band_forward``,
-``_band_backward_probs`` of :mod:`gtcompile.torch.loss`) on real tensors; its
+``_band_backward_probs`` of ``gtcompile.torch._cpu``) on real tensors; its
 fake-tensor implementation gives the output shapes from ``x``'s alone, and its
 backward is registered with ``register_autograd``:
 
@@ -24,7 +24,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from gtcompile.torch.loss import (
+from gtcompile.torch._cpu import (
     _band_backward_probs,
     _band_forward,
     _kernel_tables,
