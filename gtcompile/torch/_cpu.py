@@ -85,6 +85,37 @@ def _block_entries(gt, valid, index, offsets, mu, weight, b, rpow, radius, bi, y
     return ne, dmin, dmax
 
 
+@njit(fastmath=FASTMATH, cache=True, inline="always")
+def _block_task(task, nblk, block, gt, valid, blk_ptr, index, offsets, mu, weight, b, rpow,
+                radius):
+    """The set-up the forward and the backward share for one task: block ``task`` of
+    ``nblk`` blocks of ``block`` pixels per image row, and its modes.
+
+    Returns ``(bi, y, w0, n, ne, dmin, dmax, ew, ek, eleft, eright, elo, ehi)``: the
+    block is pixels ``w0..w0+n-1`` of row ``y`` of sample ``bi``; the rest is what
+    :func:`_block_entries` lists (``ne`` entries in arrays sized for the block's kept
+    and plain pixels).
+    """
+    H, W = valid.shape[1], valid.shape[2]
+    row = task // nblk
+    w0 = (task - row * nblk) * block
+    bi = row // H
+    y = row - bi * H
+    n = min(block, W - w0)
+    c0 = blk_ptr[task]
+    c1 = blk_ptr[task + 1]
+    cap = n + (offsets[c1] - offsets[c0]) - (c1 - c0)
+    ew = np.empty(cap, np.int64)
+    ek = np.empty(cap, np.int64)
+    elo = np.empty(cap, np.int64)
+    ehi = np.empty(cap, np.int64)
+    eleft = np.empty(cap)
+    eright = np.empty(cap)
+    ne, dmin, dmax = _block_entries(gt, valid, index, offsets, mu, weight, b, rpow, radius,
+                                    bi, y, w0, n, c0, c1, ew, ek, eleft, eright, elo, ehi)
+    return bi, y, w0, n, ne, dmin, dmax, ew, ek, eleft, eright, elo, ehi
+
+
 @njit(parallel=True, fastmath=FASTMATH, cache=True)
 def _adl_forward(x, lse, gt, valid, blk_ptr, block, index, offsets, mu, weight, b, radius,
                  from_logits, fold_grad, loss, mass, e, esum):
@@ -109,23 +140,9 @@ def _adl_forward(x, lse, gt, valid, blk_ptr, block, index, offsets, mu, weight, 
     one_m_r = 1.0 - rpow[1]
     nblk = (W + block - 1) // block
     for task in prange(B * H * nblk):
-        row = task // nblk
-        w0 = (task - row * nblk) * block
-        bi = row // H
-        y = row - bi * H
-        n = min(block, W - w0)
-        c0 = blk_ptr[task]
-        c1 = blk_ptr[task + 1]
-        cap = n + (offsets[c1] - offsets[c0]) - (c1 - c0)
-        ew = np.empty(cap, np.int64)
-        ek = np.empty(cap, np.int64)
-        elo = np.empty(cap, np.int64)
-        ehi = np.empty(cap, np.int64)
-        eleft = np.empty(cap)
-        eright = np.empty(cap)
-        ne, dmin, dmax = _block_entries(gt, valid, index, offsets, mu, weight, b, rpow,
-                                        radius, bi, y, w0, n, c0, c1, ew, ek, eleft, eright,
-                                        elo, ehi)
+        bi, y, w0, n, ne, dmin, dmax, ew, ek, eleft, eright, elo, ehi = _block_task(
+            task, nblk, block, gt, valid, blk_ptr, index, offsets, mu, weight, b, rpow,
+            radius)
         acc = np.zeros(n)
         ms = np.zeros(n)
         for j in range(ne):  # band mass: two geometric sums per mode
@@ -175,23 +192,9 @@ def _adl_backward(x, coef, gt, valid, blk_ptr, block, index, offsets, mu, weight
     rpow = np.exp(-np.arange(D + 1) / b)
     nblk = (W + block - 1) // block
     for task in prange(B * H * nblk):
-        row = task // nblk
-        w0 = (task - row * nblk) * block
-        bi = row // H
-        y = row - bi * H
-        n = min(block, W - w0)
-        c0 = blk_ptr[task]
-        c1 = blk_ptr[task + 1]
-        cap = n + (offsets[c1] - offsets[c0]) - (c1 - c0)
-        ew = np.empty(cap, np.int64)
-        ek = np.empty(cap, np.int64)
-        elo = np.empty(cap, np.int64)
-        ehi = np.empty(cap, np.int64)
-        eleft = np.empty(cap)
-        eright = np.empty(cap)
-        ne, dmin, dmax = _block_entries(gt, valid, index, offsets, mu, weight, b, rpow,
-                                        radius, bi, y, w0, n, c0, c1, ew, ek, eleft, eright,
-                                        elo, ehi)
+        bi, y, w0, n, ne, dmin, dmax, ew, ek, eleft, eright, elo, ehi = _block_task(
+            task, nblk, block, gt, valid, blk_ptr, index, offsets, mu, weight, b, rpow,
+            radius)
         for e in range(ne):
             g = coef[bi, y, w0 + ew[e]]
             eleft[e] *= g
