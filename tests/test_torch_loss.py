@@ -221,6 +221,87 @@ def test_reference_target_can_sum_below_one():
     assert p[0, :, 0, 1].sum().item() == pytest.approx(1.0, rel=1e-6)
 
 
+def test_torch_and_numpy_definitions_of_the_valid_mask_agree():
+    # one torch definition (valid_mask_torch: every loss implementation takes its valid
+    # pixels from it) and one numpy definition (cluster.valid_mask); both against the
+    # rule written out per value: finite and 0 < gt < D, ANDed with the mask
+    from gtcompile.cluster import valid_mask
+    from gtcompile.torch.targets import valid_mask_torch
+
+    D = 16
+    edges = [np.nan, np.inf, -np.inf, -1.0, -0.0, 0.0, 1e-30, 0.5, 1.0, D - 1.0,
+             np.nextafter(D, 0), float(D), np.nextafter(D, 2 * D), D + 0.5, 1e30]
+    rng = np.random.default_rng(12)
+    values = np.array(edges + list(rng.uniform(-2, D + 2, 49)))
+    for dtype in (np.float32, np.float64):
+        gt = values.astype(dtype).reshape(2, 4, 8)
+        mask = rng.random(gt.shape) > 0.3
+        for max_disp in (D, None):
+            rule = np.array([bool(math.isfinite(v) and v > 0 and (max_disp is None or v < max_disp))
+                             for v in gt.reshape(-1).tolist()]).reshape(gt.shape)
+            np.testing.assert_array_equal(valid_mask(gt, max_disp), rule)
+            got = valid_mask_torch(torch.from_numpy(gt), max_disp, None)
+            assert got.dtype == torch.bool
+            np.testing.assert_array_equal(got.numpy(), rule)
+            np.testing.assert_array_equal(
+                valid_mask_torch(torch.from_numpy(gt), max_disp, torch.from_numpy(mask)).numpy(),
+                rule & mask)
+
+
+def _op_per_pixel(x, gt, mb, *, b, mask, from_logits):
+    """The custom op gtcompile::adl_band_ce called directly (eager), its registered
+    backward reached through autograd."""
+    from gtcompile.torch import _ops
+
+    out = _ops.adl_band_ce(x, gt, mask, mb.index, mb.offsets, mb.mu, mb.count, mb.semantics,
+                           0.8, b, band_radius(b), from_logits, from_logits)
+    return out[0]
+
+
+@pytest.mark.parametrize("from_logits", [True, False])
+@pytest.mark.parametrize("impl", ["numba", "torch", "custom_op"])
+def test_every_implementation_against_the_target_definition(impl, from_logits):
+    # the numba forward and backward, the torch band path and the custom op, each
+    # against the cross-entropy of target_distribution (the torch definition of the
+    # mixture, its weights and its valid mask): per-pixel values, zeros exactly at the
+    # invalid pixels, gradients; for numba also the second backward (retain_graph)
+    from gtcompile.torch.loss import BAND_NATS
+    from gtcompile.torch.targets import valid_mask_torch
+
+    rng = np.random.default_rng(13)
+    D, b = 40, 0.7
+    gt = torch.from_numpy(random_gt(rng, 2, 5, 35, D))   # W = 35: two blocks per row
+    mb = collate_modes(random_tables(rng, gt.numpy(), "dbscan", per_map=30))
+    mask = torch.from_numpy(rng.random((2, 5, 35)) > 0.15)
+    x = 2 * torch.randn(2, D, 5, 35, dtype=torch.float64)
+    if not from_logits:
+        x = torch.softmax(x, 1)
+    x.requires_grad_()
+    ref_per, _ = dense_ce(x, gt, mb, D=D, alpha=0.8, b=b, from_logits=from_logits, mask=mask)
+    (g_ref,) = torch.autograd.grad(ref_per.sum(), x)
+    if impl == "custom_op":
+        per = _op_per_pixel(x, gt, mb, b=b, mask=mask, from_logits=from_logits)
+    else:
+        per = adl_loss(x, gt, mb, b=b, mask=mask, from_logits=from_logits,
+                       implementation=impl, reduction="none")
+    valid = valid_mask_torch(gt, D, mask)
+    assert torch.all(per[~valid] == 0) and torch.all(per[valid] > 0)
+    torch.testing.assert_close(per, ref_per, rtol=1e-6, atol=1e-12)
+
+    def assert_gradient_close(g):
+        if from_logits:   # mass * softmax - q: the truncated target (< e^-30) is absolute
+            torch.testing.assert_close(g, g_ref, rtol=1e-6, atol=1e-12)
+        else:             # -q / p: the band leaves out q(d) < e^-30, divided by p(d)
+            bound = 1e-6 * g_ref.abs() + 2 * math.exp(-BAND_NATS) / x.detach()
+            assert torch.all((g - g_ref).abs() <= bound)
+
+    (g,) = torch.autograd.grad(per.sum(), x, retain_graph=True)
+    assert_gradient_close(g)
+    if impl == "numba":   # the second backward runs the backward kernel on logits too
+        (g2,) = torch.autograd.grad(per.sum(), x)
+        assert_gradient_close(g2)
+
+
 # ------------------------------------------------------------------ the loss
 @pytest.mark.parametrize("semantics", ["dbscan", "reference"])
 @pytest.mark.parametrize("b", [0.5, 0.8, 2.0])

@@ -12,9 +12,9 @@ import torch
 from numba import njit, prange
 
 from gtcompile._numba_setup import FASTMATH  # TODO(lead): gtcompile.jit after merge
-from gtcompile.cluster import valid_mask
 from gtcompile.table import mode_weights
 from gtcompile.torch._common import PROB_EPS
+from gtcompile.torch.targets import valid_mask_torch
 
 #: Pixels of an image row the CPU kernel sweeps together (d outermost within a block).
 _BLOCK = 32
@@ -253,12 +253,11 @@ def _kernel_tables(index, offsets, mu, count, semantics, alpha, B, H, W):
 
 
 def _valid_numpy(gt: torch.Tensor, D: int, mask) -> tuple[np.ndarray, np.ndarray]:
-    """``(gt as float64, valid)`` for CPU tensors, in numpy (no torch thread pool).
-    ``mask`` was checked by :func:`_check_mask`."""
+    """``(gt as float64, valid)`` of CPU tensors as the kernels' numpy arrays, the
+    valid pixels by :func:`gtcompile.torch.targets.valid_mask_torch` of the float64
+    ``gt`` (as the kernels see it, whatever ``gt``'s dtype)."""
     g = np.ascontiguousarray(gt.detach().numpy(), dtype=np.float64)
-    valid = valid_mask(g, D)  # numpy twin of _valid_mask
-    if mask is not None:
-        valid &= mask.detach().cpu().numpy().astype(bool)
+    valid = np.ascontiguousarray(valid_mask_torch(torch.from_numpy(g), D, mask).numpy())
     return g, valid
 
 

@@ -64,7 +64,16 @@ from gtcompile.torch._cpu import (  # noqa: F401  (the old names, kept importabl
     _valid_numpy,
 )
 from gtcompile.torch.batch import ModeBatch
-from gtcompile.torch.targets import _laplacians, _valid_mask, target_distribution  # noqa: F401
+from gtcompile.torch.targets import (
+    laplacian_torch,
+    target_distribution,
+    valid_mask_torch,
+)
+
+#: alias for other branches; removed after merge
+_valid_mask = valid_mask_torch
+#: alias for other branches; removed after merge
+_laplacians = laplacian_torch
 
 __all__ = [
     "adl_loss",
@@ -105,7 +114,7 @@ def _adl_cpu(x, gt, modes, mask, alpha, b, radius, from_logits, reduction):
         total = per.sum()
         if reduction == "sum":
             return total
-        return total / _valid_mask(gt, D, mask).sum().clamp(min=1)
+        return total / valid_mask_torch(gt, D, mask).sum().clamp(min=1)
     gt_n, valid_n = _valid_numpy(gt, D, mask)
     tables = _kernel_tables(*_batch_tensors(modes), semantics, alpha, B, H, W)
     per = _ADLBandCE.apply(x, gt_n, valid_n, tables, b, radius, from_logits)
@@ -218,7 +227,7 @@ def adl_loss(x: torch.Tensor, gt: torch.Tensor, modes: ModeBatch | None = None, 
         if x.device.type != "cpu":
             raise ValueError(f"implementation='numba' needs CPU tensors, x is on {x.device}")
         return _adl_cpu(xc, gt, modes, mask, alpha, b, radius, bool(from_logits), reduction)
-    valid = _valid_mask(gt, D, mask)
+    valid = valid_mask_torch(gt, D, mask)
     weight = None if modes is None else modes.weights(alpha)
     per = _per_pixel_torch(xc, gt, valid, modes, weight, b, radius, bool(from_logits))
     return _reduce(per, valid, reduction)
@@ -295,7 +304,7 @@ def smooth_l1_soft_argmax(x: torch.Tensor, gt: torch.Tensor, *, mask=None,
     from gtcompile.torch.estimators import soft_argmax
 
     gt = gt.to(x.device)
-    valid = _valid_mask(gt, D, mask)
+    valid = valid_mask_torch(gt, D, mask)
     p = torch.softmax(x, dim=1) if from_logits else x
     pred = soft_argmax(p)
     target = torch.where(valid, gt.to(pred.dtype), pred.detach())
@@ -361,7 +370,7 @@ def smooth_l1_disparity(pred: torch.Tensor, gt: torch.Tensor, modes: ModeBatch |
     if max_disp is not None and not (isinstance(max_disp, int) and max_disp >= 1):
         raise ValueError(f"max_disp must be a positive int or None, got {max_disp!r}")
     gt = gt.to(p.device)
-    valid = _valid_mask(gt, max_disp, mask)
+    valid = valid_mask_torch(gt, max_disp, mask)
     # invalid pixels compare the prediction with itself: no NaN from gt reaches the graph
     target = torch.where(valid, gt.to(p.dtype), p.detach())
     per = F.smooth_l1_loss(p, target, beta=beta, reduction="none")

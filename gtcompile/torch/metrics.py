@@ -14,6 +14,7 @@ import torch
 from gtcompile.table import ModeTable
 from gtcompile.torch.batch import ModeBatch, collate_modes
 from gtcompile.torch.estimators import _check_p, _index, dme
+from gtcompile.torch.targets import valid_mask_torch
 
 __all__ = ["epe", "outlier_rate", "d1", "count_modes", "mode_statistics"]
 
@@ -26,9 +27,7 @@ def _prepare(pred, gt, mask, max_disp):
         raise ValueError(f"pred and gt must have the same shape, got {tuple(pred.shape)} "
                          f"and {tuple(gt.shape)}")
     gt = gt.to(pred.device)
-    valid = torch.isfinite(gt) & (gt > 0)
-    if max_disp is not None:
-        valid &= gt < max_disp
+    valid = valid_mask_torch(gt, max_disp, None)
     if mask is not None:
         if tuple(mask.shape) != tuple(gt.shape):
             raise ValueError(f"mask must have shape {tuple(gt.shape)}, got {tuple(mask.shape)}")

@@ -1,7 +1,16 @@
-"""The torch definition of the target (:func:`target_distribution`, its Laplacians
-``_laplacians``) and of the valid mask (``_valid_mask``); their numpy twins are
-:mod:`gtcompile.targets` and :func:`gtcompile.cluster.valid_mask`. The loss's kernels
-are tested against these definitions."""
+"""The torch definitions of the target and of the valid mask.
+
+* :func:`laplacian_torch`: the target's Laplacians, ``softmax_d(-|d - mu| / b)``;
+  :func:`target_distribution` weights and sums them into the mixture (the weights
+  are :func:`gtcompile.torch.batch.mode_weights_torch`). Numpy twin:
+  :func:`gtcompile.targets.mixture_np`.
+* :func:`valid_mask_torch`: ``isfinite(gt) & (0 < gt < D) & mask``, the pixels a
+  loss counts. Numpy twin: :func:`gtcompile.cluster.valid_mask`.
+
+Every implementation of the loss (the numba kernels of ``_cpu``, the torch band path
+of ``_band``, the custom op of ``_ops``) takes its valid pixels from
+:func:`valid_mask_torch` and is tested against :func:`target_distribution`.
+"""
 from __future__ import annotations
 
 import torch
@@ -10,9 +19,12 @@ from gtcompile.targets import check_num_disp
 from gtcompile.torch._common import _check_b, _check_mask, _check_modes, _shape
 from gtcompile.torch.batch import ModeBatch
 
+__all__ = ["target_distribution", "laplacian_torch", "valid_mask_torch"]
 
-def _valid_mask(gt: torch.Tensor, D: int | None, mask) -> torch.Tensor:
-    """``isfinite(gt) & (0 < gt < D) & mask`` (``D=None``: no upper bound)."""
+
+def valid_mask_torch(gt: torch.Tensor, D: int | None, mask) -> torch.Tensor:
+    """``isfinite(gt) & (0 < gt < D) & mask`` (``D=None``: no upper bound; ``mask``
+    None or a tensor like ``gt``, checked here), a bool tensor on ``gt``'s device."""
     _check_mask(mask, gt)
     valid = torch.isfinite(gt) & (gt > 0)
     if D is not None:
@@ -22,7 +34,7 @@ def _valid_mask(gt: torch.Tensor, D: int | None, mask) -> torch.Tensor:
     return valid
 
 
-def _laplacians(mu: torch.Tensor, d: torch.Tensor, b: float) -> torch.Tensor:
+def laplacian_torch(mu: torch.Tensor, d: torch.Tensor, b: float) -> torch.Tensor:
     """``(N,) -> (N, D)``: ``softmax_d(-|d - mu| / b)`` over the candidates ``d``.
 
     The one torch definition of the target's Laplacians; :func:`target_distribution`
@@ -82,18 +94,18 @@ def target_distribution(gt: torch.Tensor, modes: ModeBatch | None = None, *, max
     if dtype is None:
         dtype = gt.dtype if gt.dtype.is_floating_point else torch.float32
     g = gt.to(torch.float64)
-    valid = _valid_mask(g, D, mask).reshape(-1)
+    valid = valid_mask_torch(g, D, mask).reshape(-1)
     d = torch.arange(D, dtype=torch.float64, device=gt.device)
 
     out = torch.zeros(B * H * W, D, dtype=torch.float64, device=gt.device)
     plain = valid.clone()
     if modes is not None and modes.num_kept:
         plain[modes.index] = False
-    out[plain] = _laplacians(g.reshape(-1)[plain], d, b)
+    out[plain] = laplacian_torch(g.reshape(-1)[plain], d, b)
     if modes is not None and modes.num_mode_entries:
         pix = modes.index[modes.mode_pixel]
         keep = valid[pix]
         w = modes.weights(alpha).to(torch.float64)[keep]
         mu = modes.mu[keep].to(torch.float64)
-        out.index_add_(0, pix[keep], w[:, None] * _laplacians(mu, d, b))
+        out.index_add_(0, pix[keep], w[:, None] * laplacian_torch(mu, d, b))
     return out.reshape(B, H, W, D).permute(0, 3, 1, 2).contiguous().to(dtype)
