@@ -459,6 +459,78 @@ def test_option_errors(sf):
         ds[len(ds)]
 
 
+#: The keyword options of StereoModesDataset in 0.3.0/0.4.0 (after root, store, dataset).
+KEYWORDS_03 = {"split", "views", "pass_", "crop", "hflip", "scale", "seed", "on_the_fly",
+               "params", "window", "eps", "with_modes", "image_dtype", "image_transform",
+               "kitti_gt", "list_file", "column", "image_columns"}
+
+
+def test_option_groups_hold_every_keyword_once():
+    import dataclasses
+    import inspect
+
+    from gtcompile.torch.data import AugmentOptions, OutputOptions, ReadOptions, TableOptions
+
+    names = [f.name for cls in (ReadOptions, AugmentOptions, TableOptions, OutputOptions)
+             for f in dataclasses.fields(cls)]
+    assert sorted(names) == sorted(KEYWORDS_03)   # each in exactly one group
+    # the groups' defaults are the 0.3 signature's defaults
+    want = {"split": "all", "views": ("left",), "pass_": "clean", "crop": (288, 576),
+            "hflip": 0.0, "scale": None, "seed": None, "on_the_fly": False, "params": None,
+            "window": None, "eps": None, "with_modes": True, "image_dtype": "float32",
+            "image_transform": None, "kitti_gt": "occ", "list_file": None, "column": 0,
+            "image_columns": None}
+    got = {f.name: f.default for cls in (ReadOptions, AugmentOptions, TableOptions,
+                                         OutputOptions) for f in dataclasses.fields(cls)}
+    assert got == want
+    sig = inspect.signature(StereoModesDataset.__init__)
+    assert len(sig.parameters) <= 9   # self, root, store, dataset, four groups, **options
+
+
+def test_option_groups_equal_keywords(sf):
+    from gtcompile.torch.data import AugmentOptions, OutputOptions, ReadOptions, TableOptions
+
+    tree, stores = sf
+    kw = StereoModesDataset(tree.root, stores["zarr"], "sceneflow", split="all",
+                            views=("left", "right"), crop=CROP, hflip=0.5, seed=4,
+                            eps=3.0, image_dtype="uint8")
+    grouped = StereoModesDataset(tree.root, stores["zarr"], "sceneflow",
+                                 read=ReadOptions(views=("left", "right")),
+                                 augment=AugmentOptions(crop=CROP, hflip=0.5, seed=4),
+                                 tables=TableOptions(eps=3.0),
+                                 output=OutputOptions(image_dtype="uint8"))
+    mixed = StereoModesDataset(tree.root, stores["zarr"], "sceneflow",
+                               augment=AugmentOptions(crop=CROP, hflip=0.5, seed=4),
+                               views=("left", "right"), eps=3.0, image_dtype="uint8")
+    for ds in (grouped, mixed):
+        assert [s.key for s in ds.samples] == [s.key for s in kw.samples]
+        assert (ds.crop, ds.hflip, ds.seed, ds.image_dtype, ds.params) == \
+            (kw.crop, kw.hflip, kw.seed, kw.image_dtype, kw.params)
+        for i in range(len(kw)):
+            a, b = ds[i], kw[i]
+            assert a["key"] == b["key"] and a["crop"].tolist() == b["crop"].tolist()
+            assert torch.equal(a["left"], b["left"]) and a["modes"] == b["modes"]
+    # the checks of the options are the same whichever way they come
+    with pytest.raises(DatasetOptionError, match="hflip must be a probability"):
+        StereoModesDataset(tree.root, None, "sceneflow", augment=AugmentOptions(hflip=2.0))
+
+
+def test_option_group_errors(sf):
+    from gtcompile.torch.data import AugmentOptions, ReadOptions
+
+    tree, _ = sf
+    with pytest.raises(TypeError, match=r"^StereoModesDataset.__init__\(\) got an unexpected "
+                                        r"keyword argument 'hflips'$"):
+        StereoModesDataset(tree.root, None, "sceneflow", hflips=0.5)
+    with pytest.raises(TypeError, match=r"got hflip= and augment=; give hflip in one of them"):
+        StereoModesDataset(tree.root, None, "sceneflow", augment=AugmentOptions(), hflip=0.5)
+    with pytest.raises(TypeError, match=r"^augment must be AugmentOptions or None, "
+                                        r"got ReadOptions$"):
+        StereoModesDataset(tree.root, None, "sceneflow", augment=ReadOptions())
+    with pytest.raises(TypeError):   # the options after dataset stay keyword-only
+        StereoModesDataset(tree.root, None, "sceneflow", "all")
+
+
 def test_image_transform_and_collate_errors(sf):
     tree, stores = sf
 

@@ -50,7 +50,7 @@ from gtcompile.params import params_text, parse_window
 from gtcompile.table import ModeTable, TableParams
 
 __all__ = ["StereoModesDataset", "collate_stereo", "read_image", "resize_disparity",
-           "IMAGE_DTYPES"]
+           "IMAGE_DTYPES", "ReadOptions", "AugmentOptions", "TableOptions", "OutputOptions"]
 
 #: Values of ``image_dtype``.
 IMAGE_DTYPES = ("float32", "uint8")
@@ -194,6 +194,101 @@ def _first(items: Sequence[str], n: int = 3) -> str:
     return shown + (f", ... ({len(items)} in all)" if len(items) > n else "")
 
 
+# --------------------------------------------------------------------------- options
+
+
+@dataclasses.dataclass(frozen=True)
+class ReadOptions:
+    """Which samples :class:`StereoModesDataset` reads (given to
+    :func:`~gtcompile.datasets.discover`, except ``pass_``).
+
+    Attributes
+    ----------
+    split : {"all", "train", "test"}
+    views : sequence of {"left", "right"}
+        Which ground-truth files are samples (default: the left view only).
+    pass_ : {"clean", "final"}
+        SceneFlow render pass of the images.
+    kitti_gt : {"occ", "noc"}
+        KITTI ground truth (``disp_occ`` or ``disp_noc``).
+    list_file, column, image_columns
+        For ``dataset="list"``.
+    """
+
+    split: str = "all"
+    views: Sequence[str] = ("left",)
+    pass_: str = "clean"
+    kitti_gt: str = "occ"
+    list_file: Any = None
+    column: int = 0
+    image_columns: Any = None
+
+
+@dataclasses.dataclass(frozen=True)
+class AugmentOptions:
+    """The geometric draws of :class:`StereoModesDataset`: ``crop``, ``hflip``,
+    ``scale`` and the ``seed`` of the draws (see the dataset's parameters)."""
+
+    crop: tuple[int, int] | None = (288, 576)
+    hflip: float = 0.0
+    scale: Any = None
+    seed: int | None = None
+
+
+@dataclasses.dataclass(frozen=True)
+class TableOptions:
+    """Where :class:`StereoModesDataset` takes the tables from and with which
+    parameters: ``on_the_fly``, ``params``, ``window``, ``eps`` (see the dataset's
+    parameters)."""
+
+    on_the_fly: bool = False
+    params: TableParams | None = None
+    window: Any = None
+    eps: float | None = None
+
+
+@dataclasses.dataclass(frozen=True)
+class OutputOptions:
+    """What an item of :class:`StereoModesDataset` holds: ``with_modes``,
+    ``image_dtype``, ``image_transform`` (see the dataset's parameters)."""
+
+    with_modes: bool = True
+    image_dtype: str = "float32"
+    image_transform: Callable | None = None
+
+
+#: The option groups, by the keyword that takes each.
+_OPTION_GROUPS = {"read": ReadOptions, "augment": AugmentOptions, "tables": TableOptions,
+                  "output": OutputOptions}
+
+
+def _options(groups: dict, keywords: dict) -> dict:
+    """``{group keyword: options instance}`` from the groups given and the single
+    keywords (the 0.3 signature), each keyword in its group; a keyword given twice
+    or unknown is a TypeError, as for a plain signature."""
+    fields = {f.name: g for g, cls in _OPTION_GROUPS.items()
+              for f in dataclasses.fields(cls)}
+    out = {}
+    for g, cls in _OPTION_GROUPS.items():
+        value = groups[g]
+        if value is not None and not isinstance(value, cls):
+            raise TypeError(f"{g} must be {cls.__name__} or None, got "
+                            f"{type(value).__name__}")
+        out[g] = value
+    by_group: dict[str, dict] = {g: {} for g in _OPTION_GROUPS}
+    for name, value in keywords.items():
+        if name not in fields:
+            raise TypeError(f"StereoModesDataset.__init__() got an unexpected keyword "
+                            f"argument {name!r}")
+        g = fields[name]
+        if out[g] is not None:
+            raise TypeError(f"StereoModesDataset() got {name}= and {g}=; give {name} "
+                            f"in one of them")
+        by_group[g][name] = value
+    return {g: out[g] if out[g] is not None else cls(**by_group[g])
+            for g, cls in _OPTION_GROUPS.items()}
+
+
 # --------------------------------------------------------------------------- dataset
 
 
@@ -220,6 +315,16 @@ class StereoModesDataset(torch.utils.data.Dataset):
     KITTI 2015 (``training/disp_occ_0``, ``image_2``, ``image_3``), KITTI 2012,
     Middlebury (``<scene>/disp0.pfm``, ``im0.png``, ``im1.png``), ETH3D and list files
     with ``image_columns`` work the same; see ``docs/datasets.md`` for every tree.
+
+    The options after ``dataset`` come in four groups, each a dataclass:
+    :class:`ReadOptions` (``split``, ``views``, ``pass_``, ``kitti_gt``,
+    ``list_file``, ``column``, ``image_columns``), :class:`AugmentOptions` (``crop``,
+    ``hflip``, ``scale``, ``seed``), :class:`TableOptions` (``on_the_fly``,
+    ``params``, ``window``, ``eps``) and :class:`OutputOptions` (``with_modes``,
+    ``image_dtype``, ``image_transform``). Give a group as ``read=``, ``augment=``,
+    ``tables=`` or ``output=``, or its options one by one as keywords
+    (``crop=(256, 512), hflip=0.5``); not both for one group. Each option is
+    described below.
 
     Parameters
     ----------
@@ -315,15 +420,23 @@ class StereoModesDataset(torch.utils.data.Dataset):
     never starts numba's thread pool, so forked workers are safe.
     """
 
-    def __init__(self, root, store=None, dataset: str = "sceneflow", *, split: str = "all",
-                 views: Sequence[str] = ("left",), pass_: str = "clean",
-                 crop: tuple[int, int] | None = (288, 576), hflip: float = 0.0,
-                 scale=None, seed: int | None = None, on_the_fly: bool = False,
-                 params: TableParams | None = None, window=None, eps: float | None = None,
-                 with_modes: bool = True, image_dtype: str = "float32",
-                 image_transform: Callable | None = None, kitti_gt: str = "occ",
-                 list_file=None, column: int = 0, image_columns=None):
+    def __init__(self, root, store=None, dataset: str = "sceneflow", *,
+                 read: ReadOptions | None = None, augment: AugmentOptions | None = None,
+                 tables: TableOptions | None = None, output: OutputOptions | None = None,
+                 **options):
         from gtcompile.datasets import LAYOUTS, discover
+
+        opts = _options({"read": read, "augment": augment, "tables": tables,
+                         "output": output}, options)
+        read, augment, tables, output = (opts[g] for g in _OPTION_GROUPS)
+        split, views, pass_ = read.split, read.views, read.pass_
+        kitti_gt, list_file, column = read.kitti_gt, read.list_file, read.column
+        image_columns = read.image_columns
+        crop, hflip, scale, seed = augment.crop, augment.hflip, augment.scale, augment.seed
+        on_the_fly, params = tables.on_the_fly, tables.params
+        window, eps = tables.window, tables.eps
+        with_modes, image_dtype = output.with_modes, output.image_dtype
+        image_transform = output.image_transform
 
         self.crop = _pair(crop, "crop")
         hflip = float(hflip)
