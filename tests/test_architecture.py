@@ -88,6 +88,10 @@ def test_the_store_format_string_is_written_once():
     ("mode_weights", "gtcompile.table"),
     ("mode_weights_torch", "gtcompile.torch.batch"),
     ("valid_mask", "gtcompile.cluster"),
+    ("check_num_disp", "gtcompile.targets"),
+    ("target_distribution", "gtcompile.torch.targets"),
+    ("laplacian_torch", "gtcompile.torch.targets"),
+    ("valid_mask_torch", "gtcompile.torch.targets"),
 ])
 def test_each_rule_and_formula_is_defined_in_exactly_one_module(name, home):
     where = sorted(m for m, tree in ALL.items() if name in defined_functions(tree))
@@ -162,6 +166,34 @@ def test_these_modules_import_no_private_name_of_another_package(module):
     assert private_uses(ALL[module], module) == []
 
 
+#: FASTMATH moves to the public gtcompile.jit (#13, the speed work); until that merges
+#: the torch package reads it from _numba_setup, in one module.
+TORCH_ALLOWED = {"gtcompile._numba_setup.FASTMATH"}
+
+
+@pytest.mark.parametrize("module", sorted(m for m in ALL if m.startswith("gtcompile.torch")))
+def test_the_torch_package_imports_no_private_name_of_another_package(module):
+    assert set(private_uses(ALL[module], module)) <= TORCH_ALLOWED
+
+
+def test_the_torch_package_reads_fastmath_in_one_place():
+    where = sorted(m for m in ALL if m.startswith("gtcompile.torch")
+                   and set(private_uses(ALL[m], m)) & TORCH_ALLOWED)
+    assert where == ["gtcompile.torch._cpu"]
+
+
+def test_the_torch_valid_mask_is_written_once():
+    # torch.isfinite(gt) & (gt > 0) & (gt < D): only valid_mask_torch spells it; the
+    # losses, the kernels' inputs and the metrics call it
+    def spells_it(tree):
+        return any(isinstance(n, ast.Attribute) and n.attr == "isfinite"
+                   and isinstance(n.value, ast.Name) and n.value.id == "torch"
+                   for n in ast.walk(tree))
+
+    where = sorted(m for m, tree in ALL.items() if spells_it(tree))
+    assert where == ["gtcompile.torch.targets"]
+
+
 @pytest.mark.parametrize("module", sorted(m for m in ALL if m.startswith("gtcompile.inspect")))
 def test_the_inspect_package_imports_no_private_name_but_the_tree_module(module):
     assert set(private_uses(ALL[module], module)) <= INSPECT_ALLOWED
@@ -230,12 +262,12 @@ def test_the_cycle_finder_finds_a_cycle():
 
 
 def test_the_new_homes_are_in_no_import_cycle():
-    # (build <-> distributed, torch.loss <-> torch._ops and cluster <-> _numba_setup,
-    # where window_modes asks ensure_kernels to compile a cold cache in two processes,
-    # remain: #13's pipeline work, docs/architecture.md)
+    # (build <-> distributed and cluster <-> _numba_setup, where window_modes asks
+    # ensure_kernels to compile a cold cache in two processes, remain: #13's pipeline
+    # and speed work, docs/architecture.md)
     in_cycle = set().union(*cycles(import_graph()))
     new = {m for m in ALL if m.startswith(("gtcompile.params", "gtcompile.locations",
                                            "gtcompile.targets", "gtcompile.inspect",
                                            "gtcompile.report", "gtcompile.table",
-                                           "gtcompile.datasets"))}
+                                           "gtcompile.datasets", "gtcompile.torch"))}
     assert new and not (new & in_cycle)
