@@ -55,7 +55,7 @@ def mixture_np(mu, weights, num_disp: int, *, b: float) -> np.ndarray:
 
     Every other numpy form (:func:`laplacian_np`, :func:`target_distribution_np`,
     :func:`gtcompile.report.mixture`) calls it; the loss's torch definition
-    (:func:`gtcompile.torch.loss.target_distribution`) and the numba kernels are
+    (:func:`gtcompile.torch.targets.target_distribution`) and the numba kernels are
     tested against them. The inputs are not checked (:func:`laplacian_np` checks).
 
     Parameters

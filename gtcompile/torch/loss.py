@@ -27,6 +27,11 @@ of the gradient into ``e``; the backward multiplies ``e`` in place by a per-pixe
 factor. A step allocates one dense buffer (``F.cross_entropy``: three). Other
 devices use a torch path (one ``log_softmax``, a gather of the bands, a segment
 sum), differentiated by autograd.
+
+This module is the API and the choice of implementation. The definitions the
+implementations are tested against are in :mod:`gtcompile.torch.targets`; the numba
+kernels in ``_cpu``, the torch band path in ``_band``, the ``torch.compile`` custom
+ops in :mod:`gtcompile.torch._ops`, the shared checks in ``_common``.
 """
 from __future__ import annotations
 
@@ -85,7 +90,6 @@ __all__ = [
     "smooth_l1_disparity",
     "band_radius",
 ]
-
 
 
 def _batch_tensors(modes):
