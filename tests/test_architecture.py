@@ -102,6 +102,10 @@ def test_the_store_format_string_is_written_once():
     ("Files", "gtcompile.store._backend"),
     ("LocalFiles", "gtcompile.store._files"),
     ("FsspecFiles", "gtcompile.store._remote"),
+    ("check_num_disp", "gtcompile.targets"),
+    ("target_distribution", "gtcompile.torch.targets"),
+    ("laplacian_torch", "gtcompile.torch.targets"),
+    ("valid_mask_torch", "gtcompile.torch.targets"),
 ])
 def test_each_rule_and_formula_is_defined_in_exactly_one_module(name, home):
     where = sorted(m for m, tree in ALL.items() if name in defined_functions(tree))
@@ -206,25 +210,23 @@ def test_the_private_name_check_sees_private_imports():
         "gtcompile._fs"]
 
 
-#: Modules that already talk to the rest only through public names.
-PUBLIC_ONLY = sorted(m for m in ALL if m.startswith(("gtcompile_cli", "gtcompile.params",
-                                                      "gtcompile.locations",
-                                                      "gtcompile.targets",
-                                                      "gtcompile.report",
-                                                      "gtcompile.inspect",
-                                                      "gtcompile.datasets",
-                                                      "gtcompile.sources",
-                                                      "gtcompile.io")))
-
-
-@pytest.mark.parametrize("module", PUBLIC_ONLY)
-def test_these_modules_import_no_private_name_of_another_package(module):
+@pytest.mark.parametrize("module", sorted(ALL))
+def test_no_module_imports_a_private_name_of_another_package(module):
+    # modules meet through public names; the files of one subpackage may share theirs
+    # (#13). Lazy imports inside functions count.
     assert private_uses(ALL[module], module) == []
 
 
-def test_the_public_only_list_holds_the_datasets_package():
-    assert {"gtcompile.datasets", "gtcompile.datasets.tree", "gtcompile.sources",
-            "gtcompile.inspect.verify"} <= set(PUBLIC_ONLY)
+def test_the_torch_valid_mask_is_written_once():
+    # torch.isfinite(gt) & (gt > 0) & (gt < D): only valid_mask_torch spells it; the
+    # losses, the kernels' inputs and the metrics call it
+    def spells_it(tree):
+        return any(isinstance(n, ast.Attribute) and n.attr == "isfinite"
+                   and isinstance(n.value, ast.Name) and n.value.id == "torch"
+                   for n in ast.walk(tree))
+
+    where = sorted(m for m, tree in ALL.items() if spells_it(tree))
+    assert where == ["gtcompile.torch.targets"]
 
 
 def test_params_and_locations_are_leaves():
@@ -289,16 +291,9 @@ def test_the_cycle_finder_finds_a_cycle():
     assert cycles({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == [{"a", "b", "c"}]
 
 
-def test_the_new_homes_are_in_no_import_cycle():
-    # (torch.loss <-> torch._ops remains: #13's torch work, docs/architecture.md)
-    in_cycle = set().union(*cycles(import_graph()))
-    new = {m for m in ALL if m.startswith(("gtcompile.params", "gtcompile.locations",
-                                           "gtcompile.targets", "gtcompile.inspect",
-                                           "gtcompile.report", "gtcompile.table",
-                                           "gtcompile.datasets", "gtcompile.sources",
-                                           "gtcompile.io", "gtcompile.export",
-                                           "gtcompile.jit", "gtcompile.cluster"))}
-    assert new and not (new & in_cycle)
+def test_no_import_cycle_among_the_library_modules():
+    # every runtime import counts, lazy ones inside functions too (#13)
+    assert cycles(import_graph()) == []
 
 
 # ------------------------------------------------------------------ dataset layouts
@@ -394,18 +389,10 @@ def test_the_layouts_ask_the_tree_only_what_its_interface_declares():
 
 # ------------------------------------------------------------------ the build pipeline
 #: The build pipeline: gtcompile/pipeline/, the 0.4 import paths that re-export it,
-#: and the small modules it brought (disk usage, the version).
+#: and the version module it brought.
 PIPELINE = sorted(m for m in ALL if m.startswith(("gtcompile.pipeline", "gtcompile.build",
                                                    "gtcompile.distributed",
                                                    "gtcompile.version")))
-#: Private names the pipeline still uses because the branches that make them public
-#: are not merged yet (#13): gtcompile.sources, datasets.open_tree/discover_with_tree
-#: and detection, gtcompile.store's URL helpers, gtcompile.jit. Each is imported
-#: under a ``TODO(lead)`` comment; empty this tuple when the branches meet.
-PIPELINE_PENDING = ("gtcompile.store._remote.",)
-#: Import edges that close a cycle until detection leaves build.py (the datasets
-#: branch moves it into datasets/): the plan reaches it in build.py meanwhile.
-PENDING_EDGES: set[tuple[str, str]] = set()
 
 
 def test_the_pipeline_walk_finds_its_modules():
@@ -413,38 +400,6 @@ def test_the_pipeline_walk_finds_its_modules():
             "gtcompile.pipeline.commit", "gtcompile.pipeline.local", "gtcompile.pipeline.dask",
             "gtcompile.pipeline.options", "gtcompile.build",
             "gtcompile.distributed"} <= set(PIPELINE)
-
-
-@pytest.mark.parametrize("module", PIPELINE)
-def test_the_pipeline_imports_no_private_name_but_those_pending_a_merge(module):
-    assert [u for u in private_uses(ALL[module], module)
-            if not u.startswith(PIPELINE_PENDING)] == []
-
-
-@pytest.mark.parametrize("module", [m for m in PIPELINE if m.startswith("gtcompile.pipeline")])
-def test_each_pending_private_import_of_the_pipeline_is_marked(module):
-    # so the lead finds every one of them at the merge
-    path = LIBRARY / (module.replace(".", "/").removeprefix("gtcompile/") + ".py")
-    if not path.exists():
-        path = path.with_suffix("") / "__init__.py"
-    lines = path.read_text(encoding="utf-8").splitlines()
-    for node in ast.walk(ALL[module]):
-        if isinstance(node, ast.ImportFrom) and any(
-                f"{node.module}.{a.name}".startswith(PIPELINE_PENDING) for a in node.names):
-            before = "\n".join(lines[max(0, node.lineno - 4):node.lineno - 1])
-            assert "TODO(lead)" in before, f"{module}:{node.lineno}"
-
-
-def test_the_pipeline_is_in_no_import_cycle():
-    graph = import_graph()
-    for a, b in PENDING_EDGES:
-        assert b in graph[a], f"{a} -> {b} is gone: drop it from PENDING_EDGES"
-        graph[a].discard(b)
-    in_cycle = set().union(*cycles(graph))
-    # gtcompile, store and store._store closed the cycle through __version__ in 0.4
-    mods = set(PIPELINE) | {"gtcompile", "gtcompile.store", "gtcompile.store._store",
-                            "gtcompile.export", "gtcompile.inspect.info"}
-    assert not (mods & in_cycle)
 
 
 def test_the_dask_executor_reaches_no_private_helper_of_the_local_one():
@@ -467,21 +422,10 @@ def test_one_commit_loop_serves_both_executors():
 
 
 # ------------------------------------------------------------------------ the store
-STORE = sorted(m for m in ALL if m.startswith("gtcompile.store"))
 def names_used(tree: ast.Module) -> set[str]:
     return {n.id for n in ast.walk(tree) if isinstance(n, ast.Name)} | \
         {a.name if a.asname is None else a.asname
          for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) for a in n.names}
-
-
-def test_the_store_modules_are_in_no_import_cycle():
-    in_cycle = set().union(*cycles(import_graph()))
-    assert STORE and not (set(STORE) & in_cycle)
-
-
-@pytest.mark.parametrize("module", STORE)
-def test_the_store_imports_no_private_name_of_another_package(module):
-    assert private_uses(ALL[module], module) == []
 
 
 def test_a_new_stores_backend_is_chosen_by_one_rule():

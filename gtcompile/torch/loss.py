@@ -27,22 +27,50 @@ of the gradient into ``e``; the backward multiplies ``e`` in place by a per-pixe
 factor. A step allocates one dense buffer (``F.cross_entropy``: three). Other
 devices use a torch path (one ``log_softmax``, a gather of the bands, a segment
 sum), differentiated by autograd.
+
+This module is the API and the choice of implementation. The definitions the
+implementations are tested against are in :mod:`gtcompile.torch.targets`; the numba
+kernels in ``_cpu``, the torch band path in ``_band``, the ``torch.compile`` custom
+ops in :mod:`gtcompile.torch._ops`, the shared checks in ``_common``.
 """
 from __future__ import annotations
 
-import contextlib
-import math
 from typing import Callable, Sequence
 
-import numpy as np
 import torch
 import torch.nn.functional as F
-from numba import njit, prange
 
-from gtcompile.jit import FASTMATH
-from gtcompile.cluster import valid_mask
-from gtcompile.table import mode_weights
+from gtcompile.torch import _ops
+from gtcompile.torch._band import _per_pixel_torch
+from gtcompile.torch._common import (  # noqa: F401  (the old names, kept importable here)
+    _REDUCTIONS,
+    BAND_NATS,
+    PROB_EPS,
+    _check_b,
+    _check_gt,
+    _check_mask,
+    _check_modes,
+    _check_x,
+    _reduce,
+    _shape,
+    band_radius,
+)
+from gtcompile.torch._cpu import (  # noqa: F401  (the old names, kept importable here)
+    _BLOCK,
+    _adl_backward,
+    _adl_forward,
+    _ADLBandCE,
+    _band_backward_probs,
+    _band_forward,
+    _block_entries,
+    _kernel_tables,
+    _mode_geometry,
+    _numba_threads_like_torch,
+    _valid_numpy,
+)
 from gtcompile.torch.batch import ModeBatch
+from gtcompile.torch.targets import target_distribution, valid_mask_torch
+
 
 __all__ = [
     "adl_loss",
@@ -54,524 +82,6 @@ __all__ = [
     "smooth_l1_disparity",
     "band_radius",
 ]
-
-#: Band half-width in units of ``b``: the weight a band leaves out is < exp(-BAND_NATS).
-BAND_NATS = 30.0
-#: Added to probabilities before the log when ``from_logits=False`` (the authors' code).
-PROB_EPS = 1e-30
-#: Pixels of an image row the CPU kernel sweeps together (d outermost within a block).
-_BLOCK = 32
-_REDUCTIONS = ("none", "mean", "sum")
-
-
-def band_radius(b: float) -> int:
-    """Band radius ``R = ceil(BAND_NATS * b)`` in disparity candidates for scale ``b``."""
-    return int(math.ceil(BAND_NATS * float(b)))
-
-
-# ----------------------------------------------------------------- validation
-def _shape(t) -> tuple:
-    return tuple(t.shape)
-
-
-def _check_b(b) -> float:
-    b = float(b)
-    if not (math.isfinite(b) and b > 0):
-        raise ValueError(f"b must be a finite number > 0, got {b!r}")
-    return b
-
-
-def _check_gt(gt, B, H, W, who: str = "gt") -> None:
-    if not isinstance(gt, torch.Tensor):
-        raise TypeError(f"{who} must be a torch.Tensor, got {type(gt).__name__}")
-    if gt.ndim != 3 or _shape(gt) != (B, H, W):
-        raise ValueError(f"expected {who} of shape (B, H, W) = {(B, H, W)}, got {_shape(gt)}")
-
-
-def _check_modes(modes, B, H, W, device) -> None:
-    if modes is None:
-        return
-    if not isinstance(modes, ModeBatch):
-        raise TypeError(f"modes must be a ModeBatch (see collate_modes) or None, "
-                        f"got {type(modes).__name__}")
-    if modes.shape != (B, H, W):
-        raise ValueError(f"modes has shape {modes.shape}, but x and gt have (B, H, W) = "
-                         f"{(B, H, W)}")
-    if modes.device != device:
-        raise ValueError(f"modes is on {modes.device} but x is on {device}; "
-                         f"call modes.to(x.device)")
-
-
-def _check_x(x, who: str = "x", loss: str = "adl_loss"):
-    if not isinstance(x, torch.Tensor):
-        raise TypeError(f"{who} must be a torch.Tensor, got {type(x).__name__}")
-    if x.ndim != 4:
-        hint = (" (a (B, H, W) disparity map needs a disparity loss such as "
-                "smooth_l1_disparity; multi_head_loss takes one loss per head)"
-                if x.ndim == 3 else "")
-        raise ValueError(f"expected {who} of shape (B, D, H, W), got {_shape(x)}{hint}")
-    if not x.dtype.is_floating_point:
-        raise ValueError(f"{who} must be a floating-point tensor, got {x.dtype}")
-    B, D, H, W = x.shape
-    if D < 1:
-        raise ValueError(f"expected {who} of shape (B, D, H, W) with D >= 1, got {_shape(x)}")
-    if D == 1:
-        # a disparity-regression head (PCWNet/IGEV refinement, (B, 1, H, W)): every gt
-        # would fail 0 < gt < D and the loss would be a silent 0. Shapes only, so the
-        # check costs nothing under torch.compile.
-        raise ValueError(
-            f"{who} has shape {_shape(x)}: D = 1 disparity candidate. {loss} expects a cost "
-            f"volume (B, D, H, W) with D candidates (logits or probabilities over "
-            f"d = 0..D-1); a (B, 1, H, W) or (B, H, W) output is a disparity map. For "
-            f"disparity heads use a disparity loss such as smooth_l1_disparity, e.g. "
-            f"multi_head_loss(outputs, gt, modes, weights, loss_fn=[adl_loss, ..., "
-            f"smooth_l1_disparity]) with one loss per head")
-    return B, D, H, W
-
-
-def _check_mask(mask, gt) -> None:
-    if mask is None:
-        return
-    if not isinstance(mask, torch.Tensor):
-        raise TypeError(f"mask must be a bool torch.Tensor or None, got {type(mask).__name__}")
-    if _shape(mask) != _shape(gt):
-        raise ValueError(f"expected mask of shape (B, H, W) = {_shape(gt)}, "
-                         f"got {_shape(mask)}")
-
-
-def _valid_mask(gt: torch.Tensor, D: int | None, mask) -> torch.Tensor:
-    """``isfinite(gt) & (0 < gt < D) & mask`` (``D=None``: no upper bound)."""
-    _check_mask(mask, gt)
-    valid = torch.isfinite(gt) & (gt > 0)
-    if D is not None:
-        valid = valid & (gt < D)
-    if mask is not None:
-        valid = valid & mask.to(device=gt.device, dtype=torch.bool)
-    return valid
-
-
-def _reduce(per_pixel: torch.Tensor, valid: torch.Tensor, reduction: str) -> torch.Tensor:
-    if reduction == "none":
-        return per_pixel
-    total = per_pixel.sum()
-    if reduction == "sum":
-        return total
-    n = valid.sum().clamp(min=1).to(per_pixel.dtype)
-    return total / n
-
-
-# ------------------------------------------------------------- dense target
-def _laplacians(mu: torch.Tensor, d: torch.Tensor, b: float) -> torch.Tensor:
-    """``(N,) -> (N, D)``: ``softmax_d(-|d - mu| / b)`` over the candidates ``d``.
-
-    The one torch definition of the target's Laplacians; :func:`target_distribution`
-    weights and sums them into the mixture (numpy twin:
-    :func:`gtcompile.targets.mixture_np`). The numba kernels and the band path keep
-    their own inner loops and are tested against :func:`target_distribution`.
-    """
-    return torch.softmax(-(d[None, :] - mu[:, None]).abs() / b, dim=1)
-
-
-def target_distribution(gt: torch.Tensor, modes: ModeBatch | None = None, *, max_disp: int,
-                        alpha: float = 0.8, b: float = 0.8, mask=None,
-                        dtype: torch.dtype | None = None) -> torch.Tensor:
-    r"""The dense target :math:`p_{gt}` (reference definition, for tests and inspection).
-
-    Parameters
-    ----------
-    gt : tensor (B, H, W)
-        Ground-truth disparity in pixels.
-    modes : ModeBatch or None
-        Modes of the kept pixels (``None``: every valid pixel uni-modal at its ``gt``).
-    max_disp : int
-        Number of disparity candidates D (required; ``d = 0..D-1``).
-    alpha, b : float
-        Centre weight in [0, 1] and Laplacian scale in pixels (> 0).
-    mask : bool tensor (B, H, W), optional
-        ANDed with the default validity ``isfinite(gt) & (0 < gt < D)``.
-    dtype : torch.dtype, optional
-        Of the result (default: ``gt``'s if floating, else float32). The
-        computation is float64.
-
-    Returns
-    -------
-    tensor (B, D, H, W)
-        ``p_gt(d)`` per pixel; all zero at invalid pixels. With ``"reference"``
-        semantics a pixel's target may sum to less than one.
-
-    Notes
-    -----
-    Builds every mode's Laplacian over all of ``D`` with a softmax: memory
-    ``O(B * D * H * W)``. The loss never calls it.
-
-    Examples
-    --------
-    >>> gt = torch.full((1, 2, 2), 3.0)
-    >>> target_distribution(gt, max_disp=8).sum(1)
-    tensor([[[1., 1.],
-             [1., 1.]]])
-    """
-    from gtcompile.targets import _check_num_disp
-
-    D = _check_num_disp(max_disp)
-    b = _check_b(b)
-    if not isinstance(gt, torch.Tensor) or gt.ndim != 3:
-        raise ValueError(f"expected gt of shape (B, H, W), got "
-                         f"{_shape(gt) if isinstance(gt, torch.Tensor) else type(gt).__name__}")
-    B, H, W = gt.shape
-    _check_modes(modes, B, H, W, gt.device)
-    if dtype is None:
-        dtype = gt.dtype if gt.dtype.is_floating_point else torch.float32
-    g = gt.to(torch.float64)
-    valid = _valid_mask(g, D, mask).reshape(-1)
-    d = torch.arange(D, dtype=torch.float64, device=gt.device)
-
-    out = torch.zeros(B * H * W, D, dtype=torch.float64, device=gt.device)
-    plain = valid.clone()
-    if modes is not None and modes.num_kept:
-        plain[modes.index] = False
-    out[plain] = _laplacians(g.reshape(-1)[plain], d, b)
-    if modes is not None and modes.num_mode_entries:
-        pix = modes.index[modes.mode_pixel]
-        keep = valid[pix]
-        w = modes.weights(alpha).to(torch.float64)[keep]
-        mu = modes.mu[keep].to(torch.float64)
-        out.index_add_(0, pix[keep], w[:, None] * _laplacians(mu, d, b))
-    return out.reshape(B, H, W, D).permute(0, 3, 1, 2).contiguous().to(dtype)
-
-
-# ------------------------------------------------------------ numba kernels
-@njit(fastmath=FASTMATH, cache=True, inline="always")
-def _mode_geometry(mu, D, b, rpow):
-    """Band centre ``k = floor(mu)`` and the Laplacian's values at ``k`` and ``k + 1``.
-
-    ``mu`` is clamped to ``[0, D-1]`` (the same normalised Laplacian, exactly);
-    ``rpow[i] = exp(-i / b)``. Left of ``k`` the Laplacian is ``left * r**(k-d)``,
-    right of it ``right * r**(d-k-1)``, ``Z`` summing both geometric series.
-    """
-    if mu < 0.0:
-        mu = 0.0
-    elif mu > D - 1.0:
-        mu = D - 1.0
-    k = int(math.floor(mu))
-    if k > D - 1:
-        k = D - 1
-    f = mu - k
-    el = math.exp(-f / b)
-    er = math.exp(-(1.0 - f) / b)
-    z = (el * (1.0 - rpow[k + 1]) + er * (1.0 - rpow[D - 1 - k])) / (1.0 - rpow[1])
-    return k, el / z, er / z
-
-
-@njit(fastmath=FASTMATH, cache=True, inline="always")
-def _block_entries(gt, valid, index, offsets, mu, weight, b, rpow, radius, bi, y, w0, n, c0,
-                   c1, ew, ek, eleft, eright, elo, ehi):
-    """List the modes of the valid pixels ``w0..w0+n-1`` of row ``y`` of sample ``bi``.
-
-    Kept pixels ``c0..c1-1`` (batch order) contribute their stored modes, every other
-    valid pixel the single mode ``(gt, 1)``. Entry ``e`` gets its pixel ``ew`` (0..n-1
-    in the block), band centre ``ek``, scaled Laplacian values ``eleft``/``eright``
-    at ``k``/``k+1`` (weight included) and band ``[elo, ehi]``. Returns
-    ``(number of entries, dmin, dmax)`` (``dmin > dmax`` when there is none).
-    """
-    H, W = valid.shape[1], valid.shape[2]
-    D = rpow.shape[0] - 1
-    base = (bi * H + y) * W
-    ne = 0
-    dmin = D
-    dmax = -1
-    c = c0
-    for i in range(n):
-        w = w0 + i
-        kept = c < c1 and index[c] == base + w
-        j0 = offsets[c] if kept else 0
-        j1 = offsets[c + 1] if kept else 1
-        if kept:
-            c += 1
-        if not valid[bi, y, w]:
-            continue
-        for j in range(j0, j1):
-            m = mu[j] if kept else gt[bi, y, w]
-            wt = weight[j] if kept else 1.0
-            k, lft, rgt = _mode_geometry(m, D, b, rpow)
-            ew[ne] = i
-            ek[ne] = k
-            eleft[ne] = wt * lft
-            eright[ne] = wt * rgt
-            elo[ne] = max(k - radius, 0)
-            ehi[ne] = min(k + 1 + radius, D - 1)
-            dmin = min(dmin, elo[ne])
-            dmax = max(dmax, ehi[ne])
-            ne += 1
-    return ne, dmin, dmax
-
-
-@njit(parallel=True, fastmath=FASTMATH, cache=True)
-def _adl_forward(x, lse, gt, valid, blk_ptr, block, index, offsets, mu, weight, b, radius,
-                 from_logits, fold_grad, loss, mass, e, esum):
-    """Per-pixel band cross-entropy, bands only (no dense pass over the volume).
-
-    One task per block of ``block`` pixels of an image row; the block's modes are
-    summed sweeping ``d`` outermost, so each step reads one short contiguous run of a
-    single ``(b, d, y)`` line (few cache lines, one page) for all of them.
-
-    ``x`` (B, D, H, W) logits or probabilities; ``lse`` (B, H, W) the log-sum-exp of
-    the logits over D (unused for probabilities); ``blk_ptr[t]`` the first kept pixel
-    at or after block ``t``. Writes ``loss`` and ``mass`` (the target weight inside
-    the bands, in closed form), (B, H, W) float64, zero at invalid pixels.
-
-    ``fold_grad`` (logits only): ``e`` (B, D, H, W) holds ``exp(x - max)`` and ``esum``
-    (B, H, W) its sum over D. In the same sweep ``e`` loses ``q(d) * esum / mass``
-    over the bands, so that the backward is one multiplication:
-    ``grad = e * (g * mass / esum) = g * (mass * softmax - q)``.
-    """
-    B, D, H, W = x.shape
-    rpow = np.exp(-np.arange(D + 1) / b)
-    one_m_r = 1.0 - rpow[1]
-    nblk = (W + block - 1) // block
-    for task in prange(B * H * nblk):
-        row = task // nblk
-        w0 = (task - row * nblk) * block
-        bi = row // H
-        y = row - bi * H
-        n = min(block, W - w0)
-        c0 = blk_ptr[task]
-        c1 = blk_ptr[task + 1]
-        cap = n + (offsets[c1] - offsets[c0]) - (c1 - c0)
-        ew = np.empty(cap, np.int64)
-        ek = np.empty(cap, np.int64)
-        elo = np.empty(cap, np.int64)
-        ehi = np.empty(cap, np.int64)
-        eleft = np.empty(cap)
-        eright = np.empty(cap)
-        ne, dmin, dmax = _block_entries(gt, valid, index, offsets, mu, weight, b, rpow,
-                                        radius, bi, y, w0, n, c0, c1, ew, ek, eleft, eright,
-                                        elo, ehi)
-        acc = np.zeros(n)
-        ms = np.zeros(n)
-        for j in range(ne):  # band mass: two geometric sums per mode
-            k = ek[j]
-            ms[ew[j]] += (eleft[j] * (1.0 - rpow[k - elo[j] + 1])
-                          + eright[j] * (1.0 - rpow[ehi[j] - k])) / one_m_r
-        lse_b = np.empty(n)
-        fold = np.zeros(n)
-        for i in range(n):
-            lse_b[i] = lse[bi, y, w0 + i]
-            if fold_grad and ms[i] > 0.0:
-                fold[i] = esum[bi, y, w0 + i] / ms[i]
-        for d in range(dmin, dmax + 1):
-            xr = x[bi, d, y]
-            er = e[bi, d, y] if fold_grad else xr
-            for j in range(ne):
-                if elo[j] <= d <= ehi[j]:
-                    k = ek[j]
-                    if d <= k:
-                        cw = eleft[j] * rpow[k - d]
-                    else:
-                        cw = eright[j] * rpow[d - k - 1]
-                    i = ew[j]
-                    if from_logits:
-                        acc[i] += cw * (lse_b[i] - xr[w0 + i])
-                        if fold_grad:
-                            er[w0 + i] -= cw * fold[i]
-                    else:
-                        acc[i] += cw * -math.log(xr[w0 + i] + PROB_EPS)
-        for i in range(n):
-            loss[bi, y, w0 + i] = acc[i]
-            mass[bi, y, w0 + i] = ms[i]
-
-
-@njit(parallel=True, fastmath=FASTMATH, cache=True)
-def _adl_backward(x, coef, gt, valid, blk_ptr, block, index, offsets, mu, weight, b, radius,
-                  from_logits, grad):
-    """Subtract the band part of the gradient of ``sum(coef * loss)`` from ``grad``.
-
-    Same blocks and sweep as :func:`_adl_forward`. ``coef`` (B, H, W) float64 is the
-    incoming gradient, zero at invalid pixels; ``grad`` (B, D, H, W) holds the dense
-    part on entry (``coef * mass * softmax`` for logits, zeros for probabilities)
-    and loses ``coef * q(d)`` (logits) or ``coef * q(d) / (p(d) + eps)``
-    (probabilities) over each band.
-    """
-    B, D, H, W = x.shape
-    rpow = np.exp(-np.arange(D + 1) / b)
-    nblk = (W + block - 1) // block
-    for task in prange(B * H * nblk):
-        row = task // nblk
-        w0 = (task - row * nblk) * block
-        bi = row // H
-        y = row - bi * H
-        n = min(block, W - w0)
-        c0 = blk_ptr[task]
-        c1 = blk_ptr[task + 1]
-        cap = n + (offsets[c1] - offsets[c0]) - (c1 - c0)
-        ew = np.empty(cap, np.int64)
-        ek = np.empty(cap, np.int64)
-        elo = np.empty(cap, np.int64)
-        ehi = np.empty(cap, np.int64)
-        eleft = np.empty(cap)
-        eright = np.empty(cap)
-        ne, dmin, dmax = _block_entries(gt, valid, index, offsets, mu, weight, b, rpow,
-                                        radius, bi, y, w0, n, c0, c1, ew, ek, eleft, eright,
-                                        elo, ehi)
-        for e in range(ne):
-            g = coef[bi, y, w0 + ew[e]]
-            eleft[e] *= g
-            eright[e] *= g
-        for d in range(dmin, dmax + 1):
-            gr = grad[bi, d, y]
-            xr = x[bi, d, y]
-            for e in range(ne):
-                if elo[e] <= d <= ehi[e]:
-                    k = ek[e]
-                    if d <= k:
-                        cw = eleft[e] * rpow[k - d]
-                    else:
-                        cw = eright[e] * rpow[d - k - 1]
-                    w = w0 + ew[e]
-                    if from_logits:
-                        gr[w] -= cw
-                    else:
-                        gr[w] -= cw / (xr[w] + PROB_EPS)
-
-
-@contextlib.contextmanager
-def _numba_threads_like_torch():
-    import numba
-
-    old = numba.get_num_threads()
-    numba.set_num_threads(max(1, min(torch.get_num_threads(), numba.config.NUMBA_NUM_THREADS)))
-    try:
-        yield
-    finally:
-        numba.set_num_threads(old)
-
-
-def _kernel_tables(index, offsets, mu, count, semantics, alpha, B, H, W):
-    """The kernels' numpy inputs from a batch's CPU tensors (``index is None``: no modes).
-
-    Returns ``(index, offsets, mu, weight, blk_ptr)``: int64 / float64 arrays, weights
-    by :func:`gtcompile.table.mode_weights`, ``blk_ptr[t]`` the first kept pixel at or
-    after block ``t`` of ``_BLOCK`` pixels of an image row.
-    """
-    if index is None or index.shape[0] == 0:
-        index = np.zeros(0, np.int64)
-        offsets = np.zeros(1, np.int64)
-        mu = np.zeros(0, np.float64)
-        wt = np.zeros(0, np.float64)
-    else:
-        index = np.ascontiguousarray(index.detach().numpy(), dtype=np.int64)
-        offsets = np.ascontiguousarray(offsets.detach().numpy(), dtype=np.int64)
-        mu = mu.detach().numpy().astype(np.float64)
-        wt = mode_weights(count.detach().numpy(), offsets, semantics, alpha).astype(np.float64)
-    nblk = -(-W // _BLOCK)
-    starts = (np.arange(B * H, dtype=np.int64)[:, None] * W
-              + np.arange(nblk, dtype=np.int64)[None, :] * _BLOCK).reshape(-1)
-    blk_ptr = np.searchsorted(index, np.append(starts, B * H * W)).astype(np.int64)
-    return index, offsets, mu, wt, blk_ptr
-
-
-def _valid_numpy(gt: torch.Tensor, D: int, mask) -> tuple[np.ndarray, np.ndarray]:
-    """``(gt as float64, valid)`` for CPU tensors, in numpy (no torch thread pool).
-    ``mask`` was checked by :func:`_check_mask`."""
-    g = np.ascontiguousarray(gt.detach().numpy(), dtype=np.float64)
-    valid = valid_mask(g, D)  # numpy twin of _valid_mask
-    if mask is not None:
-        valid &= mask.detach().cpu().numpy().astype(bool)
-    return g, valid
-
-
-def _band_forward(xd, gt_n, valid_n, tables, b, radius, from_logits, fold):
-    """The CPU forward shared by :class:`_ADLBandCE` (eager) and the custom op
-    ``gtcompile::adl_band_ce`` (``torch.compile``).
-
-    ``xd`` (B, D, H, W) contiguous float32/float64, no autograd. Returns
-    ``(loss, mass, e, s_n, m)``: per-pixel loss and band mass (B, H, W) float64
-    arrays; for logits ``e = exp(x - max)`` (a tensor like ``xd``; the band part of
-    the gradient folded in when ``fold``), ``s_n`` its sum over D (float64 array) and
-    ``m`` the max (tensor (B, 1, H, W)); for probabilities ``e`` and ``m`` are None.
-    """
-    B, D, H, W = xd.shape
-    index, offsets, mu, weight, blk_ptr = tables
-    e = m = None
-    if from_logits:
-        m = xd.amax(1, keepdim=True)
-        e = torch.sub(xd, m)
-        e.exp_()
-        s = e.sum(1, keepdim=True)
-        s_n = s.numpy()[:, 0].astype(np.float64)
-        lse = m.numpy()[:, 0].astype(np.float64) + np.log(s_n)
-    else:
-        lse = s_n = np.zeros((B, H, W), np.float64)
-    e_n = e.numpy() if fold else np.zeros((1, 1, 1, 1), xd.numpy().dtype)
-    loss = np.empty((B, H, W), np.float64)
-    mass = np.empty((B, H, W), np.float64)
-    with _numba_threads_like_torch():
-        _adl_forward(xd.numpy(), lse, gt_n, valid_n, blk_ptr, _BLOCK, index, offsets, mu,
-                     weight, float(b), int(radius), bool(from_logits), bool(fold), loss, mass,
-                     e_n, s_n)
-    return loss, mass, e, s_n, m
-
-
-def _band_backward_probs(xd, coef, gt_n, valid_n, tables, b, radius):
-    """Gradient of ``sum(coef * loss)`` for probabilities (``from_logits=False``)."""
-    index, offsets, mu, weight, blk_ptr = tables
-    grad = torch.zeros_like(xd)
-    with _numba_threads_like_torch():
-        _adl_backward(xd.numpy(), coef, gt_n, valid_n, blk_ptr, _BLOCK, index, offsets, mu,
-                      weight, float(b), int(radius), False, grad.numpy())
-    return grad
-
-
-class _ADLBandCE(torch.autograd.Function):
-    """Per-pixel band cross-entropy on CPU for float32/float64 ``x`` (eager mode).
-
-    Dense work uses vectorised torch ops, the bands a numba kernel. Logits: the
-    forward computes ``e = exp(x - max)`` and ``s = sum_d e`` (so ``lse = max + log s``);
-    one band sweep sums the loss and folds the band part of the gradient into ``e``
-    (see :func:`_adl_forward`); the backward is ``grad = e * (g * mass / s)``, in
-    place in ``e``, so a step allocates one dense buffer. Probabilities: no dense work
-    in the forward; the backward fills a zero gradient's bands.
-
-    Under ``torch.compile`` :func:`adl_loss` calls the custom op of
-    :mod:`gtcompile.torch._ops` instead (same kernel, same numbers).
-    """
-
-    @staticmethod
-    def forward(ctx, x, gt, valid, tables, b, radius, from_logits):
-        xd = x.detach().contiguous()
-        fold = bool(from_logits) and bool(ctx.needs_input_grad[0])
-        loss, mass, e, s_n, m = _band_forward(xd, gt, valid, tables, b, radius,
-                                              from_logits, fold)
-        ctx.save_for_backward(xd)
-        ctx.dense = [e if fold else None, s_n, m]
-        ctx.arrays = (gt, valid, tables, mass)
-        ctx.params = (float(b), int(radius), bool(from_logits))
-        return torch.from_numpy(loss).to(x.dtype)
-
-    @staticmethod
-    @torch.autograd.function.once_differentiable
-    def backward(ctx, g):
-        (xd,) = ctx.saved_tensors
-        gt, valid, tables, mass = ctx.arrays
-        b, radius, from_logits = ctx.params
-        coef = np.ascontiguousarray(g.detach().cpu().numpy() * valid, dtype=np.float64)
-        nones = (None,) * 6
-        if not from_logits:
-            return (_band_backward_probs(xd, coef, gt, valid, tables, b, radius),) + nones
-        e, s_n, m = ctx.dense
-        scale = torch.from_numpy((coef * mass / s_n)[:, None]).to(xd.dtype)
-        if e is not None:  # the forward already folded the bands into e
-            ctx.dense[0] = None
-            return (e.mul_(scale),) + nones
-        # a second backward (retain_graph=True): e was used up, rebuild it
-        grad = torch.sub(xd, m)
-        grad.exp_()
-        grad.mul_(scale)
-        index, offsets, mu, weight, blk_ptr = tables
-        with _numba_threads_like_torch():
-            _adl_backward(xd.numpy(), coef, gt, valid, blk_ptr, _BLOCK, index, offsets, mu,
-                          weight, b, radius, True, grad.numpy())
-        return (grad,) + nones
 
 
 def _batch_tensors(modes):
@@ -600,7 +110,7 @@ def _adl_cpu(x, gt, modes, mask, alpha, b, radius, from_logits, reduction):
         total = per.sum()
         if reduction == "sum":
             return total
-        return total / _valid_mask(gt, D, mask).sum().clamp(min=1)
+        return total / valid_mask_torch(gt, D, mask).sum().clamp(min=1)
     gt_n, valid_n = _valid_numpy(gt, D, mask)
     tables = _kernel_tables(*_batch_tensors(modes), semantics, alpha, B, H, W)
     per = _ADLBandCE.apply(x, gt_n, valid_n, tables, b, radius, from_logits)
@@ -608,62 +118,6 @@ def _adl_cpu(x, gt, modes, mask, alpha, b, radius, from_logits, reduction):
         return per
     total = per.sum()
     return total if reduction == "sum" else total / max(int(valid_n.sum()), 1)
-
-
-# --------------------------------------------------------------- torch path
-def _per_pixel_torch(x, gt, valid, modes, weight, b, radius, from_logits):
-    """Same numbers as the numba kernel with plain torch ops (autograd backward).
-
-    Eager: one entry per valid non-kept pixel (its own ground truth, found with
-    ``nonzero``) plus one per stored mode (weight 0 where its pixel is invalid).
-    While compiling every shape must follow the inputs' shapes (``nonzero`` is a
-    graph break), so every pixel gets an entry, of weight 0 unless it is valid and
-    not kept: the same sums, with band work for invalid pixels too (about 2x slower
-    than compacting on a KITTI-like map with 30% valid pixels, the same when dense).
-    """
-    B, D, H, W = x.shape
-    dev, ct = x.device, x.dtype
-    N = B * H * W
-    vflat = valid.reshape(-1)
-    zero = torch.zeros((), dtype=ct, device=dev)
-    plain = vflat
-    if modes is not None:
-        kept = torch.zeros(N, dtype=torch.bool, device=dev).index_fill(0, modes.index, True)
-        plain = vflat & ~kept
-    if torch.compiler.is_compiling():
-        pix = torch.arange(N, device=dev)
-        mu = torch.where(plain, gt.reshape(-1).to(ct), zero)
-        wt = plain.to(ct)
-    else:
-        pix = torch.nonzero(plain).squeeze(1)
-        mu = gt.reshape(-1)[pix].to(ct)
-        wt = torch.ones_like(mu)
-    if modes is not None:
-        mpix = modes.index[modes.mode_pixel]
-        keep = vflat[mpix]
-        pix = torch.cat([pix, mpix])
-        mu = torch.cat([mu, torch.where(keep, modes.mu.to(ct), zero)])
-        wt = torch.cat([wt, torch.where(keep, weight.to(ct), zero)])
-    mu = mu.clamp(0.0, D - 1.0)
-    k = torch.floor(mu).clamp(max=D - 1)
-    f = mu - k
-    el, er = torch.exp(-f / b), torch.exp(-(1.0 - f) / b)
-    one_m_r = -math.expm1(-1.0 / b)
-    z = (el * -torch.expm1(-(k + 1.0) / b) + er * -torch.expm1(-(D - 1.0 - k) / b)) / one_m_r
-    j = torch.arange(-radius, radius + 2, device=dev, dtype=ct)
-    d = k[:, None] + j[None, :]  # (E, 2R+2)
-    use = (d >= 0) & (d <= D - 1) & (wt > 0)[:, None]
-    q = wt[:, None] * torch.exp(-(d - mu[:, None]).abs() / b) / z[:, None]
-    dc = d.clamp(0, D - 1).to(torch.int64)
-    bidx, hw = pix // (H * W), pix % (H * W)
-    flat = (bidx * (D * H * W) + hw)[:, None] + dc * (H * W)
-    if from_logits:
-        vals = F.log_softmax(x, dim=1).reshape(-1)[flat]
-    else:
-        vals = torch.log(x.reshape(-1)[flat] + PROB_EPS)
-    per = -torch.where(use, q * vals, zero).sum(1)
-    out = torch.zeros(N, dtype=ct, device=dev).index_add(0, pix, per)
-    return out.reshape(B, H, W)
 
 
 # ---------------------------------------------------------------- the loss
@@ -769,7 +223,7 @@ def adl_loss(x: torch.Tensor, gt: torch.Tensor, modes: ModeBatch | None = None, 
         if x.device.type != "cpu":
             raise ValueError(f"implementation='numba' needs CPU tensors, x is on {x.device}")
         return _adl_cpu(xc, gt, modes, mask, alpha, b, radius, bool(from_logits), reduction)
-    valid = _valid_mask(gt, D, mask)
+    valid = valid_mask_torch(gt, D, mask)
     weight = None if modes is None else modes.weights(alpha)
     per = _per_pixel_torch(xc, gt, valid, modes, weight, b, radius, bool(from_logits))
     return _reduce(per, valid, reduction)
@@ -846,7 +300,7 @@ def smooth_l1_soft_argmax(x: torch.Tensor, gt: torch.Tensor, *, mask=None,
     from gtcompile.torch.estimators import soft_argmax
 
     gt = gt.to(x.device)
-    valid = _valid_mask(gt, D, mask)
+    valid = valid_mask_torch(gt, D, mask)
     p = torch.softmax(x, dim=1) if from_logits else x
     pred = soft_argmax(p)
     target = torch.where(valid, gt.to(pred.dtype), pred.detach())
@@ -912,7 +366,7 @@ def smooth_l1_disparity(pred: torch.Tensor, gt: torch.Tensor, modes: ModeBatch |
     if max_disp is not None and not (isinstance(max_disp, int) and max_disp >= 1):
         raise ValueError(f"max_disp must be a positive int or None, got {max_disp!r}")
     gt = gt.to(p.device)
-    valid = _valid_mask(gt, max_disp, mask)
+    valid = valid_mask_torch(gt, max_disp, mask)
     # invalid pixels compare the prediction with itself: no NaN from gt reaches the graph
     target = torch.where(valid, gt.to(p.dtype), p.detach())
     per = F.smooth_l1_loss(p, target, beta=beta, reduction="none")
@@ -988,6 +442,3 @@ def multi_head_loss(outputs: Sequence[torch.Tensor], gt: torch.Tensor,
         total = wgt * term if total is None else total + wgt * term
     return total
 
-
-# the custom ops wrap the kernels above, so they are registered once those exist
-from gtcompile.torch import _ops  # noqa: E402
