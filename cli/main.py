@@ -316,7 +316,7 @@ def _store_count(store) -> int | None:
 def _looks_like(root, dataset) -> str | None:
     """The layout ``root`` is detected as, when that is not ``dataset``."""
     try:
-        from gtcompile.build import detect_dataset
+        from gtcompile.datasets import detect_dataset
 
         found = detect_dataset(root)
     except Exception:  # noqa: BLE001 - no unambiguous layout: no hint
@@ -596,7 +596,7 @@ def export(store, out, sources, fmt, overwrite, as_json, quiet):
 @_domain_errors
 def info(store, as_json):
     """Parameters, counts, sizes, provenance summary and failures of STORE."""
-    from gtcompile.report import format_info, store_info
+    from gtcompile.inspect import format_info, store_info
 
     data = store_info(store)
     if as_json:
@@ -623,7 +623,7 @@ def verify(store, sources, recluster, as_json):
     source's size/mtime (then content hash) is compared with its provenance and a
     few samples are re-clustered. The store is opened read-only.
     """
-    from gtcompile.report import format_verify, verify_store
+    from gtcompile.inspect import format_verify, verify_store
 
     rep = verify_store(store, sources=sources, recluster=recluster)
     if not as_json:
@@ -642,7 +642,7 @@ def verify(store, sources, recluster, as_json):
 @_domain_errors
 def stats(store, as_json):
     """Share of valid pixels with 1, 2, >=3 modes, overall and per subset/split/view."""
-    from gtcompile.report import format_stats, mode_stats
+    from gtcompile.inspect import format_stats, mode_stats
 
     data = mode_stats(store)
     if as_json:
@@ -674,7 +674,7 @@ def show(store, key, output, first, pixels, alpha, scale, as_json):
     legend. Each --pixel adds a plot of sum_k w_k softmax_d(-|d - mu_k| / b) over
     d = 0..D-1 (D = the store's max_disp, or 192).
     """
-    from gtcompile.report import render_show
+    from gtcompile.inspect import render_show
 
     if first == (key is not None):
         raise click.UsageError("give either KEY or --first")
@@ -721,7 +721,7 @@ def sample(directory, seed, as_json):
 @_domain_errors
 def modes(disp, window, eps, min_pts, max_disp, semantics, pixels, alpha, as_json):
     """Cluster one disparity file DISP (PFM, 16-bit PNG or .npy) and summarise it."""
-    from gtcompile.report import format_modes, modes_summary
+    from gtcompile.inspect import format_modes, modes_summary
 
     data = modes_summary(disp, window=window, eps=eps, min_pts=min_pts, max_disp=max_disp,
                          semantics=semantics, pixels=pixels, alpha=alpha)

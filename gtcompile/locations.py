@@ -1,7 +1,7 @@
 """Locations: whether a path is an fsspec URL, which protocols are local, and which
 store backend a store's name selects.
 
-The one home of these rules for the dataset side (:mod:`gtcompile._fs`), the store
+The one home of these rules for the dataset side (:mod:`gtcompile.datasets`), the store
 (:mod:`gtcompile.store`) and the build. Light on purpose: it imports neither fsspec
 nor a store backend.
 """

@@ -28,7 +28,9 @@ from gtcompile.table import ModeTable
 __all__ = ["mixture_np", "laplacian_np", "target_distribution_np", "check_num_disp"]
 
 
-def _check_b(b: float) -> float:
+def check_b(b: float) -> float:
+    """``b`` as a float, else a ValueError; the one check of the Laplacian scale for
+    the numpy and the torch targets."""
     b = float(b)
     if not (np.isfinite(b) and b > 0):
         raise ValueError(f"b must be a finite number > 0, got {b!r}")
@@ -93,7 +95,7 @@ def laplacian_np(mu, num_disp: int, *, b: float = 0.8) -> np.ndarray:
     float64 array (..., D)
         ``softmax_d(-|d - mu| / b)``.
     """
-    b = _check_b(b)
+    b = check_b(b)
     D = check_num_disp(num_disp)
     mu = np.asarray(mu, dtype=np.float64)[..., None]
     return mixture_np(mu, np.ones_like(mu), D, b=b)  # one mode of weight 1 each
@@ -159,7 +161,7 @@ def target_distribution_np(gt, tables: ModeTable | Sequence[ModeTable] | None = 
     ((16, 2, 3), 1.0)
     """
     D = check_num_disp(max_disp)
-    b = _check_b(b)
+    b = check_b(b)
     g = np.asarray(gt, dtype=np.float64)
     m = None if mask is None else np.asarray(mask, dtype=bool)
     if m is not None and m.shape != g.shape:

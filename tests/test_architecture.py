@@ -103,6 +103,7 @@ def test_the_store_format_string_is_written_once():
     ("LocalFiles", "gtcompile.store._files"),
     ("FsspecFiles", "gtcompile.store._remote"),
     ("check_num_disp", "gtcompile.targets"),
+    ("check_b", "gtcompile.targets"),
     ("target_distribution", "gtcompile.torch.targets"),
     ("laplacian_torch", "gtcompile.torch.targets"),
     ("valid_mask_torch", "gtcompile.torch.targets"),

@@ -124,12 +124,12 @@ def test_a_bug_still_prints_json_and_its_traceback(monkeypatch, tmp_path, trees)
     sf, _ = trees
     store = tmp_path / "s.zarr"
     assert run("build", sf.root, "-o", store, "-q", "--workers", 1).exit_code == 0
-    import gtcompile.report
+    import gtcompile.inspect
 
     def broken(path):
         raise RuntimeError("simulated bug")
 
-    monkeypatch.setattr(gtcompile.report, "store_info", broken)
+    monkeypatch.setattr(gtcompile.inspect, "store_info", broken)
     r = run("info", store, "--json")
     assert r.exit_code == 1
     d = one_object(r.stdout)

@@ -7,6 +7,7 @@ import math
 
 import torch
 
+from gtcompile.targets import check_b as _check_b  # noqa: F401  (the one check of b)
 from gtcompile.torch.batch import ModeBatch
 
 #: Band half-width in units of ``b``: the weight a band leaves out is < exp(-BAND_NATS).
@@ -24,13 +25,6 @@ def band_radius(b: float) -> int:
 # ----------------------------------------------------------------- validation
 def _shape(t) -> tuple:
     return tuple(t.shape)
-
-
-def _check_b(b) -> float:
-    b = float(b)
-    if not (math.isfinite(b) and b > 0):
-        raise ValueError(f"b must be a finite number > 0, got {b!r}")
-    return b
 
 
 def _check_gt(gt, B, H, W, who: str = "gt") -> None:
