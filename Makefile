@@ -91,12 +91,16 @@ MUTATION_SKIP_LOSS := tests/test_table.py tests/test_estimators.py tests/test_es
                       tests/test_torch_loss.py::test_function_equals_module_and_repeated_backward \
                       tests/test_torch_loss.py::test_loss_on_motorcycle_tables \
                       tests/test_targets.py::test_numpy_twin_equals_torch_target
-# loss.py's torch path: the functions a non-CPU device runs, their checks, the dense
-# target and the baselines (docs/testing.md says why each is in or out)
-LOSS_TORCH_PATH := band_radius _shape _check_b _check_gt _check_modes _check_x _check_mask \
-                   _valid_mask _reduce _laplacians target_distribution _per_pixel_torch adl_loss \
-                   unimodal_laplacian_ce smooth_l1_soft_argmax smooth_l1_disparity multi_head_loss
-LOSS_MUTANTS := $(foreach f,$(LOSS_TORCH_PATH),"gtcompile.torch.loss.x_$(f)__mutmut_*") \
+# loss.py's torch path (since #13 split over torch/_common.py, torch/targets.py,
+# torch/_band.py and torch/loss.py): the functions a non-CPU device runs, their checks,
+# the dense target and the baselines (docs/testing.md says why each is in or out)
+LOSS_MUTANTS := $(foreach f,band_radius _shape _check_gt _check_modes _check_x _check_mask _reduce,\
+                  "gtcompile.torch._common.x_$(f)__mutmut_*") \
+                $(foreach f,valid_mask_torch laplacian_torch target_distribution,\
+                  "gtcompile.torch.targets.x_$(f)__mutmut_*") \
+                "gtcompile.torch._band.x__per_pixel_torch__mutmut_*" \
+                $(foreach f,adl_loss unimodal_laplacian_ce smooth_l1_soft_argmax smooth_l1_disparity \
+                  multi_head_loss,"gtcompile.torch.loss.x_$(f)__mutmut_*") \
                 "gtcompile.torch.loss.x?ADLLoss?*"
 .PHONY: mutation
 mutation: $(STAMP)
