@@ -18,6 +18,7 @@ less than one, and so may its target.
 """
 from __future__ import annotations
 
+import math
 from typing import Sequence
 
 import numpy as np
@@ -32,7 +33,7 @@ def check_b(b: float) -> float:
     """``b`` as a float, else a ValueError; the one check of the Laplacian scale for
     the numpy and the torch targets."""
     b = float(b)
-    if not (np.isfinite(b) and b > 0):
+    if not (math.isfinite(b) and b > 0):  # math, not numpy: torch.compile traces this
         raise ValueError(f"b must be a finite number > 0, got {b!r}")
     return b
 
