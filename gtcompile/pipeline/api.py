@@ -7,8 +7,7 @@ from typing import Callable, Sequence
 
 from gtcompile.errors import BuildError
 from gtcompile.pipeline.local import run_local
-from gtcompile.pipeline.options import (BuildOptions, Callbacks, CommitOptions, Execution,
-                                        Selection, StoreOptions, TableOptions)
+from gtcompile.pipeline.options import BuildOptions
 from gtcompile.pipeline.summary import BuildSummary
 from gtcompile.progress import ProgressEvent
 
@@ -94,18 +93,13 @@ def build(root, store, *, dataset: str | None = None, window=(1, 9), eps: float 
     DatasetLayoutError
         ``root`` is missing or does not match ``dataset``.
     """
-    return run_build(BuildOptions(
-        root, store,
-        selection=Selection(dataset=dataset, split=split, views=views, kitti_gt=kitti_gt,
-                            list_file=list_file, column=column, pattern=pattern),
-        table=TableOptions(window=window, eps=eps, min_pts=min_pts, max_disp=max_disp,
-                           semantics=semantics),
-        output=StoreOptions(format=format, overwrite=overwrite, prune=prune, dry_run=dry_run),
-        commit=CommitOptions(keep_going=keep_going, flush_interval=flush_interval,
-                             flush_every=flush_every),
-        execution=Execution(executor=executor, workers=workers, scheduler=scheduler,
-                            batch_size=batch_size),
-        callbacks=Callbacks(progress=progress, warn=warn, notify=notify)))
+    return run_build(BuildOptions.from_keywords(
+        root, store, dataset=dataset, window=window, eps=eps, min_pts=min_pts,
+        max_disp=max_disp, semantics=semantics, split=split, views=views, kitti_gt=kitti_gt,
+        list_file=list_file, column=column, pattern=pattern, format=format, workers=workers,
+        keep_going=keep_going, prune=prune, overwrite=overwrite, dry_run=dry_run,
+        progress=progress, warn=warn, flush_interval=flush_interval, flush_every=flush_every,
+        executor=executor, scheduler=scheduler, batch_size=batch_size, notify=notify))
 
 
 def run_build(options: BuildOptions) -> BuildSummary:

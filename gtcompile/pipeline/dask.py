@@ -48,8 +48,7 @@ from typing import Callable, Sequence
 
 from gtcompile.errors import BuildError
 from gtcompile.pipeline.commit import Committer, _store_oserror
-from gtcompile.pipeline.options import (EXECUTORS, BuildOptions, Callbacks, CommitOptions,
-                                        Execution, Selection, StoreOptions, TableOptions,
+from gtcompile.pipeline.options import (EXECUTORS, BuildOptions, CommitOptions,
                                         default_workers)
 from gtcompile.pipeline.run import drive
 from gtcompile.pipeline.sample import process_sample
@@ -400,18 +399,13 @@ def build_dask(root, store, *, scheduler=None, batch_size: int | None = None,
         repeatedly, or the store cannot be written from the workers). Everything
         committed before stays committed; rerun to resume.
     """
-    return run_dask(BuildOptions(
-        root, store,
-        selection=Selection(dataset=dataset, split=split, views=views, kitti_gt=kitti_gt,
-                            list_file=list_file, column=column, pattern=pattern),
-        table=TableOptions(window=window, eps=eps, min_pts=min_pts, max_disp=max_disp,
-                           semantics=semantics),
-        output=StoreOptions(format=format, overwrite=overwrite, prune=prune, dry_run=dry_run),
-        commit=CommitOptions(keep_going=keep_going, flush_interval=flush_interval,
-                             flush_every=flush_every),
-        execution=Execution(executor="dask", workers=workers, scheduler=scheduler,
-                            batch_size=batch_size),
-        callbacks=Callbacks(progress=progress, warn=warn, notify=notify)))
+    return run_dask(BuildOptions.from_keywords(
+        root, store, dataset=dataset, window=window, eps=eps, min_pts=min_pts,
+        max_disp=max_disp, semantics=semantics, split=split, views=views, kitti_gt=kitti_gt,
+        list_file=list_file, column=column, pattern=pattern, format=format, workers=workers,
+        keep_going=keep_going, prune=prune, overwrite=overwrite, dry_run=dry_run,
+        progress=progress, warn=warn, flush_interval=flush_interval, flush_every=flush_every,
+        executor="dask", scheduler=scheduler, batch_size=batch_size, notify=notify))
 
 
 def run_dask(opts: BuildOptions) -> BuildSummary:

@@ -135,6 +135,29 @@ class BuildOptions:
     execution: Execution = Execution()
     callbacks: Callbacks = Callbacks()
 
+    @classmethod
+    def from_keywords(cls, root, store, *, dataset, window, eps, min_pts, max_disp,
+                      semantics, split, views, kitti_gt, list_file, column, pattern, format,
+                      workers, keep_going, prune, overwrite, dry_run, progress, warn,
+                      flush_interval, flush_every, executor, scheduler, batch_size,
+                      notify) -> "BuildOptions":
+        """The groups of the flat keywords that :func:`gtcompile.build` and
+        :func:`gtcompile.distributed.build_dask` take (one mapping for both)."""
+        return cls(
+            root, store,
+            selection=Selection(dataset=dataset, split=split, views=views,
+                                kitti_gt=kitti_gt, list_file=list_file, column=column,
+                                pattern=pattern),
+            table=TableOptions(window=window, eps=eps, min_pts=min_pts, max_disp=max_disp,
+                               semantics=semantics),
+            output=StoreOptions(format=format, overwrite=overwrite, prune=prune,
+                                dry_run=dry_run),
+            commit=CommitOptions(keep_going=keep_going, flush_interval=flush_interval,
+                                 flush_every=flush_every),
+            execution=Execution(executor=executor, workers=workers, scheduler=scheduler,
+                                batch_size=batch_size),
+            callbacks=Callbacks(progress=progress, warn=warn, notify=notify))
+
 
 def build_params(window, eps, min_pts, max_disp, semantics) -> TableParams:
     """The :class:`TableParams` of a build's options (``window`` may be ``"MxN"``);
