@@ -22,7 +22,8 @@ import os
 from typing import Callable
 
 __all__ = ["FASTMATH", "configure", "COMPILING_MESSAGE", "KernelSet", "is_cached",
-           "kernels_cold", "ensure_kernels", "machine_lock", "start_helper"]
+           "kernels_cold", "ensure_kernels", "machine_lock", "start_helper", "helper_slots",
+           "idle_cores"]
 
 FASTMATH = {"contract", "arcp", "afn"}  # never nnan/ninf: they would delete isnan guards
 
@@ -60,7 +61,9 @@ class KernelSet:
     None when nothing is left for one; ``compile_here()``: what this process compiles
     while the helper runs (independent of the helper's part); ``exercise()``: calls
     the whole set on tiny inputs with exactly the argument types real calls use, so
-    it compiles the remaining kernels, loading what the helper cached.
+    it compiles the remaining kernels, loading what the helper cached;
+    ``helper_kernels()``: the kernels the helper code compiles, whose cache entries
+    mean its part is done (a helper may go on to another set's part meanwhile).
     """
 
     key: tuple
@@ -68,6 +71,38 @@ class KernelSet:
     exercise: Callable[[], None]
     helper_code: Callable[[], "str | None"] = lambda: None
     compile_here: Callable[[], None] = lambda: None
+    helper_kernels: Callable[[], list] = lambda: []
+
+
+def _start_helpers(codes: list) -> dict:
+    """Start helper processes for the non-empty ``codes`` (one per set), as many as
+    :func:`helper_slots` allows; where there are fewer slots than codes, one process
+    runs several codes one after the other, in order. Returns {set index: process}."""
+    want = [i for i, c in enumerate(codes) if c]
+    if not want:
+        return {}
+    n = min(helper_slots(), len(want))
+    helped = {}
+    for j in range(n):
+        group = want[j::n]
+        h = start_helper("\n".join(codes[i] for i in group), check=False)
+        if h is not None:
+            helped.update((i, h) for i in group)
+    return helped
+
+
+def _wait_for_part(s: "KernelSet", h, poll: float = 0.02) -> None:
+    """Wait until the helper ``h`` cached its part of ``s`` (every kernel of
+    ``s.helper_kernels()``; the whole process where it names none), or ended (what
+    it did not cache, the exercise compiles here)."""
+    import time
+
+    kernels = s.helper_kernels()
+    if not kernels:
+        h.wait()
+        return
+    while h.poll() is None and not all(is_cached(k) for k in kernels):
+        time.sleep(poll)
 
 
 def is_cached(dispatcher) -> bool:
@@ -120,40 +155,83 @@ def machine_lock(path: str | None):
 
 
 #: ``GTCOMPILE_COMPILE_HELPERS``: ``auto`` (default) starts helper processes only
-#: where a core is idle, ``1`` wherever there are two cores, ``0`` never.
+#: on cores that are idle right now, ``1`` on every core but this process's, ``0``
+#: never.
 HELPERS_ENV = "GTCOMPILE_COMPILE_HELPERS"
 
 
-def helpers_help() -> bool:
-    """Whether a compile helper process can shorten a first run here: two cores or
-    more, and (``auto``) at least one of them idle over the last minute (load average
-    <= cores - 1). On a busy machine a helper only adds its own start-up (~1 s CPU:
-    numpy, numba and gtcompile imported again) to what every process waits for."""
+def _cores() -> int:
+    try:
+        return len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        return os.cpu_count() or 1
+
+
+def _cpu_times():
+    """(idle, total) clock ticks of all CPUs from ``/proc/stat``, or None."""
+    try:
+        with open("/proc/stat", "rb") as f:
+            fields = [int(v) for v in f.readline().split()[1:9]]
+    except (OSError, ValueError):
+        return None
+    if len(fields) < 5:
+        return None
+    return fields[3] + fields[4], sum(fields)  # idle + iowait; user .. steal
+
+
+def idle_cores(window: float = 0.1) -> float:
+    """Cores idle over the next ``window`` seconds (this process sleeps meanwhile):
+    from ``/proc/stat`` where there is one, else the cores less the 1-minute load
+    average. Measured, not averaged over a minute: the load average lags the
+    machine by minutes and counts tasks waiting on the disk, so right after other
+    work, or on a VM whose kernel threads sleep uninterruptibly, it reads as busy a
+    machine whose cores are free."""
+    import time
+
+    cores = _cores()
+    a = _cpu_times()
+    if a is not None:
+        time.sleep(window)
+        b = _cpu_times()
+        if b is not None and b[1] > a[1]:
+            return cores * (b[0] - a[0]) / (b[1] - a[1])
+    try:
+        return max(0.0, cores - os.getloadavg()[0])
+    except (AttributeError, OSError):
+        return float(cores)
+
+
+def helper_slots() -> int:
+    """How many compile helper processes can shorten a first run here: one per core
+    beside this process's, and (``auto``) only as many as there are idle cores
+    beside the one this process compiles on. On a busy core a helper only adds its
+    own start-up (~1 s CPU: numpy, numba and gtcompile imported again) to what
+    every process waits for."""
     mode = os.environ.get(HELPERS_ENV, "auto").strip().lower()
     if mode in ("0", "no", "false", "off"):
-        return False
-    try:
-        cores = len(os.sched_getaffinity(0))
-    except (AttributeError, OSError):
-        cores = os.cpu_count() or 1
+        return 0
+    cores = _cores()
     if cores < 2:
-        return False
+        return 0
     if mode in ("1", "yes", "true", "on"):
-        return True
-    try:
-        return os.getloadavg()[0] <= cores - 1
-    except (AttributeError, OSError):
-        return True
+        return cores - 1
+    return max(0, min(cores - 1, int(idle_cores() + 0.25) - 1))
 
 
-def start_helper(code: str | None):
+def helpers_help() -> bool:
+    """Whether one compile helper process can shorten a first run here
+    (:func:`helper_slots` > 0)."""
+    return helper_slots() > 0
+
+
+def start_helper(code: str | None, *, check: bool = True):
     """A second process running ``python -c code`` (its output discarded), or None
-    for no code, where :func:`helpers_help` says no, or where no process can be
-    started."""
+    for no code, where :func:`helpers_help` says no (``check``), or where no process
+    can be started."""
     import subprocess
     import sys
 
-    if not code or not helpers_help():
+    if not code or (check and not helpers_help()):
         return None
     try:
         return subprocess.Popen([sys.executable, "-c", code], stdin=subprocess.DEVNULL,
@@ -175,10 +253,14 @@ def ensure_kernels(*sets: KernelSet, notify=None) -> bool:
     compiled (or waited for) kernels.
 
     Checking costs a stat and a small unpickle per kernel; after the first check in a
-    process it is a set look-up. Each cold set's helper process (if it has one)
-    starts at once; this process compiles every set's ``compile_here`` part, then
-    exercises the sets in order, each after its own helper finished, so the later
-    helpers keep compiling meanwhile.
+    process it is a set look-up. The cold sets' helper codes run in as many helper
+    processes as :func:`helper_slots` allows (one process runs several codes in
+    turn where slots are fewer); this process first compiles the sets without a
+    helper whole and the ``compile_here`` part of the others, then exercises those
+    in order, each as soon as its helper part is cached. On a 2-core machine a
+    build's one helper compiles the clustering's row pass and then the encoder
+    while this process compiles the clustering's biggest kernel and then the row
+    driver: no third process competes for the two cores.
     """
     global _busy
     todo = [s for s in sets if s.key not in _ready]
@@ -201,17 +283,21 @@ def ensure_kernels(*sets: KernelSet, notify=None) -> bool:
         with machine_lock(_lock_path(cold)):
             # another process may have compiled them while this one waited
             cold = [s for s in cold if kernels_cold(s)]
-            helpers = [start_helper(s.helper_code()) for s in cold]
+            codes = [s.helper_code() for s in cold]
+            helped = _start_helpers(codes)
             try:
-                for s in cold:
-                    s.compile_here()
-                for s, h in zip(cold, helpers):
-                    if h is not None:
-                        h.wait()  # its part is in the cache (or it died: compiled here)
-                    s.exercise()
+                for i, s in enumerate(cold):
+                    if i in helped:
+                        s.compile_here()
+                    else:  # no helper: all of it here, while the helpers run
+                        s.exercise()
+                for i, s in enumerate(cold):
+                    if i in helped:
+                        _wait_for_part(s, helped[i])
+                        s.exercise()
             finally:  # an error or an interrupt here leaves no helper behind
-                for h in helpers:
-                    if h is not None and h.poll() is None:
+                for h in set(helped.values()):
+                    if h.poll() is None:
                         h.kill()
                         h.wait()
     finally:

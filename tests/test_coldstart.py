@@ -130,9 +130,10 @@ def test_processes_of_one_machine_compile_once(tmp_path):
 
 @pytest.mark.skipif(len(os.sched_getaffinity(0)) < 2, reason="the helper needs 2 cores")
 def test_first_window_modes_compiles_in_two_processes(tmp_path):
-    """A first window_modes on an empty cache leaves _span_modes to a helper process
-    (this one never compiles it, only loads it) and returns the same table as a
-    call on the warm cache; the 1-row path then holds one specialisation each."""
+    """A first window_modes on an empty cache leaves _row_spans and _compact to a
+    helper process (this one never compiles them, only loads them) while it compiles
+    _span_modes and then the row driver, and returns the same table as a call on the
+    warm cache; the 1-row path then holds one specialisation each."""
     code = textwrap.dedent("""
         import numpy as np
         from numba.core import event
@@ -162,7 +163,8 @@ def test_first_window_modes_compiles_in_two_processes(tmp_path):
         runs.append(out.stdout.split())
     import numpy as np
 
-    assert "_rows_1d" in runs[0] and "_span_modes" not in runs[0]
+    assert {"_rows_1d", "_span_modes"} <= set(runs[0])
+    assert not {"_row_spans", "_compact"} & set(runs[0])
     assert runs[1] == []  # warm: nothing compiled
     assert np.array_equal(np.load(tmp_path / "0.npy"), np.load(tmp_path / "1.npy"))
     for k, paths in _cache_files(tmp_path / "cache").items():
@@ -194,17 +196,72 @@ def test_helper_processes_only_where_a_core_is_idle(monkeypatch):
     from gtcompile import jit
 
     monkeypatch.setattr(jit.os, "sched_getaffinity", lambda _pid: {0, 1}, raising=False)
-    monkeypatch.setattr(jit.os, "getloadavg", lambda: (0.4, 0.4, 0.4))
     monkeypatch.delenv(jit.HELPERS_ENV, raising=False)
-    assert jit.helpers_help()
-    monkeypatch.setattr(jit.os, "getloadavg", lambda: (3.5, 3.0, 2.0))
-    assert not jit.helpers_help()  # both cores busy: a helper only adds its start-up
-    monkeypatch.setenv(jit.HELPERS_ENV, "1")
-    assert jit.helpers_help()
-    monkeypatch.setenv(jit.HELPERS_ENV, "0")
-    monkeypatch.setattr(jit.os, "getloadavg", lambda: (0.0, 0.0, 0.0))
+    monkeypatch.setattr(jit, "idle_cores", lambda: 1.9)
+    assert jit.helper_slots() == 1 and jit.helpers_help()
+    monkeypatch.setattr(jit, "idle_cores", lambda: 1.1)
+    assert jit.helper_slots() == 0  # one core busy elsewhere: this process takes the other
     assert not jit.helpers_help()
+    monkeypatch.setenv(jit.HELPERS_ENV, "1")
+    assert jit.helper_slots() == 1
+    monkeypatch.setenv(jit.HELPERS_ENV, "0")
+    monkeypatch.setattr(jit, "idle_cores", lambda: 2.0)
+    assert jit.helper_slots() == 0
     assert jit.start_helper("print(1)") is None
     monkeypatch.setenv(jit.HELPERS_ENV, "1")
     monkeypatch.setattr(jit.os, "sched_getaffinity", lambda _pid: {0}, raising=False)
-    assert not jit.helpers_help()  # one core: never
+    assert jit.helper_slots() == 0  # one core: never
+    monkeypatch.delenv(jit.HELPERS_ENV)
+    monkeypatch.setattr(jit.os, "sched_getaffinity", lambda _pid: set(range(8)), raising=False)
+    monkeypatch.setattr(jit, "idle_cores", lambda: 3.8)
+    assert jit.helper_slots() == 3  # never more than the idle cores beside this one
+
+
+def test_idle_cores_are_measured_not_the_load_average(monkeypatch):
+    """Idle cores come from two readings of /proc/stat's CPU ticks (idle + iowait over
+    all ticks, times the cores); where there is no /proc/stat, the load average."""
+    from gtcompile import jit
+
+    monkeypatch.setattr(jit.os, "sched_getaffinity", lambda _pid: {0, 1}, raising=False)
+    readings = iter([(1000, 5000), (1150, 5200)])
+    monkeypatch.setattr(jit, "_cpu_times", lambda: next(readings))
+    monkeypatch.setattr(jit.os, "getloadavg", lambda: (2.0, 2.0, 2.0))  # not used
+    assert jit.idle_cores(window=0) == pytest.approx(2 * 150 / 200)
+    monkeypatch.setattr(jit, "_cpu_times", lambda: None)
+    assert jit.idle_cores(window=0) == 0.0
+    monkeypatch.setattr(jit.os, "getloadavg", lambda: (0.5, 1.0, 1.0))
+    assert jit.idle_cores(window=0) == pytest.approx(1.5)
+
+
+@pytest.mark.skipif(not os.path.exists("/proc/stat"), reason="Linux /proc/stat")
+def test_cpu_times_read_proc_stat():
+    from gtcompile import jit
+
+    idle, total = jit._cpu_times()
+    assert 0 <= idle <= total and total > 0
+
+
+def test_helper_codes_share_the_slots(monkeypatch):
+    """Fewer idle cores than sets with helper code: one helper process runs several
+    codes in turn (in the sets' order); none start without a slot."""
+    from gtcompile import jit
+
+    started = []
+
+    def fake_start(code, check=True):
+        started.append(code)
+        return object()
+
+    monkeypatch.setattr(jit, "start_helper", fake_start)
+    monkeypatch.setattr(jit, "helper_slots", lambda: 1)
+    got = jit._start_helpers(["a", None, "b"])
+    assert started == ["a\nb"] and set(got) == {0, 2} and got[0] is got[2]
+    started.clear()
+    monkeypatch.setattr(jit, "helper_slots", lambda: 2)
+    got = jit._start_helpers(["a", None, "b"])
+    assert started == ["a", "b"] and got[0] is not got[2]
+    started.clear()
+    monkeypatch.setattr(jit, "helper_slots", lambda: 0)
+    assert jit._start_helpers(["a", "b"]) == {} and started == []
+    monkeypatch.setattr(jit, "helper_slots", lambda: 3)
+    assert jit._start_helpers([None, None]) == {} and started == []

@@ -78,7 +78,7 @@ def _fetch_add(typingctx, arr, i, v):
     return sig, codegen
 
 
-@njit(cache=True, nogil=True, error_model="numpy", inline="always")
+@njit(cache=True, nogil=True, no_cfunc_wrapper=True, error_model="numpy", inline="always")
 def _insertion_argsort(vals, order, n):
     """Set ``order[:n]`` to the indices 0..n-1 sorted by ``vals`` (stable: ties keep
     their original order)."""
@@ -94,7 +94,7 @@ def _insertion_argsort(vals, order, n):
         order[j] = oi
 
 
-@njit(cache=True, nogil=True, error_model="numpy")
+@njit(cache=True, nogil=True, no_cfunc_wrapper=True, error_model="numpy")
 def _cluster_window(vals, nv, ci, eps, min_pts, order, comp, core, cfirst, csize,
                     csum, out_mu, out_cnt, out_at):
     """Cluster ``vals[:nv]`` (row-major window order, centre at ``ci``).
@@ -189,7 +189,7 @@ def _cluster_window(vals, nv, ci, eps, min_pts, order, comp, core, cfirst, csize
     return K
 
 
-@njit(cache=True, nogil=True, error_model="numpy", inline="always")
+@njit(cache=True, nogil=True, no_cfunc_wrapper=True, error_model="numpy", inline="always")
 def _merge_segments(smin, smax, ssum, scnt, sord, nseg, cseg, cx, eps, out_mu, out_cnt,
                     out_at):
     """Clusters of ``nseg`` connected segments (value ranges ``[smin, smax]``, sums and
@@ -229,7 +229,7 @@ def _merge_segments(smin, smax, ssum, scnt, sord, nseg, cseg, cx, eps, out_mu, o
     return K
 
 
-@njit(cache=True, nogil=True, error_model="numpy", inline="always")
+@njit(cache=True, nogil=True, no_cfunc_wrapper=True, error_model="numpy", inline="always")
 def _window_segments(clean, y, x, ya, yb, xa, xb, eps, smin, smax, ssum, scnt, sord,
                      out_mu, out_cnt, out_at):
     """Slow path for min_pts = 1, without sorting the values.
@@ -288,7 +288,7 @@ def _window_segments(clean, y, x, ya, yb, xa, xb, eps, smin, smax, ssum, scnt, s
                            out_cnt, out_at)
 
 
-@njit(cache=True, nogil=True, error_model="numpy")
+@njit(cache=True, nogil=True, no_cfunc_wrapper=True, error_model="numpy")
 def _mark_row(clean, yy, c, eps, mark):
     """Step test of one row (min_pts = 1): ``mark[x] = 1`` where the row's part of
     the window centred at column ``x`` holds a step > eps between consecutive valid
@@ -310,7 +310,7 @@ def _mark_row(clean, yy, c, eps, mark):
             pv = fv
 
 
-@njit(cache=True, nogil=True, error_model="numpy")
+@njit(cache=True, nogil=True, no_cfunc_wrapper=True, no_cpython_wrapper=True, error_model="numpy")
 def _span_modes(rowv, lo, hi, c, eps, slot, npix, nmode, agg, idx, smin, smax, ssum, scnt,
                 sord, pix_x, pix_k, mu_buf, cnt_buf):
     """Slow path of a 1-row window row, min_pts = 1: cluster the valid centres
@@ -449,7 +449,7 @@ def _span_modes(rowv, lo, hi, c, eps, slot, npix, nmode, agg, idx, smin, smax, s
     return npix, nmode
 
 
-@njit(cache=True, nogil=True, error_model="numpy", inline="always")
+@njit(cache=True, nogil=True, no_cfunc_wrapper=True, error_model="numpy", inline="always")
 def _add_step(spans, ns, a, b):
     """Add the centres ``a..b`` (ascending ``a``) to the merged intervals; returns ns."""
     if ns > 0 and a <= spans[1, ns - 1] + 1:
@@ -461,7 +461,7 @@ def _add_step(spans, ns, a, b):
     return ns + 1
 
 
-@njit(cache=True, nogil=True, error_model="numpy")
+@njit(cache=True, nogil=True, no_cfunc_wrapper=True, no_cpython_wrapper=True, error_model="numpy")
 def _row_spans(d, max_disp, valid, y, c, eps, rowv, flags, words, spans):
     """Clean row ``y`` into ``rowv`` (NaN at invalid pixels) and the valid mask, and
     return the number of *edge spans*: merged intervals ``spans[:, s]`` of the
@@ -509,7 +509,7 @@ def _row_spans(d, max_disp, valid, y, c, eps, rowv, flags, words, spans):
     return ns
 
 
-@njit(cache=True, nogil=True, error_model="numpy")
+@njit(cache=True, nogil=True, no_cfunc_wrapper=True, error_model="numpy")
 def _row_steps(clean, marks, links, y, ry, m, n, eps, slot, smin, smax, ssum, scnt, sord,
                pix_x, pix_k, mu_buf, cnt_buf, row_np, row_nm):
     """One row, min_pts = 1.
@@ -562,7 +562,7 @@ def _row_steps(clean, marks, links, y, ry, m, n, eps, slot, smin, smax, ssum, sc
     row_nm[ry] = nmode
 
 
-@njit(cache=True, nogil=True, error_model="numpy")
+@njit(cache=True, nogil=True, no_cfunc_wrapper=True, error_model="numpy")
 def _row_general(clean, y, ry, m, n, eps, min_pts, slot, colmin, colmax, vals, order,
                  comp, core, cfirst, csize, csum, pix_x, pix_k, mu_buf, cnt_buf, row_np,
                  row_nm):
@@ -635,7 +635,7 @@ def _row_general(clean, y, ry, m, n, eps, min_pts, slot, colmin, colmax, vals, o
     row_nm[ry] = nmode
 
 
-@njit(cache=True, nogil=True, error_model="numpy")
+@njit(cache=True, nogil=True, no_cfunc_wrapper=True, error_model="numpy")
 def _link_row(d, y, max_disp, eps, link):
     """``link[x + 1] - link[x]`` = 1 where rows ``y`` and ``y + 1`` both hold valid
     values at column ``x`` that lie within eps (prefix count over columns). Reads
@@ -650,7 +650,7 @@ def _link_row(d, y, max_disp, eps, link):
         link[x + 1] = link[x] + (1 if ok else 0)
 
 
-@njit(cache=True, nogil=True, error_model="numpy")
+@njit(cache=True, nogil=True, no_cfunc_wrapper=True, error_model="numpy")
 def _prep_row(d, y, max_disp, clean, valid, c, eps, marks, links, with_marks):
     """Row ``y``: NaN at invalid pixels (finite, > 0, < max_disp are valid), the
     valid mask, and (min_pts = 1) the step marks and the links to row ``y + 1``."""
@@ -661,7 +661,7 @@ def _prep_row(d, y, max_disp, clean, valid, c, eps, marks, links, with_marks):
             _link_row(d, y, max_disp, eps, links[y])
 
 
-@njit(cache=True, nogil=True, error_model="numpy", inline="always")
+@njit(cache=True, nogil=True, no_cfunc_wrapper=True, error_model="numpy", inline="always")
 def _claim(counter, nchunks, chunk, R, W, rowcap, slot):
     """Take the next chunk of rows from the shared ``counter``: ``(r0, r1)``, or
     ``(-1, -1)`` when none is left. Sets the chunk's slot cursors."""
@@ -676,7 +676,7 @@ def _claim(counter, nchunks, chunk, R, W, rowcap, slot):
     return r0, r1
 
 
-@njit(cache=True, nogil=True, error_model="numpy", inline="always")
+@njit(cache=True, nogil=True, no_cfunc_wrapper=True, error_model="numpy", inline="always")
 def _row_done(counter, nchunks, ry, slot, row_np, row_nm):
     """After a row: advance the chunk's cursors; False (and no more chunks for any
     thread) when the row could overflow its region."""
@@ -700,7 +700,7 @@ def _row_done(counter, nchunks, ry, slot, row_np, row_nm):
 # part starts. A row that could overflow the region sets ``row_np = -1`` and ends
 # the pass for every thread: the caller redoes the block with more room. Serial and
 # threaded runs call the same compiled driver (threads: one call per thread, nogil).
-@njit(cache=True, nogil=True, error_model="numpy")
+@njit(cache=True, nogil=True, no_cfunc_wrapper=True, error_model="numpy")
 def _rows_1d(d, max_disp, valid, y0, y1, n, eps, rowcap, pix_x, pix_k, mu_buf, cnt_buf,
              row_np, row_nm, row_pb, row_mb, chunk, counter, slot, rowv, flags, words, spans,
              agg, idx, smin, smax, ssum, scnt, sord):
@@ -739,7 +739,7 @@ def _rows_1d(d, max_disp, valid, y0, y1, n, eps, rowcap, pix_x, pix_k, mu_buf, c
                 return
 
 
-@njit(cache=True, nogil=True, error_model="numpy")
+@njit(cache=True, nogil=True, no_cfunc_wrapper=True, error_model="numpy")
 def _rows_steps(clean, marks, links, y0, y1, m, n, eps, rowcap, pix_x, pix_k, mu_buf,
                 cnt_buf, row_np, row_nm, row_pb, row_mb, chunk, counter):
     """Taller windows, min_pts = 1 (rows prepared first): :func:`_row_steps`."""
@@ -763,7 +763,7 @@ def _rows_steps(clean, marks, links, y0, y1, m, n, eps, rowcap, pix_x, pix_k, mu
                 return
 
 
-@njit(cache=True, nogil=True, error_model="numpy")
+@njit(cache=True, nogil=True, no_cfunc_wrapper=True, error_model="numpy")
 def _rows_general(d, max_disp, clean, valid, marks, links, prep, with_marks, y0, y1, m, n,
                   eps, min_pts, rowcap, pix_x, pix_k, mu_buf, cnt_buf, row_np, row_nm, row_pb,
                   row_mb, chunk, counter):
@@ -798,13 +798,13 @@ def _rows_general(d, max_disp, clean, valid, marks, links, prep, with_marks, y0,
                 return
 
 
-@njit(cache=True, nogil=True, error_model="numpy")
+@njit(cache=True, nogil=True, no_cfunc_wrapper=True, error_model="numpy")
 def _prep_rows(d, max_disp, clean, valid, c, eps, marks, links, with_marks, y0, y1):
     for y in range(y0, y1):
         _prep_row(d, y, max_disp, clean, valid, c, eps, marks, links, with_marks)
 
 
-@njit(cache=True, nogil=True, error_model="numpy")
+@njit(cache=True, nogil=True, no_cfunc_wrapper=True, error_model="numpy")
 def _compact(y0, W, pix_x, pix_k, mu_buf, cnt_buf, row_np, row_nm, row_pb, row_mb, index,
              offsets, mu, cnt):
     """The block buffers' rows copied into the flat arrays ``index`` (P,), ``offsets``
@@ -1008,7 +1008,7 @@ def dbscan_modes(d: np.ndarray, max_disp: float, m: int, n: int, eps: float,
     return valid, index, offsets, mu, count
 
 
-@njit(cache=True, nogil=True, error_model="numpy")
+@njit(cache=True, nogil=True, no_cfunc_wrapper=True, error_model="numpy")
 def _clean_rows(d, max_disp, clean, valid, y0, y1):
     W = d.shape[1]
     nan = np.float32(np.nan)

@@ -1,10 +1,11 @@
 """What a first clustering call compiles (a :class:`gtcompile.jit.KernelSet` per
 parameter set): exactly the kernels and specialisations its window kind uses.
 
-For the paper's 1-row windows (``min_pts = 1``) the biggest kernel, ``_span_modes``
-(~2-3 s), compiles in a helper process while this one compiles ``_row_spans`` and
-``_compact``; the row driver ``_rows_1d`` then compiles here, loading
-``_span_modes`` from the cache. ``window_modes`` calls :func:`ensure` before its
+For the paper's 1-row windows (``min_pts = 1``) a helper process compiles
+``_row_spans`` and ``_compact`` while this one compiles the biggest kernel,
+``_span_modes`` (~2 s); the row driver ``_rows_1d`` then compiles here as soon as
+the helper's two are cached, loading them (so the helper's start-up is not on the
+way to the first table). ``window_modes`` calls :func:`ensure` before its
 first kernel call; a build calls ``gtcompile.jit.ensure_kernels`` with this set and
 the store's (``gtcompile.store.warmup``), so both compile at the same time.
 """
@@ -66,45 +67,63 @@ def _exercise(params) -> None:
         reference_modes(zeroed, valid, m, n, params.eps, params.min_pts, md, 1)
 
 
-#: What the helper process runs to compile ``_span_modes`` with exactly the argument
-#: types ``_rows_1d`` passes it, on arguments that make it return at once (an empty
-#: span).
-SPAN_CODE = """\
-import numpy as np
-from gtcompile.cluster import _dbscan as k
-W = 8
-f8 = np.zeros((3, W))
-i8 = np.zeros((2, W), np.int64)
-k._span_modes(np.zeros(W, np.float32), 1, 0, 0, 3.0, np.zeros(3, np.int64), np.int64(0),
-              np.int64(0), np.zeros((6, W)), np.zeros((5, W), np.int64), f8[0], f8[1], f8[2],
-              i8[0], i8[1], np.zeros(W, np.int32), np.zeros(W, np.int32),
-              np.zeros(W, np.float32), np.zeros(W, np.uint16))
-"""
+#: What the helper process runs for the 1-row path: ``_row_spans`` and ``_compact``
+#: (:func:`_row_spans_and_compact`), independent of ``_span_modes``.
+ROW_CODE = "from gtcompile.cluster.warmup import _row_spans_and_compact\n_row_spans_and_compact()\n"
 
 
-def _span_helper() -> str | None:
+def _span_modes_here() -> None:
+    """Compile ``_span_modes`` (callee-only: no Python wrapper, so by signature)
+    with exactly the argument types ``_rows_1d`` passes it."""
+    from numba import typeof
+
     from gtcompile.cluster import _dbscan as k
 
     if jit.is_cached(k._span_modes) or jit.is_cached(k._rows_1d):
+        return
+    W = 8
+    f8 = np.zeros((3, W))
+    i8 = np.zeros((2, W), np.int64)
+    args = (np.zeros(W, np.float32), 1, 0, 0, 3.0, np.zeros(3, np.int64), np.int64(0),
+            np.int64(0), np.zeros((6, W)), np.zeros((5, W), np.int64), f8[0], f8[1], f8[2],
+            i8[0], i8[1], np.zeros(W, np.int32), np.zeros(W, np.int32),
+            np.zeros(W, np.float32), np.zeros(W, np.uint16))
+    k._span_modes.compile(tuple(typeof(a) for a in args))
+
+
+def _row_helper() -> str | None:
+    from gtcompile.cluster import _dbscan as k
+
+    if jit.is_cached(k._rows_1d) or (jit.is_cached(k._row_spans) and jit.is_cached(k._compact)):
         return None
-    return SPAN_CODE
+    return ROW_CODE
 
 
 def _row_spans_and_compact() -> None:
-    """Compile ``_row_spans`` and ``_compact`` with the types the 1-row path uses
-    (on a one-row map), while the helper compiles ``_span_modes``."""
+    """Compile ``_row_spans`` (by signature: callee-only) and ``_compact`` with the
+    types the 1-row path uses (``_compact`` on a one-row map)."""
+    from numba import typeof
+
     from gtcompile.cluster import _dbscan as k
 
-    if jit.is_cached(k._rows_1d) and jit.is_cached(k._compact):
-        return
     W = 8
-    flags = np.empty(W, np.uint8)
-    k._row_spans(np.ones((1, W), np.float32), np.float32(192.0), np.empty((1, W), np.bool_),
-                 0, 1, 3.0, np.empty(W, np.float32), flags, flags.view(np.uint64),
-                 np.empty((2, W), np.int64))
-    z = np.zeros(1, np.int64)
-    k._compacted(0, W, np.empty(W, np.int32), np.empty(W, np.int32), np.empty(W, np.float32),
-                 np.empty(W, np.uint16), z, z.copy(), z.copy(), z.copy())
+    if not jit.is_cached(k._row_spans):
+        flags = np.empty(W, np.uint8)
+        args = (np.ones((1, W), np.float32), np.float32(192.0), np.empty((1, W), np.bool_),
+                0, 1, 3.0, np.empty(W, np.float32), flags, flags.view(np.uint64),
+                np.empty((2, W), np.int64))
+        k._row_spans.compile(tuple(typeof(a) for a in args))
+    if not jit.is_cached(k._compact):
+        z = np.zeros(1, np.int64)
+        k._compacted(0, W, np.empty(W, np.int32), np.empty(W, np.int32),
+                     np.empty(W, np.float32), np.empty(W, np.uint16), z, z.copy(), z.copy(),
+                     z.copy())
+
+
+def _row_kernels() -> list:
+    from gtcompile.cluster import _dbscan as k
+
+    return [k._row_spans, k._compact]
 
 
 def kernel_set(params) -> jit.KernelSet:
@@ -116,8 +135,9 @@ def kernel_set(params) -> jit.KernelSet:
         one_d = _kind(params) == "1d"
         got = _SETS[key] = jit.KernelSet(
             key=key, kernels=lambda: _kernels(params), exercise=lambda: _exercise(params),
-            helper_code=_span_helper if one_d else (lambda: None),
-            compile_here=_row_spans_and_compact if one_d else (lambda: None))
+            helper_code=_row_helper if one_d else (lambda: None),
+            compile_here=_span_modes_here if one_d else (lambda: None),
+            helper_kernels=_row_kernels if one_d else (lambda: []))
     return got
 
 

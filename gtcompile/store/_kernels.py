@@ -27,7 +27,7 @@ DECODE_ERRORS = {
 _NAN_BITS = np.uint32(0x7FC00000)
 
 
-@njit(cache=True, nogil=True, inline="always")
+@njit(cache=True, nogil=True, no_cfunc_wrapper=True, inline="always")
 def _rd(buf, off, n, i, size):
     """Value ``i`` (as int64) of a byte-plane-split field of ``n`` values of ``size``
     (1, 2 or 4) bytes, or of 4-bit values two to a byte (``size`` 0, low nibble
@@ -47,7 +47,7 @@ def _rd(buf, off, n, i, size):
             | (np.int64(buf[np.uint64(p + 3 * n)]) << 24))
 
 
-@njit(cache=True, nogil=True)  # not inline="always": 8 call sites, each typed anew
+@njit(cache=True, nogil=True, no_cfunc_wrapper=True, no_cpython_wrapper=True)  # not inline="always": 8 call sites, each typed anew
 def _put(out, off, n, i, v, size):
     """Byte-plane store: byte ``j`` (little endian) of value ``v`` (int64, >= 0, below
     ``2**(8*size)``) at ``off + j*n + i``, ``j < size`` (``size`` 1, 2 or 4); ``size``
@@ -67,13 +67,13 @@ def _put(out, off, n, i, v, size):
             out[np.uint64(p + 3 * n)] = np.uint8((v >> 24) & 0xFF)
 
 
-@njit(cache=True, nogil=True, inline="always")
+@njit(cache=True, nogil=True, no_cfunc_wrapper=True, inline="always")
 def _nbytes(size, n):
     """Bytes of a field of ``n`` values of ``size`` bytes (0: 4 bits)."""
     return (n + 1) >> 1 if size == 0 else size * n
 
 
-@njit(cache=True, nogil=True, inline="always")
+@njit(cache=True, nogil=True, no_cfunc_wrapper=True, inline="always")
 def _band_size(nb, Wb, full, cs, ks, ns, Pb, Mb):
     """Bytes of a band of ``nb`` rows holding ``Pb`` kept pixels and ``Mb`` modes
     (``full``: its valid bits are omitted, all set)."""
@@ -81,7 +81,7 @@ def _band_size(nb, Wb, full, cs, ks, ns, Pb, Mb):
             + _nbytes(ns, Mb) + 2 * (Mb - Pb))
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, no_cfunc_wrapper=True)
 def _fill_bands(seg, vbits, full, index, offsets, bits, count, rp, mp, band_off, W, bh,
                 cs, ks, ns):
     """Write the segment of a table into ``seg`` (allocated by the caller, of the
@@ -153,7 +153,7 @@ def _fill_bands(seg, vbits, full, index, offsets, bits, count, rp, mp, band_off,
         _put(seg, o_mrows, n1, nb, Mb, w4)
 
 
-@njit(cache=True, nogil=True, inline="always")
+@njit(cache=True, nogil=True, no_cfunc_wrapper=True, inline="always")
 def _unpack_row(st, vo, x0, x1, out):
     """``out[:] = `` bits ``x0:x1`` of the packed row at ``st[vo]`` (MSB first)."""
     c = np.uint64(0)
@@ -174,7 +174,7 @@ def _unpack_row(st, vo, x0, x1, out):
         c += np.uint64(1)
 
 
-@njit(cache=True, nogil=True, inline="always")
+@njit(cache=True, nogil=True, no_cfunc_wrapper=True, inline="always")
 def _dmu(lo, st, o_hi, Rb, g, r):
     """The stored delta of a mode 2..: bytes 0-1 from the low pairs (entry ``g``),
     2-3 from the band's ``mhi`` planes at ``st[o_hi]`` (entry ``r`` of ``Rb``)."""
@@ -184,7 +184,7 @@ def _dmu(lo, st, o_hi, Rb, g, r):
             | (np.uint32(st[np.uint64(o_hi + Rb + r)]) << np.uint32(24)))
 
 
-@njit(cache=True, nogil=True, inline="always")
+@njit(cache=True, nogil=True, no_cfunc_wrapper=True, inline="always")
 def _band_rows(st, lo, o, ob, nb, W, Wb, cs, ks, ns, Pb, Mb, r_a, r_b, yb, y0, x0,
                x1, g0, valid, index, offsets, mu, count, p, q):
     """Decode rows ``r_a:r_b`` of one band (``o``: its first byte in ``st``; ``ob``:
@@ -293,7 +293,7 @@ def _band_rows(st, lo, o, ob, nb, W, Wb, cs, ks, ns, Pb, Mb, r_a, r_b, yb, y0, x
     return p, q, 0
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, no_cfunc_wrapper=True)
 def _decode_bands(st, lo, band_off, band_rest, b0, b1, H, W, bh, cs, ks, ns,
                   y0, y1, x0, x1):
     """Decode crop ``(y0, y1, x0, x1)`` (inside the image) of a segment from ``st``
@@ -373,7 +373,7 @@ def _decode_bands(st, lo, band_off, band_rest, b0, b1, H, W, bh, cs, ks, ns,
     return valid, index[:p], offsets[:p + 1], mu[:q], count[:q], code
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, no_cfunc_wrapper=True)
 def _num_modes_bands(st, band_off, H, W, bh, cs, ks, ns):
     """``((H, W) uint8 modes per pixel, code)`` of a whole segment's bands ``st``:
     0 invalid, 1 plain, ``k`` (clipped at 255) kept."""
@@ -420,7 +420,7 @@ def _num_modes_bands(st, band_off, H, W, bh, cs, ks, ns):
     return out, 0
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, no_cfunc_wrapper=True)
 def _bad_frame(raw, offs, expected):
     """Index of the first zstd frame in ``raw`` (uint8; frame ``f`` starts at
     ``offs[f] - offs[0]``) whose Frame_Content_Size is not ``expected``, or -1; the
