@@ -27,7 +27,10 @@ timed in the same run, so the machine's speed cancels):
    hashing CPU per GB of sources.
 
 Every CLI figure is CPU from ``getrusage(RUSAGE_CHILDREN)`` unless it says wall.
-``--quick``: 20/80/100 maps (a few minutes on a 2-core machine); default 40/160/500.
+``--quick``: 20/140/100 maps (a few minutes on a 2-core machine); default 40/160/500.
+The first-run figures keep the better of two runs, each into its own empty cache
+(``--cold-rounds``), and say how many cores were idle just before (what decides
+whether a compile helper process starts).
 The CLI builds run ``--rounds`` times (default 3), interleaved with the bare
 pipeline's rate, and each figure keeps its best round.
 """
@@ -260,7 +263,8 @@ def sample_cold_warm(where) -> tuple[float, float, float, float, bool]:
     """The README's SceneFlow build of the bundled sample: (cold wall, warm wall,
     cold CPU, warm CPU, printed the compiling line)."""
     sample = os.path.join(where, "sample")
-    cli(["sample", sample])
+    if not os.path.isdir(sample):
+        cli(["sample", sample])
     store = os.path.join(where, "sample.zarr")
     args = ["build", os.path.join(sample, "sceneflow"), "-o", store, "--dataset", "sceneflow",
             "--window", "1x9", "--eps", "3"]
@@ -310,22 +314,34 @@ def verify_hashing(paths, where) -> tuple[float, float, float, float]:
     return hashing / gb, plain, touched, gb
 
 
+def idle_now() -> str:
+    """Idle cores right now, as the build's compile-helper decision reads them
+    (gtcompile.jit.idle_cores; the load average where that does not exist)."""
+    try:
+        from gtcompile.jit import idle_cores
+    except ImportError:  # gtcompile before 0.5
+        return f"load average {os.getloadavg()[0]:.2f}"
+    return f"{idle_cores(0.5):.1f} of {len(os.sched_getaffinity(0))}"
+
+
 def verdict(ok: bool) -> str:
     return "PASS" if ok else "FAIL"
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--quick", action="store_true", help="20/80/100 maps: a few minutes")
+    ap.add_argument("--quick", action="store_true", help="20/140/100 maps: a few minutes")
     ap.add_argument("--small", type=int, help="maps of the small build (default 40)")
     ap.add_argument("--big", type=int, help="maps of the big build (default 160)")
     ap.add_argument("--verify", type=int, help="maps of the verify run (default 500)")
     ap.add_argument("--rounds", type=int, default=3, help="rounds of the CLI builds")
+    ap.add_argument("--cold-rounds", type=int, default=2,
+                    help="runs of each first-run figure (each into an empty cache)")
     ap.add_argument("--cache", default=os.path.join("bench-out", "cache"),
                     help="where the synthetic maps are kept between runs")
     args = ap.parse_args(argv)
     small = args.small or (20 if args.quick else 40)
-    big = args.big or (80 if args.quick else 160)
+    big = args.big or (140 if args.quick else 160)
     nver = args.verify or (100 if args.quick else 500)
     import gtcompile
 
@@ -379,11 +395,23 @@ def main(argv=None) -> int:
         marg_rate = (big - small) / max(wb2 - ws2, 1e-9)
         plain_rate = big / wb2
 
-        cold, warm, cold_cpu, warm_cpu, said = sample_cold_warm(work)
-        log(f"sample build (4 maps): empty kernel cache {cold:.2f} s wall ({cold_cpu:.2f} s CPU),"
-            f" warm {warm:.2f} s wall ({warm_cpu:.2f} s CPU); compiling line printed: {said}")
-        fw, fc = first_call_cold()
-        log(f"import gtcompile + first window_modes, empty cache: {fw:.2f} s wall, {fc:.2f} s CPU")
+        log(f"idle cores before the first-run figures: {idle_now()}")
+        cold = warm = cold_cpu = warm_cpu = fw = fc = float("inf")
+        said = True
+        for _ in range(args.cold_rounds):
+            c, w, cc, wc, s_ = sample_cold_warm(work)
+            if c < cold:
+                cold, cold_cpu = c, cc
+            warm, warm_cpu, said = min(warm, w), min(warm_cpu, wc), said and s_
+        log(f"sample build (4 maps, best of {args.cold_rounds}): empty kernel cache {cold:.2f} s "
+            f"wall ({cold_cpu:.2f} s CPU), warm {warm:.2f} s wall ({warm_cpu:.2f} s CPU); "
+            f"compiling line printed: {said}")
+        for _ in range(args.cold_rounds):
+            w, c = first_call_cold()
+            if w < fw:
+                fw, fc = w, c
+        log(f"import gtcompile + first window_modes, empty cache (best of {args.cold_rounds}): "
+            f"{fw:.2f} s wall, {fc:.2f} s CPU")
         alg, hms = hash_cpu(paths)
         log(f"content hash {alg}: {hms:.3f} ms CPU per 2 MB map")
         per_gb, vplain, vtouched, gb = verify_hashing(paths[:nver], work)
