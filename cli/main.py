@@ -522,7 +522,7 @@ def build(root, store, dataset, window, eps, min_pts, max_disp, semantics, split
               list_file=list_file, column=column, pattern=pattern, format=fmt,
               workers=workers, keep_going=keep_going, prune=prune, overwrite=overwrite,
               dry_run=dry_run, progress=progress, warn=_warn, flush_interval=commit_interval)
-    from gtcompile.build import build as run_build
+    from gtcompile.pipeline.api import build as run_build
 
     summary = run_build(root, store, executor=executor, scheduler=scheduler,
                         batch_size=batch_size, notify=None if quiet else _note, **kw)

@@ -17,25 +17,37 @@ from gtcompile import jit as _jit
 
 _jit.configure()
 
-from gtcompile import io  # noqa: E402
 from gtcompile.errors import *  # noqa: E402,F401,F403
-from gtcompile.table import FORMAT_VERSION, ModeTable, TableParams  # noqa: E402
-from gtcompile.cluster import window_modes  # noqa: E402
+from gtcompile.params import TableParams  # noqa: E402
 from gtcompile.version import __version__  # noqa: E402,F401
 
 __all__ = ["window_modes", "ModeTable", "TableParams", "FORMAT_VERSION", "io",
            "open_store", "build"]
 
+#: The public names loaded on first use, and their homes. An up-to-date rebuild
+#: (``gtcompile build`` on a complete store) needs none of them, and ``io`` imports
+#: numpy (see :mod:`gtcompile.lazy`).
+_LAZY = {"io": ("gtcompile.io", None), "ModeTable": ("gtcompile.table", "ModeTable"),
+         "FORMAT_VERSION": ("gtcompile.table", "FORMAT_VERSION"),
+         "window_modes": ("gtcompile.cluster", "window_modes"),
+         "open_store": ("gtcompile.store", "open_store"),
+         "build": ("gtcompile.pipeline.api", "build")}
+
 
 def __getattr__(name):
-    # the store and build layers import zarr/h5py; load them on first use only
-    if name == "open_store":
-        from gtcompile.store import open_store
-        return open_store
-    if name == "build":
-        from gtcompile.build import build
-        return build
-    raise AttributeError(f"module 'gtcompile' has no attribute {name!r}")
+    where = _LAZY.get(name)
+    if where is None:
+        raise AttributeError(f"module 'gtcompile' has no attribute {name!r}")
+    import importlib
+
+    module = importlib.import_module(where[0])
+    value = module if where[1] is None else getattr(module, where[1])
+    globals()[name] = value
+    return value
+
+
+def __dir__():
+    return sorted(set(globals()) | set(_LAZY))
 
 
 class _Package(_types.ModuleType):

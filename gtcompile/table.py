@@ -26,9 +26,10 @@ from __future__ import annotations
 import operator
 from typing import Any, Mapping
 
-import numpy as np
-
+from gtcompile.lazy import on_first_use
 from gtcompile.params import SEMANTICS, TableParams  # noqa: F401  (re-exported)
+
+np = on_first_use("numpy", globals(), "np")
 
 __all__ = ["ModeTable", "TableParams", "FORMAT_VERSION", "SEMANTICS", "concat_ranges"]
 

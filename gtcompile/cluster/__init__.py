@@ -8,10 +8,11 @@ Two semantics (see ``docs/algorithm.md``):
 """
 from __future__ import annotations
 
-import numpy as np
-
+from gtcompile.lazy import on_first_use
 from gtcompile.params import TableParams, parse_window
 from gtcompile.table import ModeTable
+
+np = on_first_use("numpy", globals(), "np")
 
 __all__ = ["window_modes", "valid_mask", "parse_window"]
 

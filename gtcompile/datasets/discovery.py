@@ -4,15 +4,25 @@ and :func:`load_disparity`."""
 from __future__ import annotations
 
 import os
+import sys
 from typing import Iterable
 
-import numpy as np
-
+from gtcompile.lazy import on_first_use
 from gtcompile.datasets.layout import KITTI_GT, SPLITS, VIEWS, Options, Sample
 from gtcompile.datasets.registry import LAYOUTS
 from gtcompile.datasets.tree import open_tree
 from gtcompile.errors import DatasetLayoutError, DatasetOptionError
 from gtcompile.locations import is_url
+
+np = on_first_use("numpy", globals(), "np")
+
+
+def _numpy_types(name: str) -> tuple:
+    """``(numpy.<name>,)`` once numpy is imported, else ``()``: a numpy scalar cannot
+    exist before that, and checking an option's type must not import numpy (an
+    up-to-date rebuild needs none)."""
+    numpy = sys.modules.get("numpy")
+    return (getattr(numpy, name),) if numpy is not None else ()
 
 
 # --------------------------------------------------------------------------- loading
@@ -171,7 +181,7 @@ def discover_with_tree(root, dataset: str = "sceneflow", *, split: str = "all",
             users = [n for n, lay in LAYOUTS.items() if opt in lay.options]
             raise DatasetOptionError(f"{opt} applies to dataset {' / '.join(users)} only, "
                                      f"not {dataset!r}")
-    if isinstance(column, bool) or not isinstance(column, (int, np.integer)):
+    if isinstance(column, bool) or not isinstance(column, (int, *_numpy_types("integer"))):
         raise DatasetOptionError(f"column must be an integer (0-based), got {column!r}")
     if image_columns is not None:
         try:
@@ -182,7 +192,7 @@ def discover_with_tree(root, dataset: str = "sceneflow", *, split: str = "all",
             raise DatasetOptionError(f"image_columns must be two integers (left, right), "
                                      f"got {image_columns!r}")
         image_columns = ic
-    if sparse is not None and not isinstance(sparse, (bool, np.bool_)):
+    if sparse is not None and not isinstance(sparse, (bool, *_numpy_types("bool_"))):
         raise DatasetOptionError(f"sparse must be True, False or None, got {sparse!r}")
     opts = Options(split=split, views=vs, kitti_gt=kitti_gt, list_file=list_file,
                    column=int(column), pattern=pattern, image_columns=image_columns,

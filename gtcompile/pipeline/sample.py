@@ -8,13 +8,14 @@ import os
 import time
 from typing import Any
 
-import numpy as np
-
+from gtcompile.lazy import on_first_use
 from gtcompile.errors import GtcompileError
 from gtcompile.locations import is_url
 from gtcompile.pipeline.paths import _relpath, _root_text
 from gtcompile.table import ModeTable, TableParams
 from gtcompile.version import __version__
+
+np = on_first_use("numpy", globals(), "np")
 
 __all__ = ["process_sample", "SampleResult", "file_sha256"]
 

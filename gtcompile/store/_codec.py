@@ -51,9 +51,10 @@ import hashlib
 import operator
 from typing import Callable, NamedTuple, Sequence
 
-import numpy as np
-
+from gtcompile.lazy import on_first_use
 from gtcompile.table import ModeTable, TableParams
+
+np = on_first_use("numpy", globals(), "np")
 
 __all__ = ["SampleMeta", "CorruptData", "BAND_ROWS", "encode_table", "decode_table",
            "decode_num_modes", "sample_checksum", "segment_checksum", "checksum_algorithm",

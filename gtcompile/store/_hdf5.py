@@ -33,8 +33,7 @@ import time
 import uuid
 from pathlib import Path
 
-import numpy as np
-
+from gtcompile.lazy import on_first_use
 from gtcompile.errors import StoreCorruptError, StoreError, StoreFormatError
 from gtcompile.store import _fsutil, _safe
 from gtcompile.store._codec import CorruptData
@@ -42,6 +41,8 @@ from gtcompile.store._lock import WriteLock
 from gtcompile.store._parts import (STORE_FORMAT, CHUNK_BYTES, MAX_CHUNK_BYTES, PartMissing,
                                     read_ranges)
 from gtcompile.store._zarr import ZarrPartReader
+
+np = on_first_use("numpy", globals(), "np")
 
 __all__ = ["Hdf5Backend"]
 

@@ -13,12 +13,13 @@ import json
 import threading
 from typing import Callable, NamedTuple, Sequence
 
-import numpy as np
-
+from gtcompile.lazy import on_first_use
 from gtcompile.errors import StoreCorruptError, StoreFormatError
 from gtcompile.store._codec import SampleMeta, band_directory, encode_table, segment_checksum
 from gtcompile.store._keys import validate_key
 from gtcompile.table import FORMAT_VERSION, ModeTable, TableParams
+
+np = on_first_use("numpy", globals(), "np")
 
 __all__ = ["STORE_FORMAT", "CHUNK_BYTES", "WRITE_CHUNK_BYTES", "MAX_CHUNK_BYTES", "ChunkCodec", "PartMissing", "PartMeta",
            "EncodedSample", "encode_sample", "check_provenance", "assemble_part",

@@ -27,8 +27,7 @@ import warnings
 from pathlib import Path
 from typing import Any, Iterable, Iterator
 
-import numpy as np
-
+from gtcompile.lazy import on_first_use
 from gtcompile.errors import StoreCorruptError, StoreError, StoreFormatError
 from gtcompile.cluster import valid_mask
 from gtcompile.store._codec import (CorruptData, _clip_crop, decode_num_modes, decode_table,
@@ -44,6 +43,8 @@ from gtcompile.store._zarr import ZarrBackend
 from gtcompile.locations import STORE_BACKENDS, is_url, names_hdf5, store_format
 from gtcompile.params import params_text
 from gtcompile.table import FORMAT_VERSION, ModeTable, TableParams
+
+np = on_first_use("numpy", globals(), "np")
 
 __all__ = ["open_store", "Store", "StoreWriter", "write_part", "PartInfo", "chunk_codec",
            "store_exists", "bytes_on_disk"]

@@ -25,8 +25,7 @@ import json
 import os
 from pathlib import Path
 
-import numpy as np
-
+from gtcompile.lazy import on_first_use
 from gtcompile.errors import StoreError, StoreFormatError
 from gtcompile.store import _safe
 from gtcompile.store._codec import CorruptData
@@ -34,9 +33,11 @@ from gtcompile.store._files import STAGING, LocalFiles
 from gtcompile.store._parts import (STORE_FORMAT, CHUNK_BYTES, MAX_CHUNK_BYTES, ZSTD_MAX_RATIO,
                                     PartMissing, read_ranges, zstd_decompressor)
 
+np = on_first_use("numpy", globals(), "np")
+
 __all__ = ["ZarrBackend"]
 
-_MAX_U64 = np.uint64(2 ** 64 - 1)
+_MAX_U64 = 2 ** 64 - 1  # a Python int: numpy compares and fills uint64 with it exactly
 _MAX_INT = 2 ** 64 - 1
 
 
