@@ -56,17 +56,31 @@ In outline (the local executor):
 Tables do not depend on the worker count or the thread count: the same inputs and
 parameters give the same tables (and checksums), however the build is run.
 """
-from gtcompile.pipeline.api import build, run_build
-from gtcompile.pipeline.commit import Committer
-from gtcompile.pipeline.dask import build_dask
-from gtcompile.pipeline.options import (BuildOptions, Callbacks, CommitOptions, Execution,
-                                        Selection, StoreOptions, TableOptions)
-from gtcompile.pipeline.paths import dataset_root, store_location
-from gtcompile.pipeline.plan import BuildPlan, plan_build
-from gtcompile.pipeline.sample import SampleResult, file_sha256, process_sample
-from gtcompile.pipeline.summary import BuildSummary
-
 __all__ = ["build", "build_dask", "run_build", "BuildOptions", "Selection", "TableOptions",
            "StoreOptions", "CommitOptions", "Execution", "Callbacks", "plan_build",
            "BuildPlan", "process_sample", "SampleResult", "Committer", "BuildSummary",
            "file_sha256", "store_location", "dataset_root"]
+
+#: Where each public name lives; loaded on first use, so that ``gtcompile build`` on
+#: an up-to-date store does not load the Dask executor (or anything it does not run).
+_HOMES = {"build": "api", "run_build": "api", "Committer": "commit", "build_dask": "dask",
+          "BuildOptions": "options", "Callbacks": "options", "CommitOptions": "options",
+          "Execution": "options", "Selection": "options", "StoreOptions": "options",
+          "TableOptions": "options", "dataset_root": "paths", "store_location": "paths",
+          "BuildPlan": "plan", "plan_build": "plan", "SampleResult": "sample",
+          "file_sha256": "sample", "process_sample": "sample", "BuildSummary": "summary"}
+
+
+def __getattr__(name):
+    home = _HOMES.get(name)
+    if home is None:
+        raise AttributeError(f"module 'gtcompile.pipeline' has no attribute {name!r}")
+    import importlib
+
+    value = getattr(importlib.import_module(f"gtcompile.pipeline.{home}"), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__():
+    return sorted(set(globals()) | set(_HOMES))

@@ -32,7 +32,6 @@ from gtcompile.errors import StoreCorruptError, StoreError, StoreFormatError
 from gtcompile.cluster import valid_mask
 from gtcompile.store._codec import (CorruptData, _clip_crop, decode_num_modes, decode_table,
                                     fill_mode1, segment_checksum, checksum_algorithm)
-from gtcompile.store._hdf5 import Hdf5Backend
 from gtcompile.store._keys import validate_key, validate_part_id
 from gtcompile.store._parts import (STORE_FORMAT, ZSTD_LEVEL, ChunkCodec, EncodedSample,
                                     PartMeta, PartMissing, assemble_part, check_provenance,
@@ -227,7 +226,7 @@ def _select_backend(path, format: str | None):
     path = Path(where)
     if ZarrBackend.detect(path):
         on_disk = "zarr"
-    elif Hdf5Backend.detect(path):
+    elif _hdf5_backend().detect(path):
         on_disk = "hdf5"
     elif path.exists():
         raise StoreFormatError(f"{path} is not a gtcompile store (neither a Zarr store "
@@ -239,7 +238,15 @@ def _select_backend(path, format: str | None):
     # a new store: the name's rule, the one the build applies (locations.store_format;
     # given the name as passed, so "x.h5/" is a Zarr folder and ".h5" an HDF5 file)
     kind = on_disk or store_format(os.fspath(where), format)
-    return (ZarrBackend if kind == "zarr" else Hdf5Backend)(path)
+    return (ZarrBackend if kind == "zarr" else _hdf5_backend())(path)
+
+
+def _hdf5_backend():
+    """The HDF5 backend class, imported when a location is not a Zarr store (a Zarr
+    store's reader and writer, an up-to-date rebuild's among them, never load it)."""
+    from gtcompile.store._hdf5 import Hdf5Backend
+
+    return Hdf5Backend
 
 
 def store_exists(location) -> bool:
