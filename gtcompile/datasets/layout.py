@@ -222,10 +222,24 @@ class Layout:
     def _sample(self, tree, root: str, root_path: Path, key: str, view: str, subset: str,
                 split: str | None, other: str | None, left: Path | None,
                 right: Path | None, sparse: bool | None = None) -> Sample:
-        return Sample(key=key, path=tree.path(root, key), dataset=self.name, view=view,
-                      subset=subset, split=split, other_view_key=other, left_image=left,
-                      right_image=right, sparse=self.sparse if sparse is None else sparse,
-                      root=root_path)
+        return Sample(key=key, path=_key_path(tree, root, root_path, key), dataset=self.name,
+                      view=view, subset=subset, split=split, other_view_key=other,
+                      left_image=left, right_image=right,
+                      sparse=self.sparse if sparse is None else sparse, root=root_path)
+
+
+def _key_path(tree, root: str, root_path, key: str):
+    """``tree.path(root, key)``, built from ``root_path`` (``tree.path(root)``) one
+    component at a time with ``tree.child`` when every component of ``key`` is a plain
+    name (parsing ``root`` and ``key`` again for each of many samples cost more than
+    the rest of a local discovery)."""
+    parts = key.split("/")
+    if "" in parts or "." in parts or ".." in parts:
+        return tree.path(root, key)
+    p = root_path
+    for part in parts:
+        p = tree.child(p, part)
+    return p
 
 
 def _found(tree, path: str, limit: int = 8) -> str:

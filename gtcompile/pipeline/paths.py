@@ -51,6 +51,29 @@ def _relpath(path, root) -> str:
     return os.path.relpath(path, root).replace(os.sep, "/")
 
 
+def _relpath_under(root):
+    """``lambda path: _relpath(path, root)`` for the many sources below one ``root``
+    (a build's plan): a normalised absolute path under the local root is cut at the
+    root's length instead of being made absolute and split again for each source (what
+    :func:`os.path.relpath` does, and would give the same for those); any other path
+    takes :func:`_relpath`."""
+    root = os.fspath(root)
+    if is_url(root):
+        return lambda path: _relpath(path, root)
+    base = os.path.abspath(root)
+    prefix = base if base.endswith(os.sep) else base + os.sep
+    cut = len(prefix)
+    normpath, sep = os.path.normpath, os.sep
+
+    def rel(path) -> str:
+        p = os.fspath(path)
+        if p.startswith(prefix) and len(p) > cut and normpath(p) == p:
+            return p[cut:] if sep == "/" else p[cut:].replace(sep, "/")
+        return _relpath(p, root)
+
+    return rel
+
+
 def _root_text(root) -> str:
     """A root as the provenance records it: absolute path, or the URL."""
     root = os.fspath(root)

@@ -10,7 +10,7 @@ from typing import Any, Sequence
 from gtcompile.datasets import LAYOUTS
 from gtcompile.errors import BuildError, DatasetLayoutError
 from gtcompile.locations import store_format
-from gtcompile.pipeline.paths import _relpath, dataset_root, store_location
+from gtcompile.pipeline.paths import _relpath_under, dataset_root, store_location
 from gtcompile.pipeline.summary import _params_text
 from gtcompile.table import TableParams
 
@@ -143,19 +143,20 @@ def plan_build(root, store, *, dataset: str | None = None, params: TableParams |
                     f"{_params_text(reader.params)}; asked: {_params_text(params)}); pass "
                     f"--overwrite to rebuild it from scratch, or build into another store")
             if not overwrite:
-                prov_all = dict(reader.provenance_all())
+                prov_all = reader.provenance_all(copy=False)  # read, never changed
                 for k in reader.keys():
                     prov_all.setdefault(k, None)
         finally:
             _close(reader)
     seen = set()
+    relpath = _relpath_under(root)
     for s in samples:
         seen.add(s.key)
         p = prov_all.get(s.key)
         if p is None:
             plan.new.append(s)
             continue
-        same_source = p.get("source") == _relpath(s.path, root)
+        same_source = p.get("source") == relpath(s.path)
         if tree.remote:  # the stamp the listing gave (size, mtime, etag)
             try:
                 same = same_stamp(p, tree.stamp(s.path))

@@ -586,9 +586,11 @@ class Store:
         """The provenance dict stored with ``key`` (a copy)."""
         return self._run(key, lambda meta, slot, reader: _json_copy(meta.provenance[slot]))
 
-    def provenance_all(self) -> dict[str, dict]:
+    def provenance_all(self, *, copy: bool = True) -> dict[str, dict]:
         """``{key: provenance}`` of every sample, sorted by key (one metadata read per
-        part; the build's resume check)."""
+        part; the build's resume check). ``copy=False``: the store's own dicts, for a
+        caller that only reads them (the build's plan; copying was a third of an
+        up-to-date rebuild's planning)."""
         self._check_open()
         for attempt in range(3):
             try:
@@ -603,7 +605,8 @@ class Store:
                             f"[{name!r}, {slot}], but slot {slot} of part {name} "
                             f"{'does not exist' if slot >= len(meta) else 'holds another key'}"
                             f" (the part has {len(meta)} samples)")
-                    out[key] = _json_copy(meta.provenance[slot])
+                    prov = meta.provenance[slot]
+                    out[key] = _json_copy(prov) if copy else prov
                 return out
             except PartMissing as e:
                 if self._writable or attempt == 2:
