@@ -30,10 +30,26 @@ is opened; an HDF5 store at a URL is refused with :data:`HDF5_URL_MESSAGE`.
 from gtcompile.store._codec import sample_checksum
 from gtcompile.store._keys import validate_key
 from gtcompile.store._parts import ChunkCodec, EncodedSample, encode_sample
-from gtcompile.store._remote import HDF5_URL_MESSAGE, parse_location
 from gtcompile.store._store import (PartInfo, Store, StoreWriter, bytes_on_disk, chunk_codec,
                                     open_store, store_exists, write_part)
 
 __all__ = ["open_store", "Store", "StoreWriter", "write_part", "PartInfo", "sample_checksum",
            "validate_key", "chunk_codec", "ChunkCodec", "EncodedSample", "encode_sample",
            "parse_location", "HDF5_URL_MESSAGE", "store_exists", "bytes_on_disk"]
+
+#: Loaded on first use: the fsspec side (``_remote``), which a local store never needs.
+_REMOTE_NAMES = ("parse_location", "HDF5_URL_MESSAGE")
+
+
+def __getattr__(name):
+    if name not in _REMOTE_NAMES:
+        raise AttributeError(f"module 'gtcompile.store' has no attribute {name!r}")
+    from gtcompile.store import _remote
+
+    value = getattr(_remote, name)
+    globals()[name] = value
+    return value
+
+
+def __dir__():
+    return sorted(set(globals()) | set(_REMOTE_NAMES))

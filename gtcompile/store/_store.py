@@ -37,7 +37,6 @@ from gtcompile.store._parts import (STORE_FORMAT, ZSTD_LEVEL, ChunkCodec, Encode
                                     PartMeta, PartMissing, assemble_part, check_provenance,
                                     check_version, encode_sample, now_iso)
 from gtcompile.store._safe import part_name
-from gtcompile.store._remote import HDF5_URL_MESSAGE, RemoteZarrBackend, parse_location
 from gtcompile.store._zarr import ZarrBackend
 from gtcompile.locations import STORE_BACKENDS, is_url, names_hdf5, store_format
 from gtcompile.params import params_text
@@ -218,11 +217,16 @@ def _json_copy(v):
 def _select_backend(path, format: str | None):
     if format is not None and format not in STORE_BACKENDS:
         raise ValueError(f"format must be 'zarr', 'hdf5' or None, got {format!r}")
-    remote, where = parse_location(path)
-    if remote:  # an fsspec URL (file:// URLs come back as local paths)
-        if format == "hdf5" or names_hdf5(where):
-            raise StoreError(HDF5_URL_MESSAGE.format(url=where))
-        return RemoteZarrBackend(where)
+    if is_url(path):  # the fsspec side is imported for a URL only
+        from gtcompile.store._remote import HDF5_URL_MESSAGE, RemoteZarrBackend, parse_location
+
+        remote, where = parse_location(path)
+        if remote:  # an fsspec URL (file:// URLs come back as local paths)
+            if format == "hdf5" or names_hdf5(where):
+                raise StoreError(HDF5_URL_MESSAGE.format(url=where))
+            return RemoteZarrBackend(where)
+    else:  # what parse_location gives a path
+        where = path if isinstance(path, (str, os.PathLike)) else str(path)
     path = Path(where)
     if ZarrBackend.detect(path):
         on_disk = "zarr"
@@ -241,6 +245,14 @@ def _select_backend(path, format: str | None):
     return (ZarrBackend if kind == "zarr" else _hdf5_backend())(path)
 
 
+def _remote():
+    """The fsspec side of the store (:mod:`gtcompile.store._remote`), imported for a
+    URL only: a local store never loads it (nor fsspec)."""
+    from gtcompile.store import _remote as remote
+
+    return remote
+
+
 def _hdf5_backend():
     """The HDF5 backend class, imported when a location is not a Zarr store (a Zarr
     store's reader and writer, an up-to-date rebuild's among them, never load it)."""
@@ -255,7 +267,7 @@ def store_exists(location) -> bool:
     before it plans. A location as :func:`parse_location` returns it."""
     if not is_url(location):
         return os.path.exists(location)
-    b = RemoteZarrBackend(location)
+    b = _remote().RemoteZarrBackend(location)
     return b.fs.exists(b.root)
 
 
@@ -264,7 +276,7 @@ def bytes_on_disk(location) -> int:
     local folder's regular files summed (no link followed or counted, unreadable
     entries skipped); for an fsspec URL, its objects summed (0 if there is none)."""
     if is_url(location):
-        return RemoteZarrBackend(location).bytes_on_disk()
+        return _remote().RemoteZarrBackend(location).bytes_on_disk()
     path = os.fspath(location)
     if os.path.isfile(path):
         return os.path.getsize(path)
