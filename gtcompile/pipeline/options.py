@@ -24,7 +24,7 @@ from typing import Any, Callable, Sequence
 from gtcompile.errors import BuildError
 from gtcompile.params import parse_window
 from gtcompile.progress import ProgressEvent
-from gtcompile.table import TableParams
+from gtcompile.params import TableParams
 
 __all__ = ["BuildOptions", "Selection", "TableOptions", "StoreOptions", "CommitOptions",
            "Execution", "Callbacks", "EXECUTORS", "build_params", "default_workers"]

@@ -12,7 +12,7 @@ from gtcompile.errors import BuildError, DatasetLayoutError
 from gtcompile.locations import store_format
 from gtcompile.pipeline.paths import _relpath_under, dataset_root, store_location
 from gtcompile.pipeline.summary import _params_text
-from gtcompile.table import TableParams
+from gtcompile.params import TableParams
 
 __all__ = ["plan_build", "BuildPlan"]
 

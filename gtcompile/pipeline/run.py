@@ -9,7 +9,7 @@ from gtcompile.errors import BuildError
 from gtcompile.pipeline.options import BuildOptions
 from gtcompile.pipeline.plan import BuildPlan, plan_build
 from gtcompile.pipeline.summary import BuildSummary
-from gtcompile.table import TableParams
+from gtcompile.params import TableParams
 
 __all__ = ["drive", "MAX_DISP_WARN_SHARE"]
 

@@ -7,7 +7,7 @@ from typing import Any
 
 from gtcompile.params import params_text
 from gtcompile.progress import format_bytes, format_duration
-from gtcompile.table import TableParams
+from gtcompile.params import TableParams
 
 __all__ = ["BuildSummary"]
 
