@@ -232,7 +232,7 @@ def test_the_torch_valid_mask_is_written_once():
 
 def test_params_and_locations_are_leaves():
     # imported by every layer, so they import no gtcompile module themselves
-    for m in ("gtcompile.params", "gtcompile.locations", "gtcompile.jit"):
+    for m in ("gtcompile.params", "gtcompile.locations", "gtcompile.jit", "gtcompile.lazy"):
         assert [s for s, _ in imports_of(ALL[m]) if s.startswith("gtcompile")] == []
 
 
@@ -455,3 +455,18 @@ def test_the_store_side_parses_locations_with_the_shared_parser():
                    for t in src.values() for n in ast.walk(t))
     assert not any("get_protocol" in names_used(t) for t in src.values())
     assert "split_location" in names_used(ALL["gtcompile.store._remote"])
+
+
+def test_no_module_with_jitted_functions_defers_numpy():
+    # numba types a jitted function's globals itself: a stand-in from
+    # lazy.on_first_use in place of numpy would not compile (docs/architecture.md)
+    def jits(tree):
+        return any(isinstance(d, (ast.Name, ast.Attribute, ast.Call))
+                   and "jit" in ast.unparse(d)
+                   for n in ast.walk(tree) if isinstance(n, ast.FunctionDef)
+                   for d in n.decorator_list)
+
+    deferring = {m for m, t in ALL.items() if ("gtcompile.lazy", "on_first_use") in imports_of(t)}
+    assert "gtcompile.table" in deferring and "gtcompile.store._codec" in deferring
+    assert {m for m in ALL if jits(ALL[m])} >= {"gtcompile.store._kernels"}
+    assert sorted(m for m in deferring if jits(ALL[m])) == []
