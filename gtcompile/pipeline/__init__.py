@@ -23,11 +23,13 @@ In outline (the local executor):
    source and compare ``(relative path, size, mtime_ns)`` with the store's
    provenance (one :meth:`Store.provenance_all` call). Each sample is *new*,
    *up to date*, or *changed*; store keys whose source file is gone are *missing*.
-   A complete store thus costs a directory walk and a stat per file to re-check;
-   numba is not even imported. A root at an fsspec URL (``s3://``, ``gs://``, ...)
-   is listed through fsspec instead, and its sources are compared by the size,
-   modification time and ETag/generation the listing reports (no request per file;
-   see ``docs/datasets.md``); each is then read with one GET, for hash and table.
+   A complete local Zarr store thus costs a directory walk, a stat per file and
+   the store's JSON metadata to re-check; numba, numpy, zarr and fsspec are not
+   even imported (``tests/test_startup.py``). A root at an fsspec URL (``s3://``,
+   ``gs://``, ...) is listed through fsspec instead, and its sources are compared by
+   the size, modification time and ETag/generation the listing reports (no request
+   per file; see ``docs/datasets.md``); each is then read with one GET, for hash and
+   table.
 2. **Process** the new and changed samples with :func:`process_sample`, a pure
    function of ``(sample, params)`` (so any executor can run it): it reads the
    source once, hashes those bytes (XXH3-128, :data:`gtcompile.sources.HASH_ALGORITHM`),
