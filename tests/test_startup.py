@@ -199,3 +199,35 @@ def test_provenance_all_copies_unless_asked_not_to(built):
         p[key]["source"] = "changed by the caller"
         assert s.provenance_all()[key]["source"] == key
         assert s.provenance_all(copy=False) == s.provenance_all()
+
+
+# ------------------------------------------------- a store whose creation was killed
+@pytest.mark.parametrize("leftovers", [(), (".lock",), (".lock", ".staging/")])
+def test_a_build_completes_a_store_whose_creation_was_killed(built, tmp_path, leftovers):
+    # a writer killed before its first commit leaves a folder with its lock and
+    # staging area (or nothing): the next build creates the store there, as if new
+    root, _ = built
+    store = tmp_path / "s.zarr"
+    store.mkdir()
+    for name in leftovers:
+        (store / name).mkdir() if name.endswith("/") else (store / name).write_text("")
+    from gtcompile.store import store_exists
+
+    assert not store_exists(store)
+    s = gtcompile.build(str(root), str(store), dataset="glob", pattern="**/*.pfm", workers=1)
+    assert (s.built, s.skipped) == (5, 0)
+    assert store_exists(store)
+    with gtcompile.open_store(store) as r:
+        assert len(r) == 5
+
+
+def test_a_folder_that_is_not_a_store_is_still_refused(built, tmp_path):
+    from gtcompile.errors import GtcompileError
+
+    root, _ = built
+    store = tmp_path / "s.zarr"
+    store.mkdir()
+    (store / "notes.txt").write_text("mine")
+    with pytest.raises(GtcompileError, match="not a gtcompile store"):
+        gtcompile.build(str(root), str(store), dataset="glob", pattern="**/*.pfm", workers=1)
+    assert (store / "notes.txt").read_text() == "mine"

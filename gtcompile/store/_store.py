@@ -264,9 +264,16 @@ def _hdf5_backend():
 def store_exists(location) -> bool:
     """Whether anything is at the store location ``location`` (a local path: a file
     or folder of that name; an fsspec URL: an object or prefix), as a build asks
-    before it plans. A location as :func:`parse_location` returns it."""
+    before it plans. A location as :func:`parse_location` returns it.
+
+    A local folder holding nothing, or only what a writer killed while creating the
+    store left (its lock, staging area, temporary files), holds no store yet: False,
+    as the writer sees it (it creates the store there, under the lock)."""
     if not is_url(location):
-        return os.path.exists(location)
+        if not os.path.exists(location):
+            return False
+        path = Path(location)
+        return not (ZarrBackend.detect(path) and ZarrBackend(path).is_empty_dir())
     b = _remote().RemoteZarrBackend(location)
     return b.fs.exists(b.root)
 
