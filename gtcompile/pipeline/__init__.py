@@ -23,11 +23,13 @@ In outline (the local executor):
    source and compare ``(relative path, size, mtime_ns)`` with the store's
    provenance (one :meth:`Store.provenance_all` call). Each sample is *new*,
    *up to date*, or *changed*; store keys whose source file is gone are *missing*.
-   A complete store thus costs a directory walk and a stat per file to re-check;
-   numba is not even imported. A root at an fsspec URL (``s3://``, ``gs://``, ...)
-   is listed through fsspec instead, and its sources are compared by the size,
-   modification time and ETag/generation the listing reports (no request per file;
-   see ``docs/datasets.md``); each is then read with one GET, for hash and table.
+   A complete local Zarr store thus costs a directory walk, a stat per file and
+   the store's JSON metadata to re-check; numba, numpy, zarr and fsspec are not
+   even imported (``tests/test_startup.py``). A root at an fsspec URL (``s3://``,
+   ``gs://``, ...) is listed through fsspec instead, and its sources are compared by
+   the size, modification time and ETag/generation the listing reports (no request
+   per file; see ``docs/datasets.md``); each is then read with one GET, for hash and
+   table.
 2. **Process** the new and changed samples with :func:`process_sample`, a pure
    function of ``(sample, params)`` (so any executor can run it): it reads the
    source once, hashes those bytes (XXH3-128, :data:`gtcompile.sources.HASH_ALGORITHM`),
@@ -56,17 +58,31 @@ In outline (the local executor):
 Tables do not depend on the worker count or the thread count: the same inputs and
 parameters give the same tables (and checksums), however the build is run.
 """
-from gtcompile.pipeline.api import build, run_build
-from gtcompile.pipeline.commit import Committer
-from gtcompile.pipeline.dask import build_dask
-from gtcompile.pipeline.options import (BuildOptions, Callbacks, CommitOptions, Execution,
-                                        Selection, StoreOptions, TableOptions)
-from gtcompile.pipeline.paths import dataset_root, store_location
-from gtcompile.pipeline.plan import BuildPlan, plan_build
-from gtcompile.pipeline.sample import SampleResult, file_sha256, process_sample
-from gtcompile.pipeline.summary import BuildSummary
-
 __all__ = ["build", "build_dask", "run_build", "BuildOptions", "Selection", "TableOptions",
            "StoreOptions", "CommitOptions", "Execution", "Callbacks", "plan_build",
            "BuildPlan", "process_sample", "SampleResult", "Committer", "BuildSummary",
            "file_sha256", "store_location", "dataset_root"]
+
+#: Where each public name lives; loaded on first use, so that ``gtcompile build`` on
+#: an up-to-date store does not load the Dask executor (or anything it does not run).
+_HOMES = {"build": "api", "run_build": "api", "Committer": "commit", "build_dask": "dask",
+          "BuildOptions": "options", "Callbacks": "options", "CommitOptions": "options",
+          "Execution": "options", "Selection": "options", "StoreOptions": "options",
+          "TableOptions": "options", "dataset_root": "paths", "store_location": "paths",
+          "BuildPlan": "plan", "plan_build": "plan", "SampleResult": "sample",
+          "file_sha256": "sample", "process_sample": "sample", "BuildSummary": "summary"}
+
+
+def __getattr__(name):
+    home = _HOMES.get(name)
+    if home is None:
+        raise AttributeError(f"module 'gtcompile.pipeline' has no attribute {name!r}")
+    import importlib
+
+    value = getattr(importlib.import_module(f"gtcompile.pipeline.{home}"), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__():
+    return sorted(set(globals()) | set(_HOMES))

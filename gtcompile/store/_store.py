@@ -27,23 +27,22 @@ import warnings
 from pathlib import Path
 from typing import Any, Iterable, Iterator
 
-import numpy as np
-
+from gtcompile.lazy import on_first_use
 from gtcompile.errors import StoreCorruptError, StoreError, StoreFormatError
 from gtcompile.cluster import valid_mask
 from gtcompile.store._codec import (CorruptData, _clip_crop, decode_num_modes, decode_table,
                                     fill_mode1, segment_checksum, checksum_algorithm)
-from gtcompile.store._hdf5 import Hdf5Backend
 from gtcompile.store._keys import validate_key, validate_part_id
 from gtcompile.store._parts import (STORE_FORMAT, ZSTD_LEVEL, ChunkCodec, EncodedSample,
                                     PartMeta, PartMissing, assemble_part, check_provenance,
                                     check_version, encode_sample, now_iso)
 from gtcompile.store._safe import part_name
-from gtcompile.store._remote import HDF5_URL_MESSAGE, RemoteZarrBackend, parse_location
 from gtcompile.store._zarr import ZarrBackend
 from gtcompile.locations import STORE_BACKENDS, is_url, names_hdf5, store_format
 from gtcompile.params import params_text
 from gtcompile.table import FORMAT_VERSION, ModeTable, TableParams
+
+np = on_first_use("numpy", globals(), "np")
 
 __all__ = ["open_store", "Store", "StoreWriter", "write_part", "PartInfo", "chunk_codec",
            "store_exists", "bytes_on_disk"]
@@ -218,15 +217,20 @@ def _json_copy(v):
 def _select_backend(path, format: str | None):
     if format is not None and format not in STORE_BACKENDS:
         raise ValueError(f"format must be 'zarr', 'hdf5' or None, got {format!r}")
-    remote, where = parse_location(path)
-    if remote:  # an fsspec URL (file:// URLs come back as local paths)
-        if format == "hdf5" or names_hdf5(where):
-            raise StoreError(HDF5_URL_MESSAGE.format(url=where))
-        return RemoteZarrBackend(where)
+    if is_url(path):  # the fsspec side is imported for a URL only
+        from gtcompile.store._remote import HDF5_URL_MESSAGE, RemoteZarrBackend, parse_location
+
+        remote, where = parse_location(path)
+        if remote:  # an fsspec URL (file:// URLs come back as local paths)
+            if format == "hdf5" or names_hdf5(where):
+                raise StoreError(HDF5_URL_MESSAGE.format(url=where))
+            return RemoteZarrBackend(where)
+    else:  # what parse_location gives a path
+        where = path if isinstance(path, (str, os.PathLike)) else str(path)
     path = Path(where)
     if ZarrBackend.detect(path):
         on_disk = "zarr"
-    elif Hdf5Backend.detect(path):
+    elif _hdf5_backend().detect(path):
         on_disk = "hdf5"
     elif path.exists():
         raise StoreFormatError(f"{path} is not a gtcompile store (neither a Zarr store "
@@ -238,16 +242,39 @@ def _select_backend(path, format: str | None):
     # a new store: the name's rule, the one the build applies (locations.store_format;
     # given the name as passed, so "x.h5/" is a Zarr folder and ".h5" an HDF5 file)
     kind = on_disk or store_format(os.fspath(where), format)
-    return (ZarrBackend if kind == "zarr" else Hdf5Backend)(path)
+    return (ZarrBackend if kind == "zarr" else _hdf5_backend())(path)
+
+
+def _remote():
+    """The fsspec side of the store (:mod:`gtcompile.store._remote`), imported for a
+    URL only: a local store never loads it (nor fsspec)."""
+    from gtcompile.store import _remote as remote
+
+    return remote
+
+
+def _hdf5_backend():
+    """The HDF5 backend class, imported when a location is not a Zarr store (a Zarr
+    store's reader and writer, an up-to-date rebuild's among them, never load it)."""
+    from gtcompile.store._hdf5 import Hdf5Backend
+
+    return Hdf5Backend
 
 
 def store_exists(location) -> bool:
     """Whether anything is at the store location ``location`` (a local path: a file
     or folder of that name; an fsspec URL: an object or prefix), as a build asks
-    before it plans. A location as :func:`parse_location` returns it."""
+    before it plans. A location as :func:`parse_location` returns it.
+
+    A local folder holding nothing, or only what a writer killed while creating the
+    store left (its lock, staging area, temporary files), holds no store yet: False,
+    as the writer sees it (it creates the store there, under the lock)."""
     if not is_url(location):
-        return os.path.exists(location)
-    b = RemoteZarrBackend(location)
+        if not os.path.exists(location):
+            return False
+        path = Path(location)
+        return not (ZarrBackend.detect(path) and ZarrBackend(path).is_empty_dir())
+    b = _remote().RemoteZarrBackend(location)
     return b.fs.exists(b.root)
 
 
@@ -256,7 +283,7 @@ def bytes_on_disk(location) -> int:
     local folder's regular files summed (no link followed or counted, unreadable
     entries skipped); for an fsspec URL, its objects summed (0 if there is none)."""
     if is_url(location):
-        return RemoteZarrBackend(location).bytes_on_disk()
+        return _remote().RemoteZarrBackend(location).bytes_on_disk()
     path = os.fspath(location)
     if os.path.isfile(path):
         return os.path.getsize(path)
@@ -578,9 +605,11 @@ class Store:
         """The provenance dict stored with ``key`` (a copy)."""
         return self._run(key, lambda meta, slot, reader: _json_copy(meta.provenance[slot]))
 
-    def provenance_all(self) -> dict[str, dict]:
+    def provenance_all(self, *, copy: bool = True) -> dict[str, dict]:
         """``{key: provenance}`` of every sample, sorted by key (one metadata read per
-        part; the build's resume check)."""
+        part; the build's resume check). ``copy=False``: the store's own dicts, for a
+        caller that only reads them (the build's plan; copying was a third of an
+        up-to-date rebuild's planning)."""
         self._check_open()
         for attempt in range(3):
             try:
@@ -595,7 +624,8 @@ class Store:
                             f"[{name!r}, {slot}], but slot {slot} of part {name} "
                             f"{'does not exist' if slot >= len(meta) else 'holds another key'}"
                             f" (the part has {len(meta)} samples)")
-                    out[key] = _json_copy(meta.provenance[slot])
+                    prov = meta.provenance[slot]
+                    out[key] = _json_copy(prov) if copy else prov
                 return out
             except PartMissing as e:
                 if self._writable or attempt == 2:
