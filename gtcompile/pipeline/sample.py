@@ -188,25 +188,32 @@ def process_sample(sample, params: TableParams, *, root=None, expect_hash=None,
                              semantics=params.semantics, num_threads=num_threads)
     except (GtcompileError, OSError, ValueError) as e:
         return _failure(sample, e)
+    H, W = d.shape
+    valid = int(np.count_nonzero(table.valid))
     over = 0
-    if params.max_disp is not None:  # finite values >= max_disp (NaN compares False)
+    # finite values >= max_disp (NaN compares False); none where every pixel is valid
+    # (most SceneFlow maps), so no pass over the map there
+    if params.max_disp is not None and valid < H * W:
         over = int(np.count_nonzero(d >= params.max_disp))
         if over:  # a second pass over the map only where some value is that large
             over -= int(np.count_nonzero(d == np.inf))
-    valid = int(np.count_nonzero(table.valid))
-    kk = np.bincount(np.minimum(table.k, 4), minlength=5) if table.num_kept else np.zeros(5, int)
-    multi = (int(kk[2]), int(kk[3]), int(kk[4]))
-    hist = (valid - sum(multi),) + multi  # plain pixels and kept ones with K = 1 are uni-modal
-    table = ModeTable(table.valid, table.index, table.offsets, table.mu, table.count,
-                      table.params, None, check=False)  # the disparity is not shipped back
+    k = table.offsets[1:] - table.offsets[:-1]  # modes per kept pixel
+    # kept pixels with K >= 2, >= 3, >= 4 (three compares: np.bincount on top of
+    # np.minimum cost ~3x as much)
+    ge = [int(np.count_nonzero(k >= j)) for j in (2, 3, 4)]
+    multi = (ge[0] - ge[1], ge[1] - ge[2], ge[2])
+    hist = (valid - ge[0],) + multi  # plain pixels and kept ones with K = 1 are uni-modal
     encoded = None
     if codec is not None:
         from gtcompile.store import encode_sample
 
         encoded = encode_sample(sample.key, table, prov, params, codec=codec)
         table = None
+    else:  # the disparity is not shipped back
+        table = ModeTable(table.valid, table.index, table.offsets, table.mu, table.count,
+                          table.params, None, check=False)
     return SampleResult(key=sample.key, path=path, table=table, encoded=encoded, provenance=prov,
-                        pixels=int(d.size), valid=valid, over_max=over, hist=hist,
+                        pixels=H * W, valid=valid, over_max=over, hist=hist,
                         seconds=time.perf_counter() - t0)
 
 
