@@ -460,8 +460,8 @@ def main():
 @click.option("--format", "fmt", type=click.Choice(["zarr", "hdf5"]), default=None,
               help="Store backend. Default: from the suffix of --output.")
 @click.option("--workers", type=click.IntRange(min=1), default=None,
-              help="Worker threads, each running the serial kernels. Default: all cores; "
-                   "1 runs the kernels with all numba threads. With --executor dask and no "
+              help="Worker threads, each running the serial kernels (1: one core). Default: "
+                   "all cores. With --executor dask and no "
                    "--scheduler: the local cluster's worker processes (default: all cores).")
 @click.option("--executor", type=click.Choice(["local", "dask"]), default="local",
               show_default=True,

@@ -76,3 +76,28 @@ def test_statistics_match_their_definitions(tmp_path, kind, params, encode):
             assert sum(hist[1:]) > 0  # the block's borders are multi-modal
         if kind == "large" and params.max_disp is not None:
             assert over > 0
+
+
+@pytest.mark.parametrize("workers, n_maps, threads", [(1, 3, 1), (2, 3, 1), (2, 1, 2),
+                                                      (4, 2, 2), (3, 2, 1)])
+def test_local_build_threads_per_map(tmp_path, monkeypatch, workers, n_maps, threads):
+    # each worker clusters on one core; only samples fewer than the workers get the
+    # cores left over, so a build never runs more kernel threads than --workers
+    import gtcompile.pipeline.local as local
+
+    seen = []
+    real = local.process_sample
+
+    def spy(*a, **kw):
+        seen.append(kw["num_threads"])
+        return real(*a, **kw)
+
+    monkeypatch.setattr(local, "process_sample", spy)
+    root = tmp_path / "maps"
+    root.mkdir()
+    for i in range(n_maps):
+        gtcompile.io.write_pfm(root / f"m{i}.pfm", fake_disparity((24, 32), i))
+    s = gtcompile.build(root, tmp_path / "s.zarr", dataset="glob", pattern="*.pfm",
+                        workers=workers)
+    assert s.built == n_maps
+    assert seen == [threads] * n_maps

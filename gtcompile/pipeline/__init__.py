@@ -40,8 +40,8 @@ In outline (the local executor):
    the table for the store. Samples run on ``workers`` *threads* of the calling
    process, each running numba's serial kernels (the kernels, file reads, hashing
    and most of the encoding release the GIL), so there is no worker start-up, no
-   pickling and no second copy of numba; one worker runs each map's kernels on
-   numba's thread count of plain threads instead. Before the workers start, the
+   pickling and no second copy of numba (``workers=1`` uses one core; only samples
+   fewer than ``workers`` get threads of their own). Before the workers start, the
    kernels the parameters need are compiled into numba's cache if it lacks them
    (:func:`gtcompile.pipeline.kernels.ensure_build_kernels`: once per machine, announced
    through ``notify``). At most ``2 * workers + 2`` samples are in flight, and

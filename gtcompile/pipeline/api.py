@@ -45,7 +45,7 @@ def build(root, store, *, dataset: str | None = None, window=(1, 9), eps: float 
         Store backend (default from the suffix).
     workers : int, optional
         Worker threads, each running the serial kernels (one sample at a time per
-        thread); 1 runs each map on numba's thread count. Default: all cores.
+        thread, so 1 uses one core). Default: all cores.
         Tables do not depend on it.
     keep_going : bool
         Record broken sources as failures in the store and build the rest (the

@@ -68,10 +68,13 @@ class _Runner:
     """Runs :func:`process_sample` over todo items on ``workers`` threads; yields the
     results in submission order.
 
-    More than one worker: each thread runs numba's serial kernels (``num_threads=1``:
-    nogil, no thread pool), so the workers together keep every core busy and the
-    reading, hashing and encoding of one sample overlap the clustering of another.
-    One worker: each map's kernels run on numba's thread count of plain threads.
+    Each thread runs numba's serial kernels (``num_threads=1``: nogil, no thread
+    pool), so the workers together keep ``workers`` cores busy and the reading,
+    hashing and encoding of one sample overlap the clustering of another. Splitting
+    a map's clustering over threads costs CPU (a thread started per call, the row
+    split; ~1 ms of a 540x960 map's ~10), so ``workers=1`` means one core, not one
+    map at a time on all of them. Only when there are fewer samples than
+    ``workers`` does each map get the threads left over (``workers // samples``).
     """
 
     def __init__(self, todo: Sequence[_Todo], params: TableParams, *, root: str,
@@ -83,7 +86,8 @@ class _Runner:
         self.options = options
         self.codec = codec
         self.stopped = False
-        self.threads = None if self.workers == 1 else 1
+        # cores this build may use per sample in flight (1 unless samples are fewer)
+        self.threads = max(1, int(workers) // self.workers)
 
     def stop(self) -> None:
         """Submit nothing more (in-flight samples are still yielded)."""
