@@ -42,6 +42,15 @@ MAX_CHUNK_BYTES = 1 << 20
 #: zstd level of both backends' structured chunks (level 3 stores them ~7% smaller
 #: than level 1 and decodes them slightly faster, for ~0.15 ms more per map).
 ZSTD_LEVEL = 3
+#: Frame parameters that replace :data:`ZSTD_LEVEL`'s own for one chunk: its strategy
+#: (double fast) and window, with match tables sized for a 24 KiB input instead of
+#: the 2**16 + 2**15 entries level 3 picks for it (set up for every frame), and
+#: 6-byte rather than 5-byte minimum matches. On ``sceneflow_like`` maps' segments
+#: (100 maps, 540x960, all of a map's chunks; #12) compression took 1.12 instead of
+#: 1.32 ms CPU per map (min of 40 interleaved batches) for 0.3% fewer bytes
+#: (146.96 vs 147.38 KB per map); plain level 1 took 1.09 ms for 1.6% more bytes.
+#: Any zstd decoder reads these frames (only the encoder's search changes).
+ZSTD_TABLES = {"hash_log": 12, "chain_log": 10, "min_match": 6}
 #: A chunk whose zstd frame at :data:`ZSTD_LEVEL` is larger than this share of the
 #: chunk is written at :data:`FAST_LEVEL` instead: so fast a level that on the
 #: noise-like low bytes of the means (about 3/4 of a store) it finds nothing and
@@ -64,19 +73,31 @@ RAWISH_SHARE = 0.97
 _LOCAL = threading.local()
 
 
-def zstd_compressor(level: int):
-    """This thread's ``zstandard`` compressor for ``level`` (frames with content size and
-    checksum, as the Zarr ``zstd`` codec writes them). Contexts are reused: creating one
-    per chunk (what numcodecs does) costs more than compressing a 24 KiB chunk."""
+def zstd_compressor(level: int, chunk: int = WRITE_CHUNK_BYTES):
+    """This thread's ``zstandard`` compressor for ``level`` and inputs of ``chunk``
+    bytes (frames with content size and checksum, as the Zarr ``zstd`` codec writes
+    them; :data:`ZSTD_LEVEL` with :data:`ZSTD_TABLES`, never larger than the level's
+    own). Contexts are reused: creating one per chunk (what numcodecs does) costs
+    more than compressing a 24 KiB chunk."""
     cache = getattr(_LOCAL, "cctx", None)
     if cache is None:
         cache = _LOCAL.cctx = {}
-    c = cache.get(level)
+    c = cache.get((level, chunk))
     if c is None:
         import zstandard
 
-        c = cache[level] = zstandard.ZstdCompressor(level=level, write_checksum=True,
-                                                    write_content_size=True)
+        if level == ZSTD_LEVEL:
+            own = zstandard.ZstdCompressionParameters.from_level(level, source_size=chunk)
+            tables = {"hash_log": min(ZSTD_TABLES["hash_log"], own.hash_log),
+                      "chain_log": min(ZSTD_TABLES["chain_log"], own.chain_log),
+                      "min_match": ZSTD_TABLES["min_match"]}
+            params = zstandard.ZstdCompressionParameters.from_level(
+                level, source_size=chunk, write_checksum=1, write_content_size=1, **tables)
+            c = zstandard.ZstdCompressor(compression_params=params)
+        else:
+            c = zstandard.ZstdCompressor(level=level, write_checksum=True,
+                                         write_content_size=True)
+        cache[(level, chunk)] = c
     return c
 
 
@@ -139,8 +160,8 @@ class ChunkCodec:
         c = self.chunk
         n = segment.shape[0]
         full = n // c
-        enc = zstd_compressor(self.level).compress
-        fast = zstd_compressor(FAST_LEVEL).compress
+        enc = zstd_compressor(self.level, c).compress
+        fast = zstd_compressor(FAST_LEVEL, c).compress
         limit = RAW_SHARE * c
         rawish = RAWISH_SHARE * c
         first_noise = n if noise_from is None else -(-int(noise_from) // c)
