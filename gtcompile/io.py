@@ -258,9 +258,12 @@ def _finite_or_nan(a: np.ndarray) -> np.ndarray:
         a[np.isinf(a)] = np.nan
         return a
     step = 1 << 16
+    mask = np.empty(min(step, flat.shape[0]), bool)  # one mask for every block
     for i in range(0, flat.shape[0], step):
         blk = flat[i:i + step]
-        blk[np.isinf(blk)] = np.nan  # NaN stays NaN; only the infinities change
+        m = np.isinf(blk, out=mask[:blk.shape[0]])
+        if m.any():  # most maps have none: no masked assignment then
+            blk[m] = np.nan  # NaN stays NaN; only the infinities change
     return a
 
 
