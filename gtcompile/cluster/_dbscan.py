@@ -741,15 +741,13 @@ def _rows_1d(d, max_disp, valid, y0, y1, n, eps, rowcap, pix_x, pix_k, mu_buf, c
 
 @njit(cache=True, nogil=True, no_cfunc_wrapper=True, error_model="numpy")
 def _rows_steps(clean, marks, links, y0, y1, m, n, eps, rowcap, pix_x, pix_k, mu_buf,
-                cnt_buf, row_np, row_nm, row_pb, row_mb, chunk, counter):
-    """Taller windows, min_pts = 1 (rows prepared first): :func:`_row_steps`."""
+                cnt_buf, row_np, row_nm, row_pb, row_mb, chunk, counter, slot, f8, i8):
+    """Taller windows, min_pts = 1 (rows prepared first): :func:`_row_steps`. The
+    scratch (``slot``; ``f8`` (3, m*n), ``i8`` (2, m*n)) is the calling thread's,
+    allocated by the caller (an ``np.empty`` here compiles an allocator per type)."""
     W = clean.shape[1]
-    cap = m * n
     R = y1 - y0
     nchunks = (R + chunk - 1) // chunk
-    slot = np.empty(3, np.int64)
-    f8 = np.empty((3, cap), np.float64)
-    i8 = np.empty((2, cap), np.int64)
     while True:
         r0, r1 = _claim(counter, nchunks, chunk, R, W, rowcap, slot)
         if r0 < 0:
@@ -855,6 +853,13 @@ def _scratch_1d(W: int, n: int) -> tuple:
             i8[3 + 2 * W:3 + 7 * W].reshape(5, W), f8[6 * W:6 * W + n],
             f8[6 * W + n:6 * W + 2 * n], f8[6 * W + 2 * n:], i8[3 + 7 * W:3 + 7 * W + n],
             i8[3 + 7 * W + n:])
+
+
+def _scratch_steps(cap: int) -> tuple:
+    """The calling thread's scratch of :func:`_rows_steps` (``slot``, ``f8``, ``i8``)."""
+    i8 = _scratch("steps_i8", 3 + 2 * cap, np.int64)
+    return (i8[:3], _scratch("steps_f8", 3 * cap, np.float64).reshape(3, cap),
+            i8[3:].reshape(2, cap))
 
 
 def run_threads(threads: int, fn, args_of) -> None:
@@ -988,8 +993,13 @@ def dbscan_modes(d: np.ndarray, max_disp: float, m: int, n: int, eps: float,
                 fn, args = _rows_general, (d, md, clean, valid, marks, links, prep,
                                            with_marks, y0, y1, m, n, eps, min_pts,
                                            rowcap) + out
-            run_threads(min(S, -(-R // _CHUNK_ROWS)), fn,
-                        (lambda t: args + _scratch_1d(W, n)) if one_d else (lambda t: args))
+            if one_d:  # each thread's scratch, allocated in that thread
+                args_of = lambda t: args + _scratch_1d(W, n)  # noqa: E731
+            elif min_pts <= 1:
+                args_of = lambda t: args + _scratch_steps(cap)  # noqa: E731
+            else:
+                args_of = lambda t: args  # noqa: E731
+            run_threads(min(S, -(-R // _CHUNK_ROWS)), fn, args_of)
             if row_np.min() >= 0:
                 break
         parts.append(_compacted(y0, W, pix_x, pix_k, mu_buf, cnt_buf, row_np, row_nm,
