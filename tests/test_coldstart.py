@@ -128,12 +128,22 @@ def test_processes_of_one_machine_compile_once(tmp_path):
     assert all(did == 1 for _c, did in got)  # every one found the cache cold and waited
 
 
+#: window -> (kernels this process compiles, kernels it leaves to the helper)
+SPLITS = {
+    (1, 9): ({"_rows_1d", "_span_modes"}, {"_row_spans", "_compact"}),
+    (3, 9): ({"_rows_steps", "_row_steps", "_compact"},
+             {"_prep_rows", "_prep_row", "_mark_row", "_link_row", "_clean_rows"}),
+}
+
+
 @pytest.mark.skipif(len(os.sched_getaffinity(0)) < 2, reason="the helper needs 2 cores")
-def test_first_window_modes_compiles_in_two_processes(tmp_path):
-    """A first window_modes on an empty cache leaves _row_spans and _compact to a
-    helper process (this one never compiles them, only loads them) while it compiles
-    _span_modes and then the row driver, and returns the same table as a call on the
-    warm cache; the 1-row path then holds one specialisation each."""
+@pytest.mark.parametrize("window", sorted(SPLITS))
+def test_first_window_modes_compiles_in_two_processes(tmp_path, window):
+    """A first window_modes on an empty cache leaves part of its kernels to a helper
+    process (this one never compiles them, only loads them: for 1x9 _row_spans and
+    _compact while it compiles _span_modes and then the row driver; for 3x9 the
+    prepare pass while it compiles the row pass), and returns the same table as a
+    call on the warm cache; the cache then holds one specialisation each."""
     code = textwrap.dedent("""
         import numpy as np
         from numba.core import event
@@ -146,7 +156,7 @@ def test_first_window_modes_compiles_in_two_processes(tmp_path):
         event.register("numba:compile", L())
         import gtcompile
         from gtcompile.synthetic import sceneflow_like
-        t = gtcompile.window_modes(sceneflow_like(60, 200, seed=4), window=(1, 9), eps=3,
+        t = gtcompile.window_modes(sceneflow_like(60, 200, seed=4), window=WINDOW, eps=3,
                                    num_threads=1)
         np.save(__import__("sys").argv[1], np.concatenate([t.index, t.offsets,
                 t.mu.view(np.int32), t.count]).astype(np.int64))
@@ -157,14 +167,16 @@ def test_first_window_modes_compiles_in_two_processes(tmp_path):
                GTCOMPILE_COMPILE_HELPERS="1")
     runs = []
     for i in range(2):
-        out = subprocess.run([sys.executable, "-c", code, str(tmp_path / f"{i}.npy")],
+        out = subprocess.run([sys.executable, "-c", code.replace("WINDOW", repr(window)),
+                              str(tmp_path / f"{i}.npy")],
                              capture_output=True, text=True, env=env, timeout=600)
         assert out.returncode == 0, out.stderr
         runs.append(out.stdout.split())
     import numpy as np
 
-    assert {"_rows_1d", "_span_modes"} <= set(runs[0])
-    assert not {"_row_spans", "_compact"} & set(runs[0])
+    here, helper = SPLITS[window]
+    assert here <= set(runs[0]), runs[0]
+    assert not helper & set(runs[0]), runs[0]
     assert runs[1] == []  # warm: nothing compiled
     assert np.array_equal(np.load(tmp_path / "0.npy"), np.load(tmp_path / "1.npy"))
     for k, paths in _cache_files(tmp_path / "cache").items():

@@ -5,8 +5,10 @@ For the paper's 1-row windows (``min_pts = 1``) a helper process compiles
 ``_row_spans`` and ``_compact`` while this one compiles the biggest kernel,
 ``_span_modes`` (~2 s); the row driver ``_rows_1d`` then compiles here as soon as
 the helper's two are cached, loading them (so the helper's start-up is not on the
-way to the first table). ``window_modes`` calls :func:`ensure` before its
-first kernel call; a build calls ``gtcompile.jit.ensure_kernels`` with this set and
+way to the first table). Taller windows with ``min_pts = 1`` (3x9 for KITTI) split
+the same way: the helper compiles the prepare pass ``_prep_rows`` while this
+process compiles the row pass ``_rows_steps`` and ``_compact``.
+``window_modes`` calls :func:`ensure` before its first kernel call; a build calls ``gtcompile.jit.ensure_kernels`` with this set and
 the store's (``gtcompile.store.warmup``), so both compile at the same time.
 """
 from __future__ import annotations
@@ -126,18 +128,73 @@ def _row_kernels() -> list:
     return [k._row_spans, k._compact]
 
 
+#: What the helper process runs for taller windows with ``min_pts = 1``: the prepare
+#: pass ``_prep_rows`` (:func:`_prep_here`), independent of the row pass.
+PREP_CODE = "from gtcompile.cluster.warmup import _prep_here\n_prep_here()\n"
+
+
+def _prep_helper() -> str | None:
+    from gtcompile.cluster import _dbscan as k
+
+    return None if jit.is_cached(k._prep_rows) else PREP_CODE
+
+
+def _prep_here() -> None:
+    """Compile ``_prep_rows`` (and its callees) with the argument types
+    ``dbscan_modes`` passes, on an empty row range (nothing is read or written)."""
+    from gtcompile.cluster import _dbscan as k
+
+    W = 8
+    k._prep_rows(np.ones((1, W), np.float32), np.float32(192.0), np.empty((1, W), np.float32),
+                 np.empty((1, W), np.bool_), 4, 3.0, np.empty((1, W), np.uint8),
+                 np.empty((1, W + 1), np.int32), True, 0, 0)
+
+
+def _rows_steps_here() -> None:
+    """Compile the row pass of taller windows, ``_rows_steps``, and ``_compact`` with
+    the argument types ``dbscan_modes`` passes, on an empty row range (the drivers
+    return at once), while the helper compiles the prepare pass."""
+    from gtcompile.cluster import _dbscan as k
+
+    W = 8
+    z = np.zeros(1, np.int64)
+    if not jit.is_cached(k._rows_steps):
+        k._rows_steps(np.empty((1, W), np.float32), np.empty((1, W), np.uint8),
+                      np.empty((1, W + 1), np.int32), 0, 0, 3, 9, 3.0, 40,
+                      np.empty(W, np.int32), np.empty(W, np.int32), np.empty(W, np.float32),
+                      np.empty(W, np.uint16), z, z.copy(), z.copy(), z.copy(), 8, z.copy(),
+                      *k._scratch_steps(27))
+    if not jit.is_cached(k._compact):
+        k._compacted(0, W, np.empty(W, np.int32), np.empty(W, np.int32),
+                     np.empty(W, np.float32), np.empty(W, np.uint16), z, z.copy(), z.copy(),
+                     z.copy())
+
+
+def _prep_kernels() -> list:
+    from gtcompile.cluster import _dbscan as k
+
+    return [k._prep_rows]
+
+
+#: Per window kind: (helper code, compile_here, helper kernels); the reference
+#: semantics and min_pts > 1 compile in this process alone.
+_SPLITS = {
+    "1d": (_row_helper, _span_modes_here, _row_kernels),
+    "steps": (_prep_helper, _rows_steps_here, _prep_kernels),
+}
+
+
 def kernel_set(params) -> jit.KernelSet:
     """The :class:`~gtcompile.jit.KernelSet` of clustering with ``params``
     (a :class:`~gtcompile.params.TableParams`)."""
     key = ("cluster", _kind(params), params.window, params.min_pts, params.semantics)
     got = _SETS.get(key)
     if got is None:
-        one_d = _kind(params) == "1d"
+        split = _SPLITS.get(_kind(params))
         got = _SETS[key] = jit.KernelSet(
             key=key, kernels=lambda: _kernels(params), exercise=lambda: _exercise(params),
-            helper_code=_row_helper if one_d else (lambda: None),
-            compile_here=_span_modes_here if one_d else (lambda: None),
-            helper_kernels=_row_kernels if one_d else (lambda: []))
+            **({} if split is None else dict(helper_code=split[0], compile_here=split[1],
+                                             helper_kernels=split[2])))
     return got
 
 
