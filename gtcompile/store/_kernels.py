@@ -27,7 +27,7 @@ DECODE_ERRORS = {
 _NAN_BITS = np.uint32(0x7FC00000)
 
 
-@njit(cache=True, nogil=True, no_cfunc_wrapper=True, inline="always")
+@njit(cache=True, nogil=True, no_cfunc_wrapper=True, no_cpython_wrapper=True)
 def _rd(buf, off, n, i, size):
     """Value ``i`` (as int64) of a byte-plane-split field of ``n`` values of ``size``
     (1, 2 or 4) bytes, or of 4-bit values two to a byte (``size`` 0, low nibble
@@ -153,7 +153,7 @@ def _fill_bands(seg, vbits, full, index, offsets, bits, count, rp, mp, band_off,
         _put(seg, o_mrows, n1, nb, Mb, w4)
 
 
-@njit(cache=True, nogil=True, no_cfunc_wrapper=True, inline="always")
+@njit(cache=True, nogil=True, no_cfunc_wrapper=True, no_cpython_wrapper=True)
 def _unpack_row(st, vo, x0, x1, out):
     """``out[:] = `` bits ``x0:x1`` of the packed row at ``st[vo]`` (MSB first)."""
     c = np.uint64(0)
@@ -174,7 +174,7 @@ def _unpack_row(st, vo, x0, x1, out):
         c += np.uint64(1)
 
 
-@njit(cache=True, nogil=True, no_cfunc_wrapper=True, inline="always")
+@njit(cache=True, nogil=True, no_cfunc_wrapper=True, no_cpython_wrapper=True)
 def _dmu(lo, st, o_hi, Rb, g, r):
     """The stored delta of a mode 2..: bytes 0-1 from the low pairs (entry ``g``),
     2-3 from the band's ``mhi`` planes at ``st[o_hi]`` (entry ``r`` of ``Rb``)."""
