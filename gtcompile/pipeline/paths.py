@@ -67,7 +67,8 @@ def _relpath_under(root):
 
     def rel(path) -> str:
         p = os.fspath(path)
-        if p.startswith(prefix) and len(p) > cut and normpath(p) == p:
+        # (p[cut] != sep: under the root "/", "//a" is normal but not "/" + "/a")
+        if p.startswith(prefix) and len(p) > cut and p[cut] != sep and normpath(p) == p:
             return p[cut:] if sep == "/" else p[cut:].replace(sep, "/")
         return _relpath(p, root)
 
