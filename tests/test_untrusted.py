@@ -521,8 +521,14 @@ def test_8_epochs_differ_in_dataloader_workers(tmp_path_factory, ctx, persistent
     tree = make_sceneflow(base / "sf", n=6, size=(40, 64))
     ds = StereoModesDataset(tree.root, None, "sceneflow", crop=(13, 30), hflip=0.5, seed=7,
                             with_modes=False)
-    got = _epoch_crops(ds, ctx, persistent)
-    assert got[0] != got[1] != got[2] and got[0] != got[2]
+    # fresh spawn-context workers are started anew for every epoch (each re-imports
+    # torch, seconds apiece): two epochs there show that the epoch reaches workers
+    # unpickled afresh; the other combinations start their workers once (or fork them)
+    # and run three
+    epochs = 2 if (ctx == "spawn" and not persistent) else 3
+    got = _epoch_crops(ds, ctx, persistent, epochs)
+    assert len(got) == epochs
+    assert all(got[a] != got[b] for a in range(epochs) for b in range(a + 1, epochs))
     for e, crops in enumerate(got):  # reproducible: what the dataset draws for seed+epoch
         ds.set_epoch(e)
         assert crops == [tuple(ds[i]["crop"].tolist()) + (bool(ds[i]["flipped"]),)
