@@ -57,3 +57,74 @@ def threads_on_small_maps():
         mp.setattr(_dbscan, "MIN_PIXELS_PER_THREAD", 1)
         mp.setattr(_dbscan, "default_threads", lambda: 3)
         yield
+
+
+# ------------------------------------------------------- subprocesses started early
+# A few tests run a subprocess that spends tens of seconds compiling numba kernels into
+# an empty cache by design (e.g. a bounds-checked build, which must never share the
+# production cache). The suite runs in one process on one core; started as soon as
+# the tests are collected, such a subprocess compiles on an otherwise idle core while
+# the tests before it run. The test still waits for it and checks all it would have
+# checked (exit status, output); nothing is skipped when it is deselected or run
+# alone (then it starts when the test does). A test opts in with
+# ``@start_early(popen_args_factory)`` and takes the ``early_process`` fixture.
+_EARLY: dict = {}
+
+
+def start_early(make):
+    """Decorator: ``make(tmpdir)`` returns ``(args, kwargs)`` for ``subprocess.Popen``
+    (stdout and stderr piped as text); the test gets the process from
+    ``early_process`` and must wait for it."""
+    def mark(fn):
+        fn._start_early = make
+        return fn
+    return mark
+
+
+def _popen_early(make):
+    import subprocess
+    import tempfile
+
+    tmp = tempfile.mkdtemp(prefix="gtcompile-early-")
+    args, kwargs = make(tmp)
+    proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            **kwargs)
+    return proc, tmp
+
+
+def pytest_collection_finish(session):
+    if session.config.option.collectonly:
+        return
+    for item in session.items:
+        make = getattr(getattr(item, "function", None), "_start_early", None)
+        if make is not None and item.nodeid not in _EARLY:
+            _EARLY[item.nodeid] = _popen_early(make)
+
+
+@pytest.fixture
+def early_process(request):
+    """The test's early-started ``subprocess.Popen`` (started now if it was not)."""
+    import shutil
+
+    entry = _EARLY.pop(request.node.nodeid, None)
+    if entry is None:
+        entry = _popen_early(request.function._start_early)
+    proc, tmp = entry
+    try:
+        yield proc
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+def pytest_sessionfinish(session):
+    import shutil
+
+    while _EARLY:  # started for tests that never ran (an interrupted session)
+        _, (proc, tmp) = _EARLY.popitem()
+        if proc.poll() is None:
+            proc.kill()
+        proc.communicate()
+        shutil.rmtree(tmp, ignore_errors=True)

@@ -26,6 +26,7 @@ from gtcompile.store import PartInfo, chunk_codec, open_store, sample_checksum, 
 from gtcompile.store._codec import BAND_ROWS, decode_table, encode_table
 from gtcompile.table import FORMAT_VERSION
 
+from conftest import start_early
 from stored import as_stored, lacks_mode1, same_table
 
 PARAMS = TableParams(window=(1, 9), eps=3.0)
@@ -215,15 +216,23 @@ _BOUNDS_SCRIPT = textwrap.dedent("""
 """)
 
 
-def test_decoders_stay_in_bounds_on_corrupt_segments(tmp_path):
+def _bounds_checked_run(tmp):
+    env = dict(os.environ, NUMBA_BOUNDSCHECK="1", NUMBA_CACHE_DIR=os.path.join(tmp, "nb"))
+    return [sys.executable, "-c", _BOUNDS_SCRIPT], {"env": env}
+
+
+@start_early(_bounds_checked_run)  # ~30 s of cold compiling, overlapped (conftest.py)
+def test_decoders_stay_in_bounds_on_corrupt_segments(early_process):
     """The same damage as above with the kernels compiled *with* bounds checks (a fresh
     numba cache, NUMBA_BOUNDSCHECK=1): an index past any buffer raises IndexError
     there, where the production build would read stray memory."""
-    env = dict(os.environ, NUMBA_BOUNDSCHECK="1", NUMBA_CACHE_DIR=str(tmp_path / "nb"))
-    r = subprocess.run([sys.executable, "-c", _BOUNDS_SCRIPT], env=env, capture_output=True,
-                       text=True, timeout=600)
-    assert r.returncode == 0, r.stderr[-3000:]
-    assert "decoded" in r.stdout
+    try:
+        out, err = early_process.communicate(timeout=600)
+    except subprocess.TimeoutExpired:
+        early_process.kill()
+        raise
+    assert early_process.returncode == 0, err[-3000:]
+    assert "decoded" in out
 
 
 def _oracle_segment(table, bh=16):  # docs/format.md §5: "writers use bh = 16"
