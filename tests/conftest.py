@@ -60,71 +60,122 @@ def threads_on_small_maps():
 
 
 # ------------------------------------------------------- subprocesses started early
-# A few tests run a subprocess that spends tens of seconds compiling numba kernels into
-# an empty cache by design (e.g. a bounds-checked build, which must never share the
-# production cache). The suite runs in one process on one core; started as soon as
-# the tests are collected, such a subprocess compiles on an otherwise idle core while
-# the tests before it run. The test still waits for it and checks all it would have
-# checked (exit status, output); nothing is skipped when it is deselected or run
-# alone (then it starts when the test does). A test opts in with
-# ``@start_early(popen_args_factory)`` and takes the ``early_process`` fixture.
-_EARLY: dict = {}
+# Some tests only run a subprocess and check what it did: the example scripts, run as
+# a user would, and a build of the kernels with bounds checks into an empty numba
+# cache (tens of seconds of compiling by design). The suite runs in one process that
+# mostly keeps one core busy, so once the tests are collected one background thread
+# runs the subprocesses of the selected tests that opt in, one at a time, in test
+# order, on the other core. Each test still waits for its own subprocess and checks
+# everything it checked before (exit status, output); a test whose subprocess has not
+# started when the test is reached starts it itself, and a test run alone just runs
+# it. A test opts in with ``@start_early(make)`` and takes the ``early_process``
+# fixture; ``make(tmpdir, params)`` (params: the test's parametrisation) returns
+# ``(args, popen_kwargs)``; stdout and stderr go to files, never an unread pipe.
+import shutil
+import subprocess
+import tempfile
+import threading
 
 
 def start_early(make):
-    """Decorator: ``make(tmpdir)`` returns ``(args, kwargs)`` for ``subprocess.Popen``
-    (stdout and stderr piped as text); the test gets the process from
-    ``early_process`` and must wait for it."""
+    """Decorator: run the test's subprocess ``make(tmpdir, params)`` early."""
     def mark(fn):
         fn._start_early = make
         return fn
     return mark
 
 
-def _popen_early(make):
-    import subprocess
-    import tempfile
+class _Early:
+    def __init__(self, make, params):
+        self.make, self.params = make, params
+        self.lock = threading.Lock()
+        self.proc = self.tmp = None
 
-    tmp = tempfile.mkdtemp(prefix="gtcompile-early-")
-    args, kwargs = make(tmp)
-    proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            **kwargs)
-    return proc, tmp
+    def start(self) -> subprocess.Popen:
+        """Start the subprocess unless it was (thread-safe, once)."""
+        with self.lock:
+            if self.proc is None:
+                self.tmp = tempfile.mkdtemp(prefix="gtcompile-early-")
+                args, kwargs = self.make(self.tmp, self.params)
+                with open(os.path.join(self.tmp, "stdout"), "w") as out, \
+                        open(os.path.join(self.tmp, "stderr"), "w") as err:
+                    self.proc = subprocess.Popen(args, stdout=out, stderr=err, text=True,
+                                                 **kwargs)
+            return self.proc
+
+    def wait(self, timeout):
+        """``(returncode, stdout, stderr)``; kills it past ``timeout`` seconds of waiting
+        here and raises ``subprocess.TimeoutExpired``."""
+        proc = self.start()
+        try:
+            proc.wait(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+            raise
+        with open(os.path.join(self.tmp, "stdout")) as out, \
+                open(os.path.join(self.tmp, "stderr")) as err:
+            return proc.returncode, out.read(), err.read()
+
+    def close(self):
+        with self.lock:
+            if self.proc is None:
+                self.proc = False  # never start it now
+                return
+        if self.proc and self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait()
+        if self.tmp:
+            shutil.rmtree(self.tmp, ignore_errors=True)
+
+
+_EARLY: dict = {}
+_STOP = threading.Event()
+
+
+def _run_in_background(entries):
+    for e in entries:
+        if _STOP.is_set():
+            return
+        try:
+            proc = e.start()
+        except Exception:  # noqa: BLE001 - the test starts it again and reports
+            proc = None
+        if proc:
+            while proc.poll() is None and not _STOP.wait(0.1):
+                pass
 
 
 def pytest_collection_finish(session):
     if session.config.option.collectonly:
         return
+    entries = []
     for item in session.items:
         make = getattr(getattr(item, "function", None), "_start_early", None)
-        if make is not None and item.nodeid not in _EARLY:
-            _EARLY[item.nodeid] = _popen_early(make)
+        if make is not None:
+            params = dict(getattr(getattr(item, "callspec", None), "params", {}))
+            _EARLY[item.nodeid] = _Early(make, params)
+            entries.append(_EARLY[item.nodeid])
+    if len(entries) > 1 or (entries and len(session.items) > 1):
+        threading.Thread(target=_run_in_background, args=(entries,), daemon=True,
+                         name="gtcompile-early").start()
 
 
 @pytest.fixture
 def early_process(request):
-    """The test's early-started ``subprocess.Popen`` (started now if it was not)."""
-    import shutil
-
+    """The test's subprocess (an ``_Early``: ``.wait(timeout)`` gives ``(returncode,
+    stdout, stderr)``), started early or now."""
     entry = _EARLY.pop(request.node.nodeid, None)
     if entry is None:
-        entry = _popen_early(request.function._start_early)
-    proc, tmp = entry
+        params = dict(getattr(getattr(request.node, "callspec", None), "params", {}))
+        entry = _Early(request.function._start_early, params)
     try:
-        yield proc
+        yield entry
     finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.communicate()
-        shutil.rmtree(tmp, ignore_errors=True)
+        entry.close()
 
 
 def pytest_sessionfinish(session):
-    import shutil
-
+    _STOP.set()
     while _EARLY:  # started for tests that never ran (an interrupted session)
-        _, (proc, tmp) = _EARLY.popitem()
-        if proc.poll() is None:
-            proc.kill()
-        proc.communicate()
-        shutil.rmtree(tmp, ignore_errors=True)
+        _EARLY.popitem()[1].close()

@@ -10,12 +10,12 @@ import importlib
 import math
 import os
 import re
-import subprocess
 import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import start_early
 
 torch = pytest.importorskip("torch")
 
@@ -29,18 +29,23 @@ def test_the_families_are_there():
             "my_own_dataset.py", "train_minimal.py"} <= set(EXAMPLES)
 
 
-@pytest.mark.parametrize("name", EXAMPLES)
-def test_example_runs(name):
+def _example(tmp, params):
     env = {**os.environ, "PYTHONHASHSEED": "0"}
-    proc = subprocess.run([sys.executable, f"examples/{name}", "--steps", "2"], cwd=REPO,
-                          env=env, capture_output=True, text=True, timeout=280)
-    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
-    steps = re.findall(r"^step (\d+)/2 .*?(-?\d+\.\d+)", proc.stdout, re.M)
-    assert [s for s, _ in steps] == ["1", "2"], proc.stdout
-    assert all(math.isfinite(float(v)) and float(v) > 0 for _, v in steps), proc.stdout
-    assert "Traceback" not in proc.stderr
+    return [sys.executable, f"examples/{params['name']}", "--steps", "2"], {"cwd": REPO,
+                                                                          "env": env}
+
+
+@pytest.mark.parametrize("name", EXAMPLES)
+@start_early(_example)  # a subprocess of ~15 s each, run beside other tests (conftest.py)
+def test_example_runs(name, early_process):
+    rc, stdout, stderr = early_process.wait(timeout=280)
+    assert rc == 0, stdout[-3000:] + stderr[-3000:]
+    steps = re.findall(r"^step (\d+)/2 .*?(-?\d+\.\d+)", stdout, re.M)
+    assert [s for s, _ in steps] == ["1", "2"], stdout
+    assert all(math.isfinite(float(v)) and float(v) > 0 for _, v in steps), stdout
+    assert "Traceback" not in stderr
     if name == "train_minimal.py":  # it also evaluates with the estimators
-        assert "EPE" in proc.stdout and ">3px" in proc.stdout, proc.stdout
+        assert "EPE" in stdout and ">3px" in stdout, stdout
 
 
 @pytest.mark.parametrize("name", EXAMPLES)

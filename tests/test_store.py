@@ -216,7 +216,7 @@ _BOUNDS_SCRIPT = textwrap.dedent("""
 """)
 
 
-def _bounds_checked_run(tmp):
+def _bounds_checked_run(tmp, params):
     env = dict(os.environ, NUMBA_BOUNDSCHECK="1", NUMBA_CACHE_DIR=os.path.join(tmp, "nb"))
     return [sys.executable, "-c", _BOUNDS_SCRIPT], {"env": env}
 
@@ -226,12 +226,8 @@ def test_decoders_stay_in_bounds_on_corrupt_segments(early_process):
     """The same damage as above with the kernels compiled *with* bounds checks (a fresh
     numba cache, NUMBA_BOUNDSCHECK=1): an index past any buffer raises IndexError
     there, where the production build would read stray memory."""
-    try:
-        out, err = early_process.communicate(timeout=600)
-    except subprocess.TimeoutExpired:
-        early_process.kill()
-        raise
-    assert early_process.returncode == 0, err[-3000:]
+    rc, out, err = early_process.wait(timeout=600)
+    assert rc == 0, err[-3000:]
     assert "decoded" in out
 
 
