@@ -27,12 +27,13 @@ timed in the same run, so the machine's speed cancels):
    hashing CPU per GB of sources.
 
 Every CLI figure is CPU from ``getrusage(RUSAGE_CHILDREN)`` unless it says wall.
-``--quick``: 20/140/100 maps (a few minutes on a 2-core machine); default 40/160/500.
+``--quick``: 20/260/100 maps (a few minutes on a 2-core machine); default 40/320/500.
 The first-run figures keep the better of two runs, each into its own empty cache
 (``--cold-rounds``), and say how many cores were idle just before (what decides
 whether a compile helper process starts).
-The CLI builds run ``--rounds`` times (default 3), interleaved with the bare
-pipeline's rate, and each figure keeps its best round.
+The CLI builds run ``--rounds`` times (default 5); each round measures the bare
+pipeline too, so its ratios compare what ran in the same minute, and the targets
+take the median round.
 """
 from __future__ import annotations
 
@@ -42,6 +43,7 @@ import os
 import pstats
 import resource
 import shutil
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -330,18 +332,18 @@ def verdict(ok: bool) -> str:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--quick", action="store_true", help="20/140/100 maps: a few minutes")
+    ap.add_argument("--quick", action="store_true", help="20/260/100 maps: a few minutes")
     ap.add_argument("--small", type=int, help="maps of the small build (default 40)")
     ap.add_argument("--big", type=int, help="maps of the big build (default 160)")
     ap.add_argument("--verify", type=int, help="maps of the verify run (default 500)")
-    ap.add_argument("--rounds", type=int, default=3, help="rounds of the CLI builds")
+    ap.add_argument("--rounds", type=int, default=5, help="rounds of the CLI builds")
     ap.add_argument("--cold-rounds", type=int, default=2,
                     help="runs of each first-run figure (each into an empty cache)")
     ap.add_argument("--cache", default=os.path.join("bench-out", "cache"),
                     help="where the synthetic maps are kept between runs")
     args = ap.parse_args(argv)
     small = args.small or (20 if args.quick else 40)
-    big = args.big or (140 if args.quick else 160)
+    big = args.big or (260 if args.quick else 320)
     nver = args.verify or (100 if args.quick else 500)
     import gtcompile
 
@@ -365,22 +367,39 @@ def main(argv=None) -> int:
 
         rs, rb = root_of(paths, small, work), root_of(paths, big, work)
         st = os.path.join(work, "b.zarr")
-        # rounds interleave the CLI builds with the bare pipeline's rate; each figure
-        # keeps its best round (the load of a shared machine comes and goes)
-        runs: dict = {}
-        br = 0.0
+        # Each round measures the bare pipeline (CPU per map, and its rate on every
+        # core), then the CLI builds of the small and the big set, back to back: a
+        # round's figures are ratios of what ran in the same minute, and the report is
+        # the median over rounds (the load of a shared machine, and even an idle VM's
+        # memory management, move a build's CPU by 20-30% from one run to the next:
+        # the difference of two best-of-N minima is not robust to that).
+        rows = []
         for rnd in range(args.rounds):
-            br = max(br, bare_rate(paths[:big], cores))
+            bc_r = bare_cpu(paths[:min(big, 60)])
+            br_r = bare_rate(paths[:big], cores)
+            got = {}
             for workers in (1, 2):
                 for n, root in ((small, rs), (big, rb)):
-                    w, c, _ = cli_build(root, st, workers)
-                    ow, oc = runs.get((workers, n), (float("inf"), float("inf")))
-                    runs[(workers, n)] = (min(ow, w), min(oc, c))
+                    got[(workers, n)] = cli_build(root, st, workers)[:2]
+            rows.append((bc_r, br_r, got))
+        med = statistics.median
+        m1 = [(g[(1, big)][1] - g[(1, small)][1]) / (big - small) * 1e3 for _b, _r, g in rows]
+        rate2 = [(big - small) / max(g[(2, big)][0] - g[(2, small)][0], 1e-9)
+                 for _b, _r, g in rows]
+        r1s = [m / b for m, (b, _r, _g) in zip(m1, rows)]
+        r2s = [r / br_ for r, (_b, br_, _g) in zip(rate2, rows)]
         for workers in (1, 2):
-            (ws, cs), (wb, cb) = runs[(workers, small)], runs[(workers, big)]
-            log(f"CLI build --workers {workers} (best of {args.rounds}): {small} maps {ws:.2f} s "
-                f"wall {cs:.2f} s CPU; {big} maps {wb:.2f} s wall {cb:.2f} s CPU")
-        log(f"bare pipeline on {cores} threads (best of {args.rounds}, interleaved): "
+            cs = [g[(workers, small)][1] for _b, _r, g in rows]
+            cb = [g[(workers, big)][1] for _b, _r, g in rows]
+            log(f"CLI build --workers {workers} ({args.rounds} rounds, median): {small} maps "
+                f"{med(cs):.2f} s CPU; {big} maps {med(cb):.2f} s CPU")
+        log("per round: bare ms CPU/map " + ", ".join(f"{b:.2f}" for b, _r, _g in rows)
+            + "; marginal CLI ms CPU/map (1 worker) " + ", ".join(f"{m:.2f}" for m in m1))
+        log("per round: marginal / bare " + ", ".join(f"{r:.2f}x" for r in r1s)
+            + "; 2-worker maps/s / bare " + ", ".join(f"{r:.2f}" for r in r2s))
+        bc = med([b for b, _r, _g in rows])
+        br = med([r for _b, r, _g in rows])
+        log(f"bare pipeline on {cores} threads (median of {args.rounds}, interleaved): "
             f"{br:.1f} maps/s")
         t_noop = c_noop = float("inf")
         for _ in range(3):
@@ -389,11 +408,8 @@ def main(argv=None) -> int:
             t_noop, c_noop = min(t_noop, w), min(c_noop, c)
         log(f"CLI no-op rebuild of the {big}-map store (best of 3): {t_noop:.2f} s wall, "
             f"{c_noop:.2f} s CPU")
-        (ws1, cs1), (wb1, cb1) = runs[(1, small)], runs[(1, big)]
-        marg_cpu = (cb1 - cs1) / (big - small) * 1e3
-        (ws2, _), (wb2, _) = runs[(2, small)], runs[(2, big)]
-        marg_rate = (big - small) / max(wb2 - ws2, 1e-9)
-        plain_rate = big / wb2
+        marg_cpu, marg_rate = med(m1), med(rate2)
+        plain_rate = med([big / g[(2, big)][0] for _b, _r, g in rows])
 
         log(f"idle cores before the first-run figures: {idle_now()}")
         cold = warm = cold_cpu = warm_cpu = fw = fc = float("inf")
@@ -421,13 +437,13 @@ def main(argv=None) -> int:
 
         log()
         log("targets (ratios of figures measured in this run)")
-        r1 = marg_cpu / bc
-        log(f"  marginal CLI CPU/map (1 worker) / bare : {marg_cpu:.1f} / {bc:.1f} ms = "
-            f"{r1:.2f}x (<= 1.75)  {verdict(r1 <= 1.75)}")
-        r2 = marg_rate / br
-        log(f"  2-worker CLI maps/s / bare             : {marg_rate:.1f} / {br:.1f} = {r2:.2f} "
-            f"(>= 0.6)  {verdict(r2 >= 0.6)}   [start-up included: {plain_rate:.1f} maps/s = "
-            f"{plain_rate / br:.2f}]")
+        r1 = med(r1s)
+        log(f"  marginal CLI CPU/map (1 worker) / bare : median {r1:.2f}x of rounds "
+            f"({marg_cpu:.1f} / {bc:.1f} ms) (<= 1.75)  {verdict(r1 <= 1.75)}")
+        r2 = med(r2s)
+        log(f"  2-worker CLI maps/s / bare             : median {r2:.2f} of rounds "
+            f"({marg_rate:.1f} / {br:.1f}) (>= 0.6)  {verdict(r2 >= 0.6)}   [start-up "
+            f"included: {plain_rate:.1f} maps/s = {plain_rate / br:.2f}]")
         r3 = cold / warm
         log(f"  sample build cold / warm (wall)        : {cold:.2f} / {warm:.2f} s = {r3:.1f}x "
             f"(<= 4)  {verdict(r3 <= 4)}   [CPU: {cold_cpu / warm_cpu:.1f}x]")
