@@ -91,17 +91,26 @@ def _start_helpers(codes: list) -> dict:
     return helped
 
 
-def _wait_for_part(s: "KernelSet", h, poll: float = 0.02) -> None:
+#: Seconds this process waits for a helper's part before compiling it itself (a
+#: helper compiles for seconds; one that is stuck must not hold the build).
+HELPER_TIMEOUT = 300.0
+
+
+def _wait_for_part(s: "KernelSet", h, poll: float = 0.02,
+                   timeout: float | None = None) -> None:
     """Wait until the helper ``h`` cached its part of ``s`` (every kernel of
-    ``s.helper_kernels()``; the whole process where it names none), or ended (what
-    it did not cache, the exercise compiles here)."""
+    ``s.helper_kernels()``; the whole process where it names none), or ended, or
+    :data:`HELPER_TIMEOUT` passed (then it is killed); what it did not cache, the
+    exercise compiles here."""
     import time
 
     kernels = s.helper_kernels()
-    if not kernels:
-        h.wait()
-        return
-    while h.poll() is None and not all(is_cached(k) for k in kernels):
+    end = time.monotonic() + (HELPER_TIMEOUT if timeout is None else timeout)
+    while h.poll() is None and not (kernels and all(is_cached(k) for k in kernels)):
+        if time.monotonic() > end:
+            h.kill()
+            h.wait()
+            return
         time.sleep(poll)
 
 

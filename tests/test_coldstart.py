@@ -277,3 +277,19 @@ def test_helper_codes_share_the_slots(monkeypatch):
     assert jit._start_helpers(["a", "b"]) == {} and started == []
     monkeypatch.setattr(jit, "helper_slots", lambda: 3)
     assert jit._start_helpers([None, None]) == {} and started == []
+
+
+def test_a_stuck_helper_does_not_hold_the_build():
+    """A helper that never caches its part (nor exits) is killed after the timeout;
+    the caller then compiles the part itself (here: returns to do so)."""
+    import time
+
+    from gtcompile import jit
+
+    h = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    s = jit.KernelSet(key=("stuck",), kernels=lambda: [], exercise=lambda: None,
+                      helper_kernels=lambda: [])
+    t0 = time.monotonic()
+    jit._wait_for_part(s, h, poll=0.01, timeout=0.5)
+    assert time.monotonic() - t0 < 10
+    assert h.poll() is not None  # killed, not left behind
