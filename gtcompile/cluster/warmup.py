@@ -115,11 +115,19 @@ def _row_spans_and_compact() -> None:
                 0, 1, 3.0, np.empty(W, np.float32), flags, flags.view(np.uint64),
                 np.empty((2, W), np.int64))
         k._row_spans.compile(tuple(typeof(a) for a in args))
-    if not jit.is_cached(k._compact):
-        z = np.zeros(1, np.int64)
-        k._compacted(0, W, np.empty(W, np.int32), np.empty(W, np.int32),
-                     np.empty(W, np.float32), np.empty(W, np.uint16), z, z.copy(), z.copy(),
-                     z.copy())
+    _compact_here()
+
+
+def _compact_here() -> None:
+    """Compile ``_compact`` with the types every row kind passes (on an empty block)."""
+    from gtcompile.cluster import _dbscan as k
+
+    if jit.is_cached(k._compact):
+        return
+    W = 8
+    z = np.zeros(1, np.int64)
+    k._compacted(0, W, np.empty(W, np.int32), np.empty(W, np.int32), np.empty(W, np.float32),
+                 np.empty(W, np.uint16), z, z.copy(), z.copy(), z.copy())
 
 
 def _row_kernels() -> list:
@@ -164,10 +172,7 @@ def _rows_steps_here() -> None:
                       np.empty(W, np.int32), np.empty(W, np.int32), np.empty(W, np.float32),
                       np.empty(W, np.uint16), z, z.copy(), z.copy(), z.copy(), 8, z.copy(),
                       *k._scratch_steps(27))
-    if not jit.is_cached(k._compact):
-        k._compacted(0, W, np.empty(W, np.int32), np.empty(W, np.int32),
-                     np.empty(W, np.float32), np.empty(W, np.uint16), z, z.copy(), z.copy(),
-                     z.copy())
+    _compact_here()
 
 
 def _prep_kernels() -> list:
