@@ -1,6 +1,6 @@
 """Numba kernels of the sample codec (format 3: row bands, see ``docs/format.md`` §5).
 
-``_fill_bands`` writes a table's segment in one pass (its row pointers and band
+``_fill_bands`` writes a table's segment (its row pointers and band
 directory come from numpy); ``_decode_bands`` decodes the rows and columns of a crop straight from the
 bytes of the bands it touches and of the low bytes of its means, checking the
 stream for consistency as it goes (a non-zero return code names what is wrong);
@@ -92,7 +92,9 @@ def _fill_bands(seg, vbits, full, index, offsets, bits, count, rp, mp, band_off,
     the low mean bytes start. Layout: ``docs/format.md`` §5. The row pointers and the
     band directory are numpy's (:func:`gtcompile.store._codec.encode_table`): the
     kernel holds only the per-pixel pass, and no allocation (each ``np.empty`` type is
-    a compiled function of its own)."""
+    a compiled function of its own). Every read index is cast to unsigned (numba then
+    skips the negative-index wraparound, ~30% of the kernel's time): all lie in
+    range for the row pointers of a table whose offsets run from 0 to M."""
     H = rp.shape[0] - 1
     Wb = vbits.shape[1]
     B = band_off.shape[0] - 1
@@ -101,11 +103,11 @@ def _fill_bands(seg, vbits, full, index, offsets, bits, count, rp, mp, band_off,
         r0 = b * bh
         r1 = min(H, r0 + bh)
         nb = r1 - r0
-        p0 = rp[r0]
-        m0 = mp[r0]
+        p0 = rp[np.uint64(r0)]
+        m0 = mp[np.uint64(r0)]
         q0 = m0 - p0
-        Pb = rp[r1] - p0
-        Mb = mp[r1] - m0
+        Pb = rp[np.uint64(r1)] - p0
+        Mb = mp[np.uint64(r1)] - m0
         Rb = Mb - Pb
         o = band_off[b]
         seg[o] = np.uint8(1 if full[b] else 0)  # flags: bit 0 = valid bits omitted
@@ -122,35 +124,54 @@ def _fill_bands(seg, vbits, full, index, offsets, bits, count, rp, mp, band_off,
         o_cnt = o_k + _nbytes(ks, Pb)
         o_hi = o_cnt + _nbytes(ns, Mb)
         w4 = np.int64(4)  # not the literal 4: that would be a second _put
+        for r in range(n1):
+            _put(seg, o_rows, n1, r, rp[np.uint64(r0 + r)] - p0, w4)
+            _put(seg, o_mrows, n1, r, mp[np.uint64(r0 + r)] - m0, w4)
+        # each field in a loop of its own over the band's values, in order (a 4-bit
+        # field two values to a byte, without reading back what it wrote)
         for r in range(nb):
             y = r0 + r
-            _put(seg, o_rows, n1, r, rp[y] - p0, w4)
-            _put(seg, o_mrows, n1, r, mp[y] - m0, w4)
             px = np.int64(0)
+            for i in range(rp[np.uint64(y)], rp[np.uint64(y + 1)]):
+                x = index[np.uint64(i)] - y * W
+                _put(seg, o_col, Pb, i - p0, x if i == rp[np.uint64(y)] else x - px, cs)
+                px = x
+        if ks == 0:
+            for j in range(Pb >> 1):
+                i = p0 + 2 * j
+                seg[np.uint64(o_k + j)] = np.uint8((offsets[np.uint64(i + 1)] - offsets[np.uint64(i)])
+                                                   | ((offsets[np.uint64(i + 2)] - offsets[np.uint64(i + 1)]) << 4))
+            if Pb & 1:
+                i = p0 + Pb - 1
+                seg[np.uint64(o_k + (Pb >> 1))] = np.uint8(offsets[np.uint64(i + 1)] - offsets[np.uint64(i)])
+        else:
+            for j in range(Pb):
+                _put(seg, o_k, Pb, j, offsets[np.uint64(p0 + j + 1)] - offsets[np.uint64(p0 + j)], ks)
+        if ns == 0:
+            for j in range(Mb >> 1):
+                q = m0 + 2 * j
+                seg[np.uint64(o_cnt + j)] = np.uint8(count[np.uint64(q)] | (count[np.uint64(q + 1)] << 4))
+            if Mb & 1:
+                seg[np.uint64(o_cnt + (Mb >> 1))] = np.uint8(count[np.uint64(m0 + Mb - 1)])
+        else:
+            for j in range(Mb):
+                _put(seg, o_cnt, Mb, j, np.int64(count[np.uint64(m0 + j)]), ns)
+        m8 = np.uint32(0xFF)
+        for r in range(nb):  # means of modes 2..: XOR with the row's previous one
+            y = r0 + r
             pn = np.uint32(0)
             first_rest = True
-            for i in range(rp[y], rp[y + 1]):
-                x = index[i] - y * W
-                _put(seg, o_col, Pb, i - p0, x if i == rp[y] else x - px, cs)
-                px = x
-                a = offsets[i]
-                e = offsets[i + 1]
-                _put(seg, o_k, Pb, i - p0, e - a, ks)
-                for q in range(a, e):
-                    _put(seg, o_cnt, Mb, q - m0, np.int64(count[q]), ns)
-                for q in range(a + 1, e):
-                    w = bits[q]
+            for i in range(rp[np.uint64(y)], rp[np.uint64(y + 1)]):
+                for q in range(offsets[np.uint64(i)] + 1, offsets[np.uint64(i + 1)]):
+                    w = bits[np.uint64(q)]
                     d = w if first_rest else w ^ pn
                     first_rest = False
                     pn = w
                     g = q - i - 1  # this mode's index among all modes 2..
-                    m8 = np.uint32(0xFF)
                     seg[np.uint64(lo + 2 * g)] = np.uint8(d & m8)
                     seg[np.uint64(lo + 2 * g + 1)] = np.uint8((d >> np.uint32(8)) & m8)
                     seg[np.uint64(o_hi + g - q0)] = np.uint8((d >> np.uint32(16)) & m8)
                     seg[np.uint64(o_hi + Rb + g - q0)] = np.uint8(d >> np.uint32(24))
-        _put(seg, o_rows, n1, nb, Pb, w4)
-        _put(seg, o_mrows, n1, nb, Mb, w4)
 
 
 @njit(cache=True, nogil=True, no_cfunc_wrapper=True, no_cpython_wrapper=True)
