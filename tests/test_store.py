@@ -305,6 +305,27 @@ def test_encoder_matches_numpy_oracle():
             assert meta.band_off.tolist() == band_off and meta.band_rest.tolist() == band_rest
 
 
+def test_encoder_refuses_tables_it_would_read_past():
+    """The encoder's kernel reads counts and means at the table's offsets without
+    bounds checks: a table made with check=False that breaks them is refused, not
+    read past (or written as a segment a reader would then refuse)."""
+    v = np.ones((3, 4), bool)
+    good = dict(index=np.array([1, 5], np.int64), offsets=np.array([0, 2, 3], np.int64),
+                mu=np.array([1, 9, 4], np.float32), count=np.array([2, 1, 3], np.uint16))
+    encode_table(ModeTable(v, params=PARAMS, check=False, **good))  # the baseline encodes
+    bad = [("offsets", np.array([0, 3, 2], np.int64), "offsets"),
+           ("offsets", np.array([0, 2, 9], np.int64), "offsets"),
+           ("offsets", np.array([1, 2, 3], np.int64), "offsets"),
+           ("offsets", np.array([0, -1, 3], np.int64), "offsets"),
+           ("count", np.array([2, 1], np.uint16), "counts"),
+           ("index", np.array([5, 1], np.int64), "not ascending"),
+           ("index", np.array([1, 12], np.int64), "not ascending")]
+    for field, value, words in bad:
+        t = ModeTable(v, params=PARAMS, check=False, **dict(good, **{field: value}))
+        with pytest.raises(ValueError, match=words):
+            encode_table(t)
+
+
 def test_field_bytes_partition_the_segment():
     from gtcompile.store._codec import field_bytes
 

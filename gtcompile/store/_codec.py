@@ -188,8 +188,17 @@ def encode_table(table: ModeTable, band_rows: int = BAND_ROWS
     index, offsets = table.index, table.offsets
     if P and (index[0] < 0 or index[-1] >= H * W or not (index[1:] > index[:-1]).all()):
         raise ValueError("table index is not ascending within the image (not a valid table)")
+    if table.count.shape != (M,):
+        raise ValueError(f"table has {M} means but {table.count.shape[0]} counts "
+                         f"(not a valid table)")
+    k = offsets[1:] - offsets[:-1]  # modes per kept pixel
+    if offsets.shape != (P + 1,) or offsets[0] != 0 or offsets[-1] != M or (
+            P and int(k.min()) < 1):
+        # the kernel reads counts and means at these offsets unchecked
+        raise ValueError("table offsets do not run from 0 to the number of modes in steps "
+                         ">= 1 (not a valid table)")
     cs = 2 if W <= 0x10000 else 4
-    ks = _width(int(np.max(offsets[1:] - offsets[:-1])) if P else 0)
+    ks = _width(int(k.max()) if P else 0)
     ns = _width(int(table.count.max()) if M else 0)
     bh = int(band_rows)
     rows_full = table.valid.all(axis=1) if W else np.ones(H, bool)
