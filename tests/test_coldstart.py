@@ -130,7 +130,7 @@ def test_processes_of_one_machine_compile_once(tmp_path):
 
 #: window -> (kernels this process compiles, kernels it leaves to the helper)
 SPLITS = {
-    (1, 9): ({"_rows_1d", "_span_modes"}, {"_row_spans", "_compact"}),
+    (1, 9): ({"_rows_1d", "_span_modes", "_compact"}, {"_row_spans"}),
     (3, 9): ({"_rows_steps", "_row_steps", "_compact"},
              {"_prep_rows", "_prep_row", "_mark_row", "_link_row", "_clean_rows"}),
 }
@@ -140,8 +140,8 @@ SPLITS = {
 @pytest.mark.parametrize("window", sorted(SPLITS))
 def test_first_window_modes_compiles_in_two_processes(tmp_path, window):
     """A first window_modes on an empty cache leaves part of its kernels to a helper
-    process (this one never compiles them, only loads them: for 1x9 _row_spans and
-    _compact while it compiles _span_modes and then the row driver; for 3x9 the
+    process (this one never compiles them, only loads them: for 1x9 _row_spans
+    while it compiles _compact, _span_modes and then the row driver; for 3x9 the
     prepare pass while it compiles the row pass), and returns the same table as a
     call on the warm cache; the cache then holds one specialisation each."""
     code = textwrap.dedent("""

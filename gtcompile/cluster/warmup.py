@@ -2,14 +2,16 @@
 parameter set): exactly the kernels and specialisations its window kind uses.
 
 For the paper's 1-row windows (``min_pts = 1``) a helper process compiles
-``_row_spans`` and ``_compact`` while this one compiles the biggest kernel,
-``_span_modes`` (~2 s); the row driver ``_rows_1d`` then compiles here as soon as
-the helper's two are cached, loading them (so the helper's start-up is not on the
-way to the first table). Taller windows with ``min_pts = 1`` (3x9 for KITTI) split
-the same way: the helper compiles the prepare pass ``_prep_rows`` while this
-process compiles the row pass ``_rows_steps`` and ``_compact``.
-``window_modes`` calls :func:`ensure` before its first kernel call; a build calls ``gtcompile.jit.ensure_kernels`` with this set and
-the store's (``gtcompile.store.warmup``), so both compile at the same time.
+``_row_spans`` (and, in a build, the store's encoder after it) while this one
+compiles ``_compact`` and the biggest kernel, ``_span_modes`` (~2 s); the row
+driver ``_rows_1d`` then compiles here as soon as the helper's kernel is cached,
+loading it (so the helper's start-up is not on the way to the first table).
+Taller windows with ``min_pts = 1`` (3x9 for KITTI) split the same way: the
+helper compiles the prepare pass ``_prep_rows`` while this process compiles the
+row pass ``_rows_steps`` and ``_compact``. ``window_modes`` calls :func:`ensure`
+before its first kernel call; a build calls ``gtcompile.jit.ensure_kernels`` with
+this set and the store's (``gtcompile.store.warmup``), so both compile at the same
+time.
 """
 from __future__ import annotations
 
@@ -69,18 +71,21 @@ def _exercise(params) -> None:
         reference_modes(zeroed, valid, m, n, params.eps, params.min_pts, md, 1)
 
 
-#: What the helper process runs for the 1-row path: ``_row_spans`` and ``_compact``
-#: (:func:`_row_spans_and_compact`), independent of ``_span_modes``.
-ROW_CODE = "from gtcompile.cluster.warmup import _row_spans_and_compact\n_row_spans_and_compact()\n"
+#: What the helper process runs for the 1-row path: ``_row_spans``
+#: (:func:`_row_spans_there`), independent of ``_compact`` and ``_span_modes``.
+ROW_CODE = "from gtcompile.cluster.warmup import _row_spans_there\n_row_spans_there()\n"
 
 
 def _span_modes_here() -> None:
-    """Compile ``_span_modes`` (callee-only: no Python wrapper, so by signature)
-    with exactly the argument types ``_rows_1d`` passes it."""
+    """Compile ``_compact`` and ``_span_modes`` (callee-only: no Python wrapper, so by
+    signature) with exactly the argument types ``_rows_1d`` passes them. ``_compact``
+    is compiled here, not in the helper: in a build the helper compiles the encoder
+    after its part, and was the longer of the two processes."""
     from numba import typeof
 
     from gtcompile.cluster import _dbscan as k
 
+    _compact_here()
     if jit.is_cached(k._span_modes) or jit.is_cached(k._rows_1d):
         return
     W = 8
@@ -96,14 +101,14 @@ def _span_modes_here() -> None:
 def _row_helper() -> str | None:
     from gtcompile.cluster import _dbscan as k
 
-    if jit.is_cached(k._rows_1d) or (jit.is_cached(k._row_spans) and jit.is_cached(k._compact)):
+    if jit.is_cached(k._rows_1d) or jit.is_cached(k._row_spans):
         return None
     return ROW_CODE
 
 
-def _row_spans_and_compact() -> None:
-    """Compile ``_row_spans`` (by signature: callee-only) and ``_compact`` with the
-    types the 1-row path uses (``_compact`` on a one-row map)."""
+def _row_spans_there() -> None:
+    """Compile ``_row_spans`` (by signature: callee-only) with the types the 1-row
+    path uses."""
     from numba import typeof
 
     from gtcompile.cluster import _dbscan as k
@@ -115,7 +120,6 @@ def _row_spans_and_compact() -> None:
                 0, 1, 3.0, np.empty(W, np.float32), flags, flags.view(np.uint64),
                 np.empty((2, W), np.int64))
         k._row_spans.compile(tuple(typeof(a) for a in args))
-    _compact_here()
 
 
 def _compact_here() -> None:
@@ -133,7 +137,7 @@ def _compact_here() -> None:
 def _row_kernels() -> list:
     from gtcompile.cluster import _dbscan as k
 
-    return [k._row_spans, k._compact]
+    return [k._row_spans]
 
 
 #: What the helper process runs for taller windows with ``min_pts = 1``: the prepare
