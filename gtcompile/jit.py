@@ -234,14 +234,18 @@ def helpers_help() -> bool:
 
 
 def start_helper(code: str | None, *, check: bool = True):
-    """A second process running ``python -c code`` (its output discarded), or None
-    for no code, where :func:`helpers_help` says no (``check``), or where no process
-    can be started."""
+    """A second process running ``python -c code`` with this process's ``sys.path``
+    (its output discarded), or None for no code, where :func:`helpers_help` says no
+    (``check``), or where no process can be started."""
     import subprocess
     import sys
 
     if not code or (check and not helpers_help()):
         return None
+    # ``python -c`` puts the working directory first on sys.path: a gtcompile (or
+    # numpy...) there would be what the helper imports and compiles, into cache
+    # entries this process never looks up. The helper imports what this one does.
+    code = f"import sys\nsys.path[:] = {list(sys.path)!r}\n" + code
     try:
         return subprocess.Popen([sys.executable, "-c", code], stdin=subprocess.DEVNULL,
                                 stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)

@@ -253,6 +253,25 @@ def test_cpu_times_read_proc_stat():
     assert 0 <= idle <= total and total > 0
 
 
+def test_a_helper_imports_what_this_process_imports(tmp_path, monkeypatch):
+    """``python -c`` puts the working directory first on sys.path: a helper started
+    from a folder holding another ``gtcompile`` would compile that one's kernels,
+    into cache entries the build never looks up (it then waits for the helper to
+    end and compiles them itself). The helper gets this process's sys.path."""
+    from gtcompile import jit
+
+    fake = tmp_path / "gtcompile"
+    fake.mkdir()
+    (fake / "__init__.py").write_text("raise SystemExit('the cwd copy was imported')\n")
+    out = tmp_path / "where.txt"
+    monkeypatch.chdir(tmp_path)
+    h = jit.start_helper("import gtcompile, pathlib\n"
+                         f"pathlib.Path({str(out)!r}).write_text(gtcompile.__file__)\n",
+                         check=False)
+    assert h is not None and h.wait(timeout=120) == 0
+    assert out.read_text() == jit.__file__.replace("jit.py", "__init__.py")
+
+
 def test_helper_codes_share_the_slots(monkeypatch):
     """Fewer idle cores than sets with helper code: one helper process runs several
     codes in turn (in the sets' order); none start without a slot."""
