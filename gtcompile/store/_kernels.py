@@ -138,19 +138,21 @@ def _fill_bands(seg, vbits, full, index, offsets, bits, count, rp, mp, band_off,
                 px = x
         if ks == 0:
             for j in range(Pb >> 1):
-                i = p0 + 2 * j
-                seg[np.uint64(o_k + j)] = np.uint8((offsets[np.uint64(i + 1)] - offsets[np.uint64(i)])
-                                                   | ((offsets[np.uint64(i + 2)] - offsets[np.uint64(i + 1)]) << 4))
+                i = np.uint64(p0 + 2 * j)
+                k0 = offsets[i + np.uint64(1)] - offsets[i]
+                k1 = offsets[i + np.uint64(2)] - offsets[i + np.uint64(1)]
+                seg[np.uint64(o_k + j)] = np.uint8(k0 | (k1 << 4))
             if Pb & 1:
-                i = p0 + Pb - 1
-                seg[np.uint64(o_k + (Pb >> 1))] = np.uint8(offsets[np.uint64(i + 1)] - offsets[np.uint64(i)])
+                i = np.uint64(p0 + Pb - 1)
+                seg[np.uint64(o_k + (Pb >> 1))] = np.uint8(offsets[i + np.uint64(1)] - offsets[i])
         else:
             for j in range(Pb):
-                _put(seg, o_k, Pb, j, offsets[np.uint64(p0 + j + 1)] - offsets[np.uint64(p0 + j)], ks)
+                i = np.uint64(p0 + j)
+                _put(seg, o_k, Pb, j, offsets[i + np.uint64(1)] - offsets[i], ks)
         if ns == 0:
             for j in range(Mb >> 1):
-                q = m0 + 2 * j
-                seg[np.uint64(o_cnt + j)] = np.uint8(count[np.uint64(q)] | (count[np.uint64(q + 1)] << 4))
+                q = np.uint64(m0 + 2 * j)
+                seg[np.uint64(o_cnt + j)] = np.uint8(count[q] | (count[q + np.uint64(1)] << 4))
             if Mb & 1:
                 seg[np.uint64(o_cnt + (Mb >> 1))] = np.uint8(count[np.uint64(m0 + Mb - 1)])
         else:
