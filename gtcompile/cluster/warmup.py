@@ -76,7 +76,7 @@ def _exercise(params) -> None:
 ROW_CODE = "from gtcompile.cluster.warmup import _row_spans_there\n_row_spans_there()\n"
 
 
-def _span_modes_here() -> None:
+def _compact_and_span_modes_here() -> None:
     """Compile ``_compact`` and ``_span_modes`` (callee-only: no Python wrapper, so by
     signature) with exactly the argument types ``_rows_1d`` passes them. ``_compact``
     is compiled here, not in the helper: in a build the helper compiles the encoder
@@ -188,7 +188,7 @@ def _prep_kernels() -> list:
 #: Per window kind: (helper code, compile_here, helper kernels); the reference
 #: semantics and min_pts > 1 compile in this process alone.
 _SPLITS = {
-    "1d": (_row_helper, _span_modes_here, _row_kernels),
+    "1d": (_row_helper, _compact_and_span_modes_here, _row_kernels),
     "steps": (_prep_helper, _rows_steps_here, _prep_kernels),
 }
 
