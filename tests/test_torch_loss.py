@@ -25,6 +25,7 @@ from gtcompile.torch import (  # noqa: E402
     unimodal_laplacian_ce,
 )
 from gtcompile.torch.batch import mode_weights_torch  # noqa: E402
+from gtcompile.torch.targets import valid_mask_torch  # noqa: E402
 
 pytestmark = pytest.mark.torch
 IMPLS = ("numba", "torch")
@@ -435,6 +436,33 @@ def test_low_precision_smoke(dtype, impl):
     assert torch.isfinite(loss) and x.grad.dtype == dtype
     ref = adl_loss(x.detach().double(), gt.double(), mb)
     assert loss.item() == pytest.approx(ref.item(), rel=1e-5)
+
+
+@pytest.mark.parametrize("dtype, Ds", [(torch.bfloat16, (257, 259, 300, 515)),
+                                        (torch.float16, (2049, 2053, 4097))])
+def test_low_precision_gt_is_valid_as_float64_says(dtype, Ds):
+    """A bfloat16/float16 ground truth is valid where its exact value lies in (0, D):
+    D is not rounded to gt's dtype (a bfloat16 256 is below D = 257), and every path
+    (the numba kernels see float64, the torch path gt's own dtype) agrees."""
+    for D in Ds:
+        # every value of the dtype near D (and 0, a negative, inf, NaN)
+        near = torch.arange(D - 12, D + 12, dtype=torch.float64).to(dtype).unique()
+        extra = torch.tensor([0.0, -1.0, math.inf, math.nan, 1.0], dtype=dtype)
+        g = torch.cat([near, extra])
+        g64 = g.double().numpy()
+        with np.errstate(invalid="ignore"):
+            want = np.isfinite(g64) & (g64 > 0) & (g64 < D)  # the definition, exactly
+        assert want.any() and not want.all()
+        got = valid_mask_torch(g, D, None).numpy()
+        assert np.array_equal(got, want), (D, g64[got != want])
+        gt = g.reshape(1, 1, -1)
+        x = torch.randn(1, D, 1, g.shape[0], dtype=torch.float64)
+        per = {impl: adl_loss(x, gt, None, implementation=impl, reduction="none")
+               for impl in IMPLS}
+        ref = adl_loss(x, gt.double(), None, implementation="torch", reduction="none")
+        for impl, v in per.items():
+            assert np.array_equal(v.numpy().reshape(-1) > 0, want), impl
+            torch.testing.assert_close(v, ref, rtol=1e-9, atol=0, msg=impl)
 
 
 def test_reductions_and_mask():

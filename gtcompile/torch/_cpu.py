@@ -256,7 +256,8 @@ def _valid_numpy(gt: torch.Tensor, D: int, mask) -> tuple[np.ndarray, np.ndarray
     """``(gt as float64, valid)`` of CPU tensors as the kernels' numpy arrays, the
     valid pixels by :func:`gtcompile.torch.targets.valid_mask_torch` of the float64
     ``gt`` (as the kernels see it, whatever ``gt``'s dtype)."""
-    g = np.ascontiguousarray(gt.detach().numpy(), dtype=np.float64)
+    # (float64 in torch first: numpy has no bfloat16; exact for every float dtype)
+    g = np.ascontiguousarray(gt.detach().to(torch.float64).numpy())
     valid = np.ascontiguousarray(valid_mask_torch(torch.from_numpy(g), D, mask).numpy())
     return g, valid
 

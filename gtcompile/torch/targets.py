@@ -24,11 +24,16 @@ __all__ = ["target_distribution", "laplacian_torch", "valid_mask_torch"]
 
 def valid_mask_torch(gt: torch.Tensor, D: int | None, mask) -> torch.Tensor:
     """``isfinite(gt) & (0 < gt < D) & mask`` (``D=None``: no upper bound; ``mask``
-    None or a tensor like ``gt``, checked here), a bool tensor on ``gt``'s device."""
+    None or a tensor like ``gt``, checked here), a bool tensor on ``gt``'s device.
+
+    ``gt < D`` compares exact values: a float16 or bfloat16 ``gt`` is compared as
+    float32 (torch would round ``D`` to ``gt``'s dtype: a bfloat16 256 is not below
+    257 there), so every path decides validity as the float64 kernels do."""
     _check_mask(mask, gt)
     valid = torch.isfinite(gt) & (gt > 0)
     if D is not None:
-        valid = valid & (gt < D)
+        g = gt.float() if gt.dtype in (torch.float16, torch.bfloat16) else gt
+        valid = valid & (g < D)
     if mask is not None:
         valid = valid & mask.to(device=gt.device, dtype=torch.bool)
     return valid
