@@ -125,40 +125,25 @@ def _numba_threads(host_threads: dict | None) -> int:
 
 #: Tune glibc's malloc in each worker process that runs a batch (see :func:`_tune_malloc`).
 TUNE_MALLOC = True
-#: The thresholds set: allocations up to MMAP come from the heap, and up to TRIM of
-#: free heap is kept instead of being returned to the system after every sample.
-MALLOC_MMAP_THRESHOLD = 32 << 20
-MALLOC_TRIM_THRESHOLD = 128 << 20
-_malloc_tuned = False
 
 
 def _tune_malloc() -> None:
-    """Keep a worker's large temporaries on the heap (once per process, glibc only).
+    """Keep a worker's large temporaries on the heap (once per process, glibc only:
+    :func:`gtcompile.pipeline.memory.tune_malloc`).
 
     Dask's nanny starts workers with ``MALLOC_TRIM_THRESHOLD_=65536`` (to return freed
     memory to the system early). That also freezes glibc's mmap threshold at 128 KiB,
     so every map-sized array (a 540x960 map is 2 MiB) is a fresh ``mmap`` whose pages
     fault in on first touch and are unmapped when freed: about 3,400 page faults and
     ~9 ms of system time per 540x960 map, a third more CPU than a local build. Here
-    the thresholds become :data:`MALLOC_MMAP_THRESHOLD` / :data:`MALLOC_TRIM_THRESHOLD`
-    (a worker then keeps up to the latter of freed memory). ``TUNE_MALLOC = False``
-    leaves the worker's malloc alone.
+    the thresholds become ``MALLOC_MMAP_THRESHOLD`` / ``MALLOC_TRIM_THRESHOLD`` of
+    :mod:`gtcompile.pipeline.memory` (a worker then keeps up to the latter of freed
+    memory). ``TUNE_MALLOC = False`` leaves the worker's malloc alone.
     """
-    global _malloc_tuned
-    if _malloc_tuned or not TUNE_MALLOC:
-        return
-    _malloc_tuned = True
-    try:
-        import ctypes
-        import ctypes.util
+    if TUNE_MALLOC:
+        from gtcompile.pipeline.memory import tune_malloc
 
-        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
-        mallopt = libc.mallopt
-    except (OSError, AttributeError):
-        return  # not glibc
-    m_trim_threshold, m_mmap_threshold = -1, -3
-    mallopt(m_mmap_threshold, MALLOC_MMAP_THRESHOLD)
-    mallopt(m_trim_threshold, MALLOC_TRIM_THRESHOLD)
+        tune_malloc()
 
 
 def _is_local(scheduler) -> bool:
