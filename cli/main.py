@@ -524,6 +524,10 @@ def build(root, store, dataset, window, eps, min_pts, max_disp, semantics, split
               dry_run=dry_run, progress=progress, warn=_warn, flush_interval=commit_interval)
     from gtcompile.pipeline.api import build as run_build
 
+    if executor == "local":  # this process builds: keep its map-sized buffers on the heap
+        from gtcompile.pipeline.memory import tune_malloc
+
+        tune_malloc()
     summary = run_build(root, store, executor=executor, scheduler=scheduler,
                         batch_size=batch_size, notify=None if quiet else _note, **kw)
     if as_json and not summary.failed:  # a failure prints its one JSON object below

@@ -9,7 +9,9 @@ buffers are all the same size (a file's bytes, the decoded map) can stay on that
 for good: ~1,000 page faults per 540x960 map, 2.5-5 ms of CPU on the 2-core CI VM,
 about what reading and clustering the map cost. Whether a process lands there
 depends on what it allocated before; Dask's nanny (``MALLOC_TRIM_THRESHOLD_=65536``)
-always does.
+always does. The CLI's local build (``gtcompile build``, a process of its own) and
+each Dask worker that runs a batch call :func:`tune_malloc`; the library's
+:func:`gtcompile.build` leaves the calling process's malloc alone.
 """
 from __future__ import annotations
 
@@ -34,7 +36,10 @@ def tune_malloc() -> bool:
         import ctypes
         import ctypes.util
 
-        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        try:
+            libc = ctypes.CDLL("libc.so.6")  # no search (find_library runs ldconfig)
+        except OSError:
+            libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
         mallopt = libc.mallopt
     except (OSError, AttributeError):
         return False  # not glibc
