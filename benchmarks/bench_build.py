@@ -6,7 +6,12 @@ order, on whatever else the machine is doing (each figure is a ratio of two thin
 timed in the same run, so the machine's speed cancels):
 
 1. **bare pipeline**: CPU per map of ``read_disparity`` + ``window_modes(num_threads=1)``
-   (one thread), and its maps/s on as many threads as cores (one map per thread);
+   (one thread), and its maps/s on as many threads as cores (one map per thread),
+   under the malloc settings the CLI build gives its own process
+   (``gtcompile.pipeline.memory.tune_malloc``; before it, the same loop with this
+   process's default malloc is printed as information: glibc may map, fault in and
+   unmap each map-sized buffer, ~1,000 page faults per map, or not, depending on the
+   process's history, which moved this baseline by 2-5 ms per map from run to run);
 2. **per-map CPU split** of ``process_sample`` (read, hash, decode, cluster, encode,
    checksum, compress), from a profile of the library call over the small set, and
    the CPU of committing those results (the store writer's ``put_encoded``, flushes
@@ -92,9 +97,9 @@ def root_of(paths, n, where) -> str:
     return root
 
 
-def cli(args, env=None) -> tuple[float, float, str]:
-    """(wall s, CPU s, stderr) of ``gtcompile ARGS`` in a subprocess (``-m`` so that a
-    PYTHONPATH pointing at another checkout is honoured)."""
+def cli(args, env=None) -> tuple[float, float, str, int]:
+    """(wall s, CPU s, stderr, page faults) of ``gtcompile ARGS`` in a subprocess (``-m``
+    so that a PYTHONPATH pointing at another checkout is honoured)."""
     r0 = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
     p = subprocess.run([sys.executable, "-m", "gtcompile_cli.main"] + list(args),
@@ -103,26 +108,30 @@ def cli(args, env=None) -> tuple[float, float, str]:
     r1 = resource.getrusage(resource.RUSAGE_CHILDREN)
     if p.returncode not in (0, 1) or (p.returncode == 1 and "verify" not in args):
         raise SystemExit(f"gtcompile {' '.join(args)} failed:\n{p.stderr[-2000:]}")
-    return dt, (r1.ru_utime - r0.ru_utime) + (r1.ru_stime - r0.ru_stime), p.stderr
+    return (dt, (r1.ru_utime - r0.ru_utime) + (r1.ru_stime - r0.ru_stime), p.stderr,
+            r1.ru_minflt - r0.ru_minflt)
 
 
-def cli_build(root, store, workers, env=None) -> tuple[float, float, str]:
+def cli_build(root, store, workers, env=None) -> tuple[float, float, str, int]:
     shutil.rmtree(store, ignore_errors=True)
     return cli(["build", root, "-o", store, "--dataset", "glob", "--pattern", "*.pfm",
                 "--workers", str(workers), "-q"], env=env)
 
 
 # ------------------------------------------------------------------- bare pipeline
-def bare_cpu(paths) -> float:
-    """CPU ms per map of read_disparity + window_modes(num_threads=1), one thread."""
+def bare_cpu(paths) -> tuple[float, float]:
+    """(CPU ms, page faults) per map of read_disparity + window_modes(num_threads=1),
+    one thread."""
     import gtcompile
     from gtcompile.io import read_disparity
 
     gtcompile.window_modes(read_disparity(paths[0]), num_threads=1)  # cache load
+    f0 = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
     c0 = time.process_time()
     for p in paths:
         gtcompile.window_modes(read_disparity(p), num_threads=1)
-    return (time.process_time() - c0) / len(paths) * 1e3
+    faults = resource.getrusage(resource.RUSAGE_SELF).ru_minflt - f0
+    return (time.process_time() - c0) / len(paths) * 1e3, faults / len(paths)
 
 
 def bare_rate(paths, threads: int) -> float:
@@ -273,12 +282,12 @@ def sample_cold_warm(where) -> tuple[float, float, float, float, bool]:
     with tempfile.TemporaryDirectory(prefix="gtc-cold-") as cache:
         env = dict(os.environ, NUMBA_CACHE_DIR=cache)
         shutil.rmtree(store, ignore_errors=True)
-        cold, cold_cpu, err = cli(args, env=env)
+        cold, cold_cpu, err, _ = cli(args, env=env)
         said = "compiling kernels, first run only" in err
         warm = warm_cpu = float("inf")
         for _ in range(2):  # the better of two warm runs
             shutil.rmtree(store, ignore_errors=True)
-            w, c, _ = cli(args, env=env)
+            w, c, _, _ = cli(args, env=env)
             warm, warm_cpu = min(warm, w), min(warm_cpu, c)
     return cold, warm, cold_cpu, warm_cpu, said
 
@@ -296,11 +305,11 @@ def verify_hashing(paths, where) -> tuple[float, float, float, float]:
     files = sorted(os.path.join(root, f) for f in os.listdir(root))
     gb = sum(os.path.getsize(f) for f in files) / 1e9
     stamps = {f: os.stat(f) for f in files}
-    _w, plain, _ = cli(["verify", store, "--sources", root])
+    _w, plain, _, _ = cli(["verify", store, "--sources", root])
     try:
         for f, st in stamps.items():
             os.utime(f, ns=(st.st_atime_ns, st.st_mtime_ns + 1_000_000_000))
-        _w, touched, _ = cli(["verify", store, "--sources", root])
+        _w, touched, _, _ = cli(["verify", store, "--sources", root])
         prof = cProfile.Profile(time.process_time)
         prof.enable()
         rep = verify_store(store, sources=root, recluster=0)
@@ -353,8 +362,19 @@ def main(argv=None) -> int:
     paths = make_maps(args.cache, max(big, nver))
     work = tempfile.mkdtemp(prefix="gtc-bench-", dir=os.path.dirname(args.cache) or None)
     try:
-        bc = bare_cpu(paths[:big])
-        log(f"bare pipeline: {bc:.1f} ms CPU/map (1 thread, {big} maps)")
+        # the bare loop as this process's malloc first runs it (information), then under
+        # the malloc settings the CLI build gives its own process, which the baseline of
+        # every ratio below uses: with glibc's defaults a loop of equal map-sized
+        # buffers can map, fault in and unmap each one (~1,000 faults per map, 2.5-5 ms
+        # on this project's VMs), or not, depending on what the process did before
+        from gtcompile.pipeline.memory import tune_malloc
+
+        bc0, f0 = bare_cpu(paths[:min(big, 60)])
+        tuned = tune_malloc()
+        bc, fb = bare_cpu(paths[:big])
+        log(f"bare pipeline: {bc:.1f} ms CPU/map, {fb:.0f} page faults/map (1 thread, {big} "
+            f"maps, malloc as the CLI build sets it: {tuned}); before that, with this "
+            f"process's default malloc: {bc0:.1f} ms, {f0:.0f} faults/map")
         total, rows, commit = cpu_split(paths[:small], work)
         log(f"process_sample CPU split ({small} maps, 1 thread, profiled): {total:.1f} ms/map,"
             f" then the commit")
@@ -375,12 +395,13 @@ def main(argv=None) -> int:
         # the difference of two best-of-N minima is not robust to that).
         rows = []
         for rnd in range(args.rounds):
-            bc_r = bare_cpu(paths[:min(big, 60)])
+            bc_r = bare_cpu(paths[:min(big, 60)])[0]
             br_r = bare_rate(paths[:big], cores)
             got = {}
             for workers in (1, 2):
                 for n, root in ((small, rs), (big, rb)):
-                    got[(workers, n)] = cli_build(root, st, workers)[:2]
+                    wall, cpu, _err, flt = cli_build(root, st, workers)
+                    got[(workers, n)] = (wall, cpu, flt)
             rows.append((bc_r, br_r, got))
         med = statistics.median
         m1 = [(g[(1, big)][1] - g[(1, small)][1]) / (big - small) * 1e3 for _b, _r, g in rows]
@@ -393,6 +414,9 @@ def main(argv=None) -> int:
             cb = [g[(workers, big)][1] for _b, _r, g in rows]
             log(f"CLI build --workers {workers} ({args.rounds} rounds, median): {small} maps "
                 f"{med(cs):.2f} s CPU; {big} maps {med(cb):.2f} s CPU")
+        flt1 = [(g[(1, big)][2] - g[(1, small)][2]) / (big - small) for _b, _r, g in rows]
+        log(f"page faults per map, marginal CLI build (1 worker): median {med(flt1):.0f} "
+            f"(the bare pipeline: {fb:.0f})")
         log("per round: bare ms CPU/map " + ", ".join(f"{b:.2f}" for b, _r, _g in rows)
             + "; marginal CLI ms CPU/map (1 worker) " + ", ".join(f"{m:.2f}" for m in m1))
         log("per round: marginal / bare " + ", ".join(f"{r:.2f}x" for r in r1s)
@@ -403,7 +427,7 @@ def main(argv=None) -> int:
             f"{br:.1f} maps/s")
         t_noop = c_noop = float("inf")
         for _ in range(3):
-            w, c, _ = cli(["build", rb, "-o", st, "--dataset", "glob", "--pattern", "*.pfm",
+            w, c, _, _ = cli(["build", rb, "-o", st, "--dataset", "glob", "--pattern", "*.pfm",
                            "-q"])
             t_noop, c_noop = min(t_noop, w), min(c_noop, c)
         log(f"CLI no-op rebuild of the {big}-map store (best of 3): {t_noop:.2f} s wall, "
