@@ -63,7 +63,11 @@ class KernelSet:
     the whole set on tiny inputs with exactly the argument types real calls use, so
     it compiles the remaining kernels, loading what the helper cached;
     ``helper_kernels()``: the kernels the helper code compiles, whose cache entries
-    mean its part is done (a helper may go on to another set's part meanwhile).
+    mean its part is done (a helper may go on to another set's part meanwhile);
+    ``helper_last()``: code a helper runs after every set's ``helper_code`` it was
+    given, for a part that this process's ``compile_here`` also compiles when it
+    gets there first (both under a :func:`kernel_lock`: the other then finds it
+    cached), or None.
     """
 
     key: tuple
@@ -72,20 +76,24 @@ class KernelSet:
     helper_code: Callable[[], "str | None"] = lambda: None
     compile_here: Callable[[], None] = lambda: None
     helper_kernels: Callable[[], list] = lambda: []
+    helper_last: Callable[[], "str | None"] = lambda: None
 
 
-def _start_helpers(codes: list) -> dict:
+def _start_helpers(codes: list, lasts: list | None = None) -> dict:
     """Start helper processes for the non-empty ``codes`` (one per set), as many as
     :func:`helper_slots` allows; where there are fewer slots than codes, one process
-    runs several codes one after the other, in order. Returns {set index: process}."""
+    runs several codes one after the other, in order, and then the ``lasts`` (each
+    set's ``helper_last`` code, or None) of its sets. Returns {set index: process}."""
     want = [i for i, c in enumerate(codes) if c]
     if not want:
         return {}
+    lasts = lasts or [None] * len(codes)
     n = min(helper_slots(), len(want))
     helped = {}
     for j in range(n):
         group = want[j::n]
-        h = start_helper("\n".join(codes[i] for i in group), check=False)
+        code = "\n".join([codes[i] for i in group] + [lasts[i] for i in group if lasts[i]])
+        h = start_helper(code, check=False)
         if h is not None:
             helped.update((i, h) for i in group)
     return helped
@@ -137,6 +145,16 @@ def _lock_path(sets) -> str | None:
             if path:
                 return os.path.join(os.path.dirname(path), ".gtcompile-compile.lock")
     return None
+
+
+def kernel_lock(dispatcher):
+    """:func:`machine_lock` of one kernel (a file beside its cache entry): the build's
+    process and a helper that may both compile it take turns, and the later one then
+    finds it cached. Not the lock :func:`ensure_kernels` holds, which helpers never
+    take."""
+    path = getattr(getattr(dispatcher, "_cache", None), "_cache_path", None)
+    name = getattr(dispatcher, "__name__", "kernel")
+    return machine_lock(os.path.join(path, f".gtcompile-{name}.lock") if path else None)
 
 
 @contextlib.contextmanager
@@ -297,7 +315,7 @@ def ensure_kernels(*sets: KernelSet, notify=None) -> bool:
             # another process may have compiled them while this one waited
             cold = [s for s in cold if kernels_cold(s)]
             codes = [s.helper_code() for s in cold]
-            helped = _start_helpers(codes)
+            helped = _start_helpers(codes, [s.helper_last() for s in cold])
             try:
                 for i, s in enumerate(cold):
                     if i in helped:

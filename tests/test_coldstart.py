@@ -128,10 +128,11 @@ def test_processes_of_one_machine_compile_once(tmp_path):
     assert all(did == 1 for _c, did in got)  # every one found the cache cold and waited
 
 
-#: window -> (kernels this process compiles, kernels it leaves to the helper)
+#: window -> (kernels this process compiles, kernels it leaves to the helper);
+#: ``_compact`` goes to whichever finishes its part first (test below)
 SPLITS = {
-    (1, 9): ({"_rows_1d", "_span_modes", "_compact"}, {"_row_spans"}),
-    (3, 9): ({"_rows_steps", "_row_steps", "_compact"},
+    (1, 9): ({"_rows_1d", "_span_modes"}, {"_row_spans"}),
+    (3, 9): ({"_rows_steps", "_row_steps"},
              {"_prep_rows", "_prep_row", "_mark_row", "_link_row", "_clean_rows"}),
 }
 
@@ -141,9 +142,10 @@ SPLITS = {
 def test_first_window_modes_compiles_in_two_processes(tmp_path, window):
     """A first window_modes on an empty cache leaves part of its kernels to a helper
     process (this one never compiles them, only loads them: for 1x9 _row_spans
-    while it compiles _compact, _span_modes and then the row driver; for 3x9 the
-    prepare pass while it compiles the row pass), and returns the same table as a
-    call on the warm cache; the cache then holds one specialisation each."""
+    while it compiles _span_modes and then the row driver; for 3x9 the prepare pass
+    while it compiles the row pass; _compact in one of the two), and returns the
+    same table as a call on the warm cache; the cache then holds one specialisation
+    each."""
     code = textwrap.dedent("""
         import numpy as np
         from numba.core import event
@@ -179,9 +181,42 @@ def test_first_window_modes_compiles_in_two_processes(tmp_path, window):
     assert not helper & set(runs[0]), runs[0]
     assert runs[1] == []  # warm: nothing compiled
     assert np.array_equal(np.load(tmp_path / "0.npy"), np.load(tmp_path / "1.npy"))
-    for k, paths in _cache_files(tmp_path / "cache").items():
+    files = _cache_files(tmp_path / "cache")
+    assert "_compact" in {k.split(".")[-1] for k in files}
+    for k, paths in files.items():
         (nbi,) = [p for p in paths if p.endswith(".nbi")]
         assert _index_entries(nbi) == 1, k
+
+
+def test_a_kernel_both_processes_may_compile_is_compiled_once(tmp_path):
+    """``_compact``, which the build's process and the helper both compile after their
+    own part unless it is cached, is compiled by one of two processes that get there
+    at the same moment; the other waits on its lock and finds it cached."""
+    code = textwrap.dedent("""
+        import sys, time
+        from numba.core import event
+        compiled = []
+        class L(event.Listener):
+            def on_start(self, ev):
+                compiled.append(ev.data["dispatcher"].py_func.__name__)
+            def on_end(self, ev):
+                pass
+        event.register("numba:compile", L())
+        from gtcompile.cluster import _dbscan, warmup
+        while time.time() < float(sys.argv[1]):  # both start together
+            time.sleep(0.005)
+        warmup._compact_here()
+        print(int("_compact" in compiled))
+    """)
+    import time
+
+    env = dict(os.environ, NUMBA_CACHE_DIR=str(tmp_path / "cache"))
+    start = str(time.time() + 5)  # after both have imported numba
+    procs = [subprocess.Popen([sys.executable, "-c", code, start], stdout=subprocess.PIPE,
+                              stderr=subprocess.PIPE, text=True, env=env) for _ in range(2)]
+    outs = [p.communicate(timeout=600) for p in procs]
+    assert all(p.returncode == 0 for p in procs), [e for _o, e in outs]
+    assert sorted(int(o) for o, _e in outs) == [0, 1]
 
 
 def test_threads_do_not_change_tables_and_start_no_numba_pool():
@@ -274,7 +309,8 @@ def test_a_helper_imports_what_this_process_imports(tmp_path, monkeypatch):
 
 def test_helper_codes_share_the_slots(monkeypatch):
     """Fewer idle cores than sets with helper code: one helper process runs several
-    codes in turn (in the sets' order); none start without a slot."""
+    codes in turn (in the sets' order, then their last codes); none start without a
+    slot."""
     from gtcompile import jit
 
     started = []
@@ -296,6 +332,14 @@ def test_helper_codes_share_the_slots(monkeypatch):
     assert jit._start_helpers(["a", "b"]) == {} and started == []
     monkeypatch.setattr(jit, "helper_slots", lambda: 3)
     assert jit._start_helpers([None, None]) == {} and started == []
+    # each set's last code runs after every set's code of that helper
+    monkeypatch.setattr(jit, "helper_slots", lambda: 1)
+    got = jit._start_helpers(["a", None, "b"], ["a2", "x", None])
+    assert started == ["a\nb\na2"] and set(got) == {0, 2}
+    started.clear()
+    monkeypatch.setattr(jit, "helper_slots", lambda: 2)
+    jit._start_helpers(["a", None, "b"], ["a2", "x", "b2"])
+    assert started == ["a\na2", "b\nb2"]
 
 
 def test_a_stuck_helper_does_not_hold_the_build():

@@ -2,13 +2,15 @@
 parameter set): exactly the kernels and specialisations its window kind uses.
 
 For the paper's 1-row windows (``min_pts = 1``) a helper process compiles
-``_row_spans`` (and, in a build, the store's encoder after it) while this one
-compiles ``_compact`` and the biggest kernel, ``_span_modes`` (~2 s); the row
-driver ``_rows_1d`` then compiles here as soon as the helper's kernel is cached,
-loading it (so the helper's start-up is not on the way to the first table).
+``_row_spans`` while this one compiles the biggest kernel, ``_span_modes`` (~2 s);
+``_compact`` goes to whichever of the two finishes its parts first (under a lock of
+its own: for a first ``window_modes`` the helper; in a build, where the helper
+compiles the store's encoder before it, usually this process);
+the row driver ``_rows_1d`` then compiles here as soon as the helper's kernel is
+cached, loading it (so the helper's start-up is not on the way to the first table).
 Taller windows with ``min_pts = 1`` (3x9 for KITTI) split the same way: the
 helper compiles the prepare pass ``_prep_rows`` while this process compiles the
-row pass ``_rows_steps`` and ``_compact``. ``window_modes`` calls :func:`ensure`
+row pass ``_rows_steps``, and ``_compact`` after them. ``window_modes`` calls :func:`ensure`
 before its first kernel call; a build calls ``gtcompile.jit.ensure_kernels`` with
 this set and the store's (``gtcompile.store.warmup``), so both compile at the same
 time.
@@ -72,20 +74,28 @@ def _exercise(params) -> None:
 
 
 #: What the helper process runs for the 1-row path: ``_row_spans``
-#: (:func:`_row_spans_there`), independent of ``_compact`` and ``_span_modes``.
+#: (:func:`_row_spans_there`), independent of ``_span_modes``.
 ROW_CODE = "from gtcompile.cluster.warmup import _row_spans_there\n_row_spans_there()\n"
+#: What a helper runs after its parts (of this set and, in a build, the store's):
+#: ``_compact``, unless the build's process got to it first (:func:`_compact_here`).
+COMPACT_CODE = "from gtcompile.cluster.warmup import _compact_here\n_compact_here()\n"
 
 
 def _compact_and_span_modes_here() -> None:
-    """Compile ``_compact`` and ``_span_modes`` (callee-only: no Python wrapper, so by
-    signature) with exactly the argument types ``_rows_1d`` passes them. ``_compact``
-    is compiled here, not in the helper: in a build the helper compiles the encoder
-    after its part, and was the longer of the two processes."""
+    """Compile ``_span_modes`` (callee-only: no Python wrapper, so by signature) with
+    exactly the argument types ``_rows_1d`` passes it, then ``_compact`` unless the
+    helper has (:func:`_compact_here`: whichever process finishes its parts first
+    compiles it; for a first ``window_modes`` that is the helper, in a build, where
+    the helper compiles the store's encoder before it, usually this process)."""
+    _span_modes_here()
+    _compact_here()
+
+
+def _span_modes_here() -> None:
     from numba import typeof
 
     from gtcompile.cluster import _dbscan as k
 
-    _compact_here()
     if jit.is_cached(k._span_modes) or jit.is_cached(k._rows_1d):
         return
     W = 8
@@ -123,15 +133,22 @@ def _row_spans_there() -> None:
 
 
 def _compact_here() -> None:
-    """Compile ``_compact`` with the types every row kind passes (on an empty block)."""
+    """Compile ``_compact`` with the types every row kind passes (on an empty block),
+    unless it is cached: under its own lock (:func:`gtcompile.jit.kernel_lock`), so
+    that of the build's process and the helper, which both call this after their own
+    part, the first compiles it and the other then finds it cached."""
     from gtcompile.cluster import _dbscan as k
 
     if jit.is_cached(k._compact):
         return
-    W = 8
-    z = np.zeros(1, np.int64)
-    k._compacted(0, W, np.empty(W, np.int32), np.empty(W, np.int32), np.empty(W, np.float32),
-                 np.empty(W, np.uint16), z, z.copy(), z.copy(), z.copy())
+    with jit.kernel_lock(k._compact):
+        if jit.is_cached(k._compact):
+            return
+        W = 8
+        z = np.zeros(1, np.int64)
+        k._compacted(0, W, np.empty(W, np.int32), np.empty(W, np.int32),
+                     np.empty(W, np.float32), np.empty(W, np.uint16), z, z.copy(), z.copy(),
+                     z.copy())
 
 
 def _row_kernels() -> list:
@@ -163,9 +180,10 @@ def _prep_here() -> None:
 
 
 def _rows_steps_here() -> None:
-    """Compile the row pass of taller windows, ``_rows_steps``, and ``_compact`` with
-    the argument types ``dbscan_modes`` passes, on an empty row range (the drivers
-    return at once), while the helper compiles the prepare pass."""
+    """Compile the row pass of taller windows, ``_rows_steps``, with the argument
+    types ``dbscan_modes`` passes, on an empty row range (the drivers return at once),
+    while the helper compiles the prepare pass; then ``_compact`` unless the helper
+    has (:func:`_compact_here`)."""
     from gtcompile.cluster import _dbscan as k
 
     W = 8
@@ -185,11 +203,17 @@ def _prep_kernels() -> list:
     return [k._prep_rows]
 
 
-#: Per window kind: (helper code, compile_here, helper kernels); the reference
-#: semantics and min_pts > 1 compile in this process alone.
+def _compact_last() -> str | None:
+    from gtcompile.cluster import _dbscan as k
+
+    return None if jit.is_cached(k._compact) else COMPACT_CODE
+
+
+#: Per window kind: (helper code, compile_here, helper kernels, helper's last code);
+#: the reference semantics and min_pts > 1 compile in this process alone.
 _SPLITS = {
-    "1d": (_row_helper, _compact_and_span_modes_here, _row_kernels),
-    "steps": (_prep_helper, _rows_steps_here, _prep_kernels),
+    "1d": (_row_helper, _compact_and_span_modes_here, _row_kernels, _compact_last),
+    "steps": (_prep_helper, _rows_steps_here, _prep_kernels, _compact_last),
 }
 
 
@@ -203,7 +227,7 @@ def kernel_set(params) -> jit.KernelSet:
         got = _SETS[key] = jit.KernelSet(
             key=key, kernels=lambda: _kernels(params), exercise=lambda: _exercise(params),
             **({} if split is None else dict(helper_code=split[0], compile_here=split[1],
-                                             helper_kernels=split[2])))
+                                             helper_kernels=split[2], helper_last=split[3])))
     return got
 
 
