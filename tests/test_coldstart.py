@@ -13,6 +13,18 @@ import textwrap
 import pytest
 
 MESSAGE = "compiling kernels, first run only"
+#: The start of a subprocess's code: ``compiled`` lists the functions numba compiles
+#: in it (its compile events).
+LISTEN = textwrap.dedent("""
+    from numba.core import event
+    compiled = []
+    class L(event.Listener):
+        def on_start(self, ev):
+            compiled.append(ev.data["dispatcher"].py_func.__name__)
+        def on_end(self, ev):
+            pass
+    event.register("numba:compile", L())
+""")
 
 
 def _cli(args, cache, **kw):
@@ -102,16 +114,8 @@ def test_processes_of_one_machine_compile_once(tmp_path):
     """Three processes start at once on an empty cache: one compiles the clustering
     kernels, the others wait for it and load them (numba's compile events count
     what each process compiled)."""
-    code = textwrap.dedent("""
+    code = LISTEN + textwrap.dedent("""
         import sys
-        from numba.core import event
-        compiled = []
-        class L(event.Listener):
-            def on_start(self, ev):
-                compiled.append(ev.data["dispatcher"].py_func.__name__)
-            def on_end(self, ev):
-                pass
-        event.register("numba:compile", L())
         from gtcompile import jit
         from gtcompile.cluster import warmup as cw
         from gtcompile.table import TableParams
@@ -146,16 +150,8 @@ def test_first_window_modes_compiles_in_two_processes(tmp_path, window):
     while it compiles the row pass; _compact in one of the two), and returns the
     same table as a call on the warm cache; the cache then holds one specialisation
     each."""
-    code = textwrap.dedent("""
+    code = LISTEN + textwrap.dedent("""
         import numpy as np
-        from numba.core import event
-        compiled = []
-        class L(event.Listener):
-            def on_start(self, ev):
-                compiled.append(ev.data["dispatcher"].py_func.__name__)
-            def on_end(self, ev):
-                pass
-        event.register("numba:compile", L())
         import gtcompile
         from gtcompile.synthetic import sceneflow_like
         t = gtcompile.window_modes(sceneflow_like(60, 200, seed=4), window=WINDOW, eps=3,
@@ -192,17 +188,9 @@ def test_a_kernel_both_processes_may_compile_is_compiled_once(tmp_path):
     """``_compact``, which the build's process and the helper both compile after their
     own part unless it is cached, is compiled by one of two processes that get there
     at the same moment; the other waits on its lock and finds it cached."""
-    code = textwrap.dedent("""
+    code = LISTEN + textwrap.dedent("""
         import sys, time
-        from numba.core import event
-        compiled = []
-        class L(event.Listener):
-            def on_start(self, ev):
-                compiled.append(ev.data["dispatcher"].py_func.__name__)
-            def on_end(self, ev):
-                pass
-        event.register("numba:compile", L())
-        from gtcompile.cluster import _dbscan, warmup
+        from gtcompile.cluster import warmup
         while time.time() < float(sys.argv[1]):  # both start together
             time.sleep(0.005)
         warmup._compact_here()
