@@ -177,6 +177,14 @@ def _committed(store: Path) -> int:
         return 0
 
 
+def _with_sigint():
+    """For ``preexec_fn``: SIGINT back to its default in the child. A suite started
+    in the background (``cmd &`` from a script, nohup) hands its children SIGINT
+    ignored, and Python then installs no KeyboardInterrupt handler: the Ctrl-C below
+    would not reach the build."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def _sigint_when(proc, ready, what: str, timeout: float = 120.0) -> None:
     t0 = time.monotonic()
     while not ready():
@@ -200,7 +208,8 @@ def test_ctrl_c_during_build_exits_130_and_a_rerun_resumes(big, tmp_path, as_jso
     store = tmp_path / "s.zarr"
     cmd = [EXE, "build", str(big.root), "-o", str(store), "--workers", "1",
            "--commit-interval", "0"] + (["--json"] if as_json else [])
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=_with_sigint)
     try:
         _sigint_when(proc, lambda: _committed(store) >= 3, "build")
         out, err = proc.communicate(timeout=120)
@@ -246,7 +255,7 @@ def test_ctrl_c_during_export_exits_130_and_a_rerun_resumes(big, tmp_path):
 
     proc = subprocess.Popen([EXE, "export", str(store), str(out), "--sources", str(big.root),
                              "--json"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True)
+                            text=True, preexec_fn=_with_sigint)
     try:
         _sigint_when(proc, some_done, "export")
         stdout, err = proc.communicate(timeout=120)
