@@ -11,7 +11,7 @@ timed in the same run, so the machine's speed cancels):
    (``gtcompile.pipeline.memory.tune_malloc``; before it, the same loop with this
    process's default malloc is printed as information: glibc may map, fault in and
    unmap each map-sized buffer, ~1,000 page faults per map, or not, depending on the
-   process's history, which moved this baseline by 2-5 ms per map from run to run);
+   process's history, which moved this baseline by 1.3-4.4 ms per map between runs);
 2. **per-map CPU split** of ``process_sample`` (read, hash, decode, cluster, encode,
    checksum, compress), from a profile of the library call over the small set, and
    the CPU of committing those results (the store writer's ``put_encoded``, flushes
@@ -365,8 +365,8 @@ def main(argv=None) -> int:
         # the bare loop as this process's malloc first runs it (information), then under
         # the malloc settings the CLI build gives its own process, which the baseline of
         # every ratio below uses: with glibc's defaults a loop of equal map-sized
-        # buffers can map, fault in and unmap each one (~1,000 faults per map, 2.5-5 ms
-        # on this project's VMs), or not, depending on what the process did before
+        # buffers can map, fault in and unmap each one (~1,000 faults per map, 1.3-4.4 ms
+        # on this project's VM), or not, depending on what the process did before
         from gtcompile.pipeline.memory import tune_malloc
 
         bc0, f0 = bare_cpu(paths[:min(big, 60)])

@@ -5,12 +5,12 @@ For the paper's 1-row windows (``min_pts = 1``) a helper process compiles
 ``_row_spans`` while this one compiles the biggest kernel, ``_span_modes`` (~2 s);
 ``_compact`` goes to whichever of the two finishes its parts first (under a lock of
 its own: for a first ``window_modes`` the helper; in a build, where the helper
-compiles the store's encoder before it, usually this process);
-the row driver ``_rows_1d`` then compiles here as soon as the helper's kernel is
-cached, loading it (so the helper's start-up is not on the way to the first table).
-Taller windows with ``min_pts = 1`` (3x9 for KITTI) split the same way: the
-helper compiles the prepare pass ``_prep_rows`` while this process compiles the
-row pass ``_rows_steps``, and ``_compact`` after them. ``window_modes`` calls :func:`ensure`
+compiles the store's encoder before it, usually this process); the row driver
+``_rows_1d`` then compiles here as soon as the helper's kernel is cached, loading it
+(so the helper's start-up is not on the way to the first table). Taller windows
+with ``min_pts = 1`` (3x9 for KITTI) split the same way: the helper compiles the
+prepare pass ``_prep_rows`` while this process compiles the row pass
+``_rows_steps``, and ``_compact`` after them. ``window_modes`` calls :func:`ensure`
 before its first kernel call; a build calls ``gtcompile.jit.ensure_kernels`` with
 this set and the store's (``gtcompile.store.warmup``), so both compile at the same
 time.

@@ -6,10 +6,10 @@ By default glibc serves an allocation above its mmap threshold (128 KiB, raised 
 to the size of the largest freed mapping) with a fresh ``mmap``: each page faults in
 on first touch, and the mapping is returned to the system when freed. A loop whose
 buffers are all the same size (a file's bytes, the decoded map) can stay on that path
-for good: ~1,000 page faults per 540x960 map, 2.5-5 ms of CPU on the 2-core CI VM,
-about what reading and clustering the map cost. Whether a process lands there
-depends on what it allocated before; Dask's nanny (``MALLOC_TRIM_THRESHOLD_=65536``)
-always does. The CLI's local build (``gtcompile build``, a process of its own) and
+for good: ~1,000 page faults per 540x960 map, 1.3-4.4 ms of CPU on the 2-core CI
+VM (``benchmarks/bench_build.py``), a fifth to two thirds of what reading and
+clustering the map cost. Whether a process lands there depends on what it allocated
+before; Dask's nanny (``MALLOC_TRIM_THRESHOLD_=65536``) always does. The CLI's local build (``gtcompile build``, a process of its own) and
 each Dask worker that runs a batch call :func:`tune_malloc`; the library's
 :func:`gtcompile.build` leaves the calling process's malloc alone.
 """
