@@ -209,11 +209,13 @@ def _compact_last() -> str | None:
     return None if jit.is_cached(k._compact) else COMPACT_CODE
 
 
-#: Per window kind: (helper code, compile_here, helper kernels, helper's last code);
-#: the reference semantics and min_pts > 1 compile in this process alone.
+#: Per window kind: how its :class:`~gtcompile.jit.KernelSet` splits the work with a
+#: helper; the reference semantics and min_pts > 1 compile in this process alone.
 _SPLITS = {
-    "1d": (_row_helper, _compact_and_span_modes_here, _row_kernels, _compact_last),
-    "steps": (_prep_helper, _rows_steps_here, _prep_kernels, _compact_last),
+    "1d": dict(helper_code=_row_helper, compile_here=_compact_and_span_modes_here,
+               helper_kernels=_row_kernels, helper_last=_compact_last),
+    "steps": dict(helper_code=_prep_helper, compile_here=_rows_steps_here,
+                  helper_kernels=_prep_kernels, helper_last=_compact_last),
 }
 
 
@@ -223,11 +225,9 @@ def kernel_set(params) -> jit.KernelSet:
     key = ("cluster", _kind(params), params.window, params.min_pts, params.semantics)
     got = _SETS.get(key)
     if got is None:
-        split = _SPLITS.get(_kind(params))
         got = _SETS[key] = jit.KernelSet(
             key=key, kernels=lambda: _kernels(params), exercise=lambda: _exercise(params),
-            **({} if split is None else dict(helper_code=split[0], compile_here=split[1],
-                                             helper_kernels=split[2], helper_last=split[3])))
+            **_SPLITS.get(_kind(params), {}))
     return got
 
 
