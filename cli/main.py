@@ -431,6 +431,9 @@ def main():
     `gtcompile verify STORE --sources ROOT` in CI, `gtcompile stats STORE` for the
     mode-count table and `gtcompile show STORE --first -o modes.png` for a picture.
     """
+    from gtcompile.jit import no_blas_threads
+
+    no_blas_threads()  # before any command imports numpy: no command does linear algebra
 
 
 # ------------------------------------------------------------------------ build

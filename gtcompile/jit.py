@@ -13,6 +13,11 @@ needs, once per machine.
 * Threading layer: unless the user chose one (``NUMBA_THREADING_LAYER``), prefer a
   fork-safe layer. GNU OpenMP aborts in forked children (DataLoader workers), so
   gtcompile selects ``workqueue`` (always present, fork-safe) unless told otherwise.
+* BLAS threads: gtcompile does no linear algebra, but OpenBLAS (numpy's, and scipy's,
+  which numba loads to probe for BLAS) starts a thread pool at import whose threads
+  spin for ~0.1 s of CPU each before they sleep. Compile helpers, and the CLI
+  (:func:`no_blas_threads`), run with one BLAS thread; a library caller's are left
+  alone.
 """
 from __future__ import annotations
 
@@ -23,7 +28,7 @@ from typing import Callable
 
 __all__ = ["FASTMATH", "configure", "COMPILING_MESSAGE", "KernelSet", "is_cached",
            "kernels_cold", "ensure_kernels", "machine_lock", "start_helper", "helper_slots",
-           "idle_cores"]
+           "idle_cores", "NO_BLAS_THREADS", "no_blas_threads"]
 
 FASTMATH = {"contract", "arcp", "afn"}  # never nnan/ninf: they would delete isnan guards
 
@@ -43,6 +48,20 @@ def configure() -> None:
             # environment, so choose the layer programmatically (allowed until the
             # first parallel launch)
             numba.config.THREADING_LAYER = "workqueue"
+
+
+#: Environment of a process that runs no linear algebra (a compile helper, the CLI):
+#: OpenBLAS then starts no thread pool (each pool's threads spin at start-up, ~0.1 s of
+#: CPU per thread per library, while the process imports or compiles).
+NO_BLAS_THREADS = {"OPENBLAS_NUM_THREADS": "1"}
+
+
+def no_blas_threads() -> None:
+    """Set :data:`NO_BLAS_THREADS` in ``os.environ`` where the user set none (call it
+    before numpy is imported: OpenBLAS reads it when loaded). For processes of
+    gtcompile's own, like the CLI; never done on ``import gtcompile``."""
+    for k, v in NO_BLAS_THREADS.items():
+        os.environ.setdefault(k, v)
 
 
 # ------------------------------------------------------------------ first run
@@ -266,7 +285,8 @@ def start_helper(code: str | None, *, check: bool = True):
     code = f"import sys\nsys.path[:] = {list(sys.path)!r}\n" + code
     try:
         return subprocess.Popen([sys.executable, "-c", code], stdin=subprocess.DEVNULL,
-                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                                env=dict(os.environ, **NO_BLAS_THREADS))  # it only compiles
     except OSError:
         return None
 

@@ -388,3 +388,16 @@ def test_docs_cli_md_is_generated_from_help():
 def test_version():
     r = run("--version")
     assert gtcompile.__version__ in r.output
+
+
+@pytest.mark.parametrize("user", [None, "3"])
+def test_cli_runs_with_one_blas_thread_unless_told(monkeypatch, tmp_path, user):
+    """No command does linear algebra: the CLI asks OpenBLAS for one thread (before a
+    command imports numpy) where the user set nothing, and keeps the user's setting."""
+    if user is None:
+        monkeypatch.delenv("OPENBLAS_NUM_THREADS", raising=False)
+    else:
+        monkeypatch.setenv("OPENBLAS_NUM_THREADS", user)
+    r = CliRunner().invoke(main, ["info", str(tmp_path)])
+    assert r.exit_code == 1 and "no store there yet" in r.output  # the command ran
+    assert os.environ["OPENBLAS_NUM_THREADS"] == (user or "1")

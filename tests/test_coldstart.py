@@ -295,6 +295,37 @@ def test_a_helper_imports_what_this_process_imports(tmp_path, monkeypatch):
     assert out.read_text() == jit.__file__.replace("jit.py", "__init__.py")
 
 
+#: Prints the threads of this process after numpy (OpenBLAS) is loaded and the
+#: OPENBLAS_NUM_THREADS it saw.
+_THREADS = ("import os, pathlib, sys, numpy\n"
+            "n = len(os.listdir('/proc/self/task'))\n"
+            "pathlib.Path(sys.argv[-1] if len(sys.argv) > 1 else {out!r}).write_text("
+            "f\"{{n}} {{os.environ.get('OPENBLAS_NUM_THREADS')}}\")\n")
+
+
+@pytest.mark.skipif(not os.path.isdir("/proc/self/task"), reason="needs Linux /proc")
+def test_a_helper_starts_no_blas_threads(tmp_path, monkeypatch):
+    """A compile helper does no linear algebra: it runs with one OpenBLAS thread, even
+    where the user asked for more, instead of starting a pool whose threads spin at
+    start-up beside the compile."""
+    from gtcompile import jit
+
+    monkeypatch.setenv("OPENBLAS_NUM_THREADS", "4")
+    out = tmp_path / "threads.txt"
+    h = jit.start_helper(_THREADS.format(out=str(out)), check=False)
+    assert h is not None and h.wait(timeout=120) == 0
+    threads, env = out.read_text().split()
+    assert env == "1" and int(threads) == 1
+    # and what that saves: the same code with the user's setting has a BLAS pool
+    # (where this machine has cores for one)
+    code = _THREADS.format(out=str(out))
+    subprocess.run([sys.executable, "-c", code], check=True, timeout=120)
+    threads, env = out.read_text().split()
+    assert env == "4"
+    if (os.cpu_count() or 1) > 1:
+        assert int(threads) > 1
+
+
 def test_helper_codes_share_the_slots(monkeypatch):
     """Fewer idle cores than sets with helper code: one helper process runs several
     codes in turn (in the sets' order, then their last codes); none start without a
