@@ -28,7 +28,7 @@ from typing import Callable
 
 __all__ = ["FASTMATH", "configure", "COMPILING_MESSAGE", "KernelSet", "is_cached",
            "kernels_cold", "ensure_kernels", "machine_lock", "start_helper", "helper_slots",
-           "idle_cores", "NO_BLAS_THREADS", "no_blas_threads"]
+           "idle_cores", "NO_BLAS_THREADS", "no_blas_threads", "start_early", "stop_early"]
 
 FASTMATH = {"contract", "arcp", "afn"}  # never nnan/ninf: they would delete isnan guards
 
@@ -86,7 +86,10 @@ class KernelSet:
     ``helper_last()``: code a helper runs after every set's ``helper_code`` it was
     given, for a part that this process's ``compile_here`` also compiles when it
     gets there first (both under a :func:`kernel_lock`: the other then finds it
-    cached), or None.
+    cached), or None. ``early_code``, ``early_last``: the same two codes as plain
+    text, for :func:`start_early` (which runs before this process has imported
+    numba, so cannot ask the cache what is cold): they must check the cache
+    themselves and compile only what it lacks.
     """
 
     key: tuple
@@ -96,6 +99,8 @@ class KernelSet:
     compile_here: Callable[[], None] = lambda: None
     helper_kernels: Callable[[], list] = lambda: []
     helper_last: Callable[[], "str | None"] = lambda: None
+    early_code: "str | None" = None
+    early_last: "str | None" = None
 
 
 def _start_helpers(codes: list, lasts: list | None = None) -> dict:
@@ -293,6 +298,66 @@ def start_helper(code: str | None, *, check: bool = True):
 
 _ready: set = set()  # keys of the sets this process has checked or compiled
 _busy = None  # threading.local: this thread is inside ensure_kernels (its own calls)
+_early: dict = {}  # set key -> helper process started by start_early, not yet adopted
+
+
+def _stamp_path(key) -> str:
+    """The file that says the set ``key`` was warm in the kernel cache this process
+    uses (``NUMBA_CACHE_DIR``, else numba's in-tree cache of this package): a hint for
+    :func:`start_early`, written by :func:`ensure_kernels`. It lives in the cache, so
+    an emptied cache has none; a stale one (kernels changed since) only means the
+    helpers start when they would without it."""
+    import hashlib
+    import sys
+
+    root = os.environ.get("NUMBA_CACHE_DIR") or os.path.join(
+        os.path.dirname(os.path.abspath(__file__)), "__pycache__")
+    tag = hashlib.blake2b(repr((key, sys.implementation.cache_tag)).encode(),
+                          digest_size=10).hexdigest()
+    return os.path.join(root, f".gtcompile-warm-{tag}")
+
+
+def _mark_warm(sets) -> None:
+    for s in sets:
+        path = _stamp_path(s.key)
+        if not os.path.exists(path):
+            try:
+                os.makedirs(os.path.dirname(path), exist_ok=True)
+                with open(path, "a"):
+                    pass
+            except OSError:  # a hint only
+                pass
+
+
+def _stop(helpers) -> None:
+    for h in set(helpers):
+        if h.poll() is None:
+            h.kill()
+            h.wait()
+
+
+def start_early(*sets: KernelSet) -> None:
+    """Start the helper processes of ``sets`` now, before this process imports numba
+    to find out what is cold, where their cache holds no warm stamp (a first run):
+    they import and begin compiling while this process is still starting up, and
+    :func:`ensure_kernels` adopts them instead of starting its own. Runs each set's
+    ``early_code`` and then its ``early_last``. Where the stamp was wrong (the cache
+    is warm after all), ``ensure_kernels`` stops the helper; :func:`stop_early` stops
+    one that was never adopted (call it where a build ends)."""
+    if _early:
+        return
+    need = [s for s in sets if s.key not in _ready and s.early_code
+            and not os.path.exists(_stamp_path(s.key))]
+    if need:
+        helped = _start_helpers([s.early_code for s in need], [s.early_last for s in need])
+        _early.update((need[i].key, h) for i, h in helped.items())
+
+
+def stop_early() -> None:
+    """Stop the helpers of :func:`start_early` that no :func:`ensure_kernels` adopted."""
+    helpers = list(_early.values())
+    _early.clear()
+    _stop(helpers)
 
 
 def ensure_kernels(*sets: KernelSet, notify=None) -> bool:
@@ -323,8 +388,11 @@ def ensure_kernels(*sets: KernelSet, notify=None) -> bool:
         _busy = threading.local()
     if getattr(_busy, "on", False):  # a kernel call made from an exercise below
         return False
+    early = {k: _early.pop(k) for k in [s.key for s in todo] if k in _early}
     cold = [s for s in todo if kernels_cold(s)]
     if not cold:
+        _stop(early.values())
+        _mark_warm(todo)
         _ready.update(s.key for s in todo)
         return False
     if notify is not None:
@@ -334,8 +402,12 @@ def ensure_kernels(*sets: KernelSet, notify=None) -> bool:
         with machine_lock(_lock_path(cold)):
             # another process may have compiled them while this one waited
             cold = [s for s in cold if kernels_cold(s)]
-            codes = [s.helper_code() for s in cold]
-            helped = _start_helpers(codes, [s.helper_last() for s in cold])
+            # a set with an early helper keeps it; the others get helpers now
+            codes = [None if s.key in early else s.helper_code() for s in cold]
+            lasts = [None if s.key in early else s.helper_last() for s in cold]
+            helped = _start_helpers(codes, lasts)
+            helped.update((i, early[s.key]) for i, s in enumerate(cold) if s.key in early)
+            _stop(h for h in early.values() if h not in helped.values())
             try:
                 for i, s in enumerate(cold):
                     if i in helped:
@@ -347,11 +419,10 @@ def ensure_kernels(*sets: KernelSet, notify=None) -> bool:
                         _wait_for_part(s, helped[i])
                         s.exercise()
             finally:  # an error or an interrupt here leaves no helper behind
-                for h in set(helped.values()):
-                    if h.poll() is None:
-                        h.kill()
-                        h.wait()
+                _stop(helped.values())
     finally:
         _busy.on = False
+        _stop(early.values())
+    _mark_warm(todo)
     _ready.update(s.key for s in todo)
     return True

@@ -297,10 +297,9 @@ def test_a_helper_imports_what_this_process_imports(tmp_path, monkeypatch):
 
 #: Prints the threads of this process after numpy (OpenBLAS) is loaded and the
 #: OPENBLAS_NUM_THREADS it saw.
-_THREADS = ("import os, pathlib, sys, numpy\n"
+_THREADS = ("import os, pathlib, numpy\n"
             "n = len(os.listdir('/proc/self/task'))\n"
-            "pathlib.Path(sys.argv[-1] if len(sys.argv) > 1 else {out!r}).write_text("
-            "f\"{{n}} {{os.environ.get('OPENBLAS_NUM_THREADS')}}\")\n")
+            "pathlib.Path({out!r}).write_text(f\"{{n}} {{os.environ.get('OPENBLAS_NUM_THREADS')}}\")\n")
 
 
 @pytest.mark.skipif(not os.path.isdir("/proc/self/task"), reason="needs Linux /proc")
@@ -324,6 +323,146 @@ def test_a_helper_starts_no_blas_threads(tmp_path, monkeypatch):
     assert env == "4"
     if (os.cpu_count() or 1) > 1:
         assert int(threads) > 1
+
+
+class _FakeHelper:
+    """A helper process that runs until killed (``done``: it has ended by itself)."""
+
+    def __init__(self, done=False):
+        self.killed = False
+        self.done = done
+
+    def poll(self):
+        return 0 if self.killed or self.done else None
+
+    def kill(self):
+        self.killed = True
+
+    def wait(self, timeout=None):
+        return 0
+
+
+class _FakeKernel:
+    """Stands for a dispatcher: cached once ``state["cached"]`` is true (what
+    ``jit.is_cached`` reads: its cache index)."""
+
+    def __init__(self, state):
+        index = type("Index", (), {"_load_index": lambda _self: state["cached"]})()
+        self._cache = type("Cache", (), {"_cache_file": index, "_cache_path": None})()
+
+
+def _fake_set(jit, state, key):
+    def exercise():
+        state["exercised"] += 1
+        state["cached"] = True
+
+    return jit.KernelSet(key=key, kernels=lambda: [_FakeKernel(state)], exercise=exercise,
+                         helper_code=lambda: "late", compile_here=lambda: None,
+                         early_code="early", early_last="last")
+
+
+@pytest.fixture
+def fake_helpers(monkeypatch, tmp_path):
+    """jit with helper processes recorded (each a _FakeHelper that has ended by
+    itself), one helper slot, and its warm stamps in ``tmp_path``."""
+    from gtcompile import jit
+
+    started = []
+
+    def fake_start(code, check=True):
+        started.append(code)
+        h = _FakeHelper(done=code.startswith("early"))  # an adopted early one finishes
+        started.append(h)
+        return h
+
+    monkeypatch.setenv("NUMBA_CACHE_DIR", str(tmp_path))
+    monkeypatch.setattr(jit, "start_helper", fake_start)
+    monkeypatch.setattr(jit, "helper_slots", lambda: 1)
+    monkeypatch.setattr(jit, "_ready", set())
+    monkeypatch.setattr(jit, "_early", {})
+    return jit, started
+
+
+def test_early_helpers_start_only_without_a_warm_stamp(fake_helpers):
+    """A first run starts its helper before this process can ask numba what is cold:
+    where the cache holds no warm stamp. stop_early stops one never adopted."""
+    jit, started = fake_helpers
+    state = {"cached": False, "exercised": 0}
+    s = _fake_set(jit, state, ("fake", 1))
+    jit.start_early(s)
+    assert started[0] == "early\nlast" and set(jit._early) == {("fake", 1)}
+    jit.start_early(s)  # one early start per process
+    assert len(started) == 2
+    h = started[1]
+    h.done = False  # still compiling
+    jit.stop_early()
+    assert h.killed and jit._early == {}
+    jit._mark_warm([s])  # what ensure_kernels leaves behind
+    started.clear()
+    jit.start_early(s)
+    assert started == [] and jit._early == {}
+
+
+def test_ensure_kernels_adopts_an_early_helper(fake_helpers):
+    """ensure_kernels uses the early helper of a cold set instead of starting another,
+    then stamps the set warm."""
+    jit, started = fake_helpers
+    state = {"cached": False, "exercised": 0}
+    s = _fake_set(jit, state, ("fake", 2))
+    jit.start_early(s)
+    early = started[1]
+    assert jit.ensure_kernels(s) is True
+    assert started == ["early\nlast", early]  # no "late" helper
+    assert state["exercised"] == 1 and not early.killed and jit._early == {}
+    assert os.path.exists(jit._stamp_path(("fake", 2)))
+
+
+def test_ensure_kernels_stops_an_early_helper_of_a_warm_set(fake_helpers):
+    """A wrong stamp (the cache was warm after all, or was filled by another process
+    meanwhile): the early helper is stopped, nothing compiles, the set is stamped."""
+    jit, started = fake_helpers
+    state = {"cached": False, "exercised": 0}
+    s = _fake_set(jit, state, ("fake", 3))
+    jit.start_early(s)
+    early = started[1]
+    early.done = False  # still running
+    state["cached"] = True
+    assert jit.ensure_kernels(s) is False
+    assert early.killed and state["exercised"] == 0 and len(started) == 2
+    assert os.path.exists(jit._stamp_path(("fake", 3)))
+
+
+def test_a_first_build_starts_its_helper_before_importing_numba(tmp_path):
+    """The local executor starts a first run's helpers before it opens the store and
+    imports numba (they then compile while it starts up), and a second build with
+    the stamps its first wrote starts none early."""
+    code = textwrap.dedent("""
+        import sys
+        from gtcompile import jit
+        seen = []
+        real = jit.start_early
+        def spy(*sets):
+            seen.append(("numba" in sys.modules, [s.early_code is not None for s in sets]))
+            real(*sets)
+            seen.append(len(jit._early))
+        jit.start_early = spy
+        import gtcompile
+        from gtcompile.sample import write_sample
+        write_sample(sys.argv[1] + "/sample")
+        for out in ("a.zarr", "b.zarr"):
+            gtcompile.build(sys.argv[1] + "/sample/sceneflow", f"{sys.argv[1]}/{out}",
+                            dataset="sceneflow")
+        print(seen)
+    """)
+    env = dict(os.environ, NUMBA_CACHE_DIR=str(tmp_path / "cache"),
+               GTCOMPILE_COMPILE_HELPERS="1")
+    r = subprocess.run([sys.executable, "-c", code, str(tmp_path)], capture_output=True,
+                       text=True, env=env, timeout=600)
+    assert r.returncode == 0, r.stderr[-2000:]
+    (first_imported, early_codes), n_early, _second, n_second = eval(r.stdout)
+    assert first_imported is False and all(early_codes)
+    assert n_early == 2  # both sets (one helper process) started early
+    assert n_second == 0  # stamped warm: no early helper
 
 
 def test_helper_codes_share_the_slots(monkeypatch):

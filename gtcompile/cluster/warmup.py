@@ -17,9 +17,10 @@ time.
 """
 from __future__ import annotations
 
-import numpy as np
-
 from gtcompile import jit
+from gtcompile.lazy import on_first_use
+
+np = on_first_use("numpy", globals(), "np")  # kernel_set() is needed before numpy is
 
 __all__ = ["kernel_set", "ensure"]
 
@@ -213,9 +214,11 @@ def _compact_last() -> str | None:
 #: helper; the reference semantics and min_pts > 1 compile in this process alone.
 _SPLITS = {
     "1d": dict(helper_code=_row_helper, compile_here=_compact_and_span_modes_here,
-               helper_kernels=_row_kernels, helper_last=_compact_last),
+               helper_kernels=_row_kernels, helper_last=_compact_last,
+               early_code=ROW_CODE, early_last=COMPACT_CODE),
     "steps": dict(helper_code=_prep_helper, compile_here=_rows_steps_here,
-                  helper_kernels=_prep_kernels, helper_last=_compact_last),
+                  helper_kernels=_prep_kernels, helper_last=_compact_last,
+                  early_code=PREP_CODE, early_last=COMPACT_CODE),
 }
 
 

@@ -19,3 +19,15 @@ def ensure_build_kernels(params: TableParams, *, notify=None) -> bool:
 
     return jit.ensure_kernels(cluster_warmup.kernel_set(params), store_warmup.kernel_set(),
                               notify=notify)
+
+
+def start_build_helpers_early(params: TableParams) -> None:
+    """On a first run (no warm stamp in the kernel cache), start the compile helpers
+    of a build with ``params`` now, before this process has imported numba: they
+    compile while it starts up, and :func:`ensure_build_kernels` adopts them. Pair
+    with :func:`gtcompile.jit.stop_early` where the build ends."""
+    from gtcompile import jit
+    from gtcompile.cluster import warmup as cluster_warmup
+    from gtcompile.store import warmup as store_warmup
+
+    jit.start_early(cluster_warmup.kernel_set(params), store_warmup.kernel_set())

@@ -38,7 +38,20 @@ def run_local(opts: BuildOptions) -> BuildSummary:
     def execute(plan, summary, options) -> str | None:
         todo = plan.todo
         to_prune = list(plan.missing) if opts.output.prune else []
+        if not todo:
+            return open_and_build(plan, summary, options, todo, to_prune)
+        from gtcompile import jit
+        from gtcompile.pipeline.kernels import start_build_helpers_early
 
+        # a first run's helpers compile while this process opens the store and imports
+        # numba; ensure_build_kernels adopts them
+        start_build_helpers_early(params)
+        try:
+            return open_and_build(plan, summary, options, todo, to_prune)
+        finally:
+            jit.stop_early()
+
+    def open_and_build(plan, summary, options, todo, to_prune) -> str | None:
         from gtcompile.store import open_store
         try:
             writer = open_store(plan.store, mode="a", params=params, format=plan.format,

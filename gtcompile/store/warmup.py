@@ -41,7 +41,7 @@ def _helper() -> str | None:
 
 
 _SET = jit.KernelSet(key=("store-encoder",), kernels=_kernels, exercise=_exercise,
-                     helper_code=_helper, helper_kernels=_kernels)
+                     helper_code=_helper, helper_kernels=_kernels, early_code=ENCODER_CODE)
 
 
 def kernel_set() -> jit.KernelSet:
