@@ -44,7 +44,9 @@ In outline (the local executor):
    fewer than ``workers`` get threads of their own). Before the workers start, the
    kernels the parameters need are compiled into numba's cache if it lacks them
    (:func:`gtcompile.pipeline.kernels.ensure_build_kernels`: once per machine, announced
-   through ``notify``). At most ``2 * workers + 2`` samples are in flight, and
+   through ``notify``; on a first run the compile helper is started before this
+   process imports numba, :func:`~gtcompile.pipeline.kernels.start_build_helpers_early`).
+   At most ``2 * workers + 2`` samples are in flight, and
    results are written in plan (key) order.
 3. **Write**: the calling process is the store's only writer (on a thread of its
    own, so committing overlaps the clustering; it only writes the compressed chunks
