@@ -532,6 +532,48 @@ def test_live_lock_refused_stale_lock_ok(sf, tmp_path, fmt):
     assert_store_equals(store, oracle_tables(sf.root))
 
 
+class _RunningHelper:
+    """A compile helper that runs until killed."""
+
+    killed = False
+
+    def poll(self):
+        return 0 if self.killed else None
+
+    def kill(self):
+        self.killed = True
+
+    def wait(self, timeout=None):
+        return 0
+
+
+def test_a_locked_store_stops_the_early_compile_helper(sf, tmp_path, monkeypatch):
+    """A first run's compile helper starts before the build opens the store: where
+    the store then refuses the build (locked by a live writer), the helper is
+    stopped, not left compiling after the error."""
+    from gtcompile import jit
+
+    started = []
+
+    def fake_start(code, check=True):
+        started.append(_RunningHelper())
+        return started[-1]
+
+    monkeypatch.setattr(jit, "start_helper", fake_start)
+    monkeypatch.setattr(jit, "helper_slots", lambda: 1)
+    monkeypatch.setattr(jit, "_ready", set())  # as in a fresh process
+    monkeypatch.setenv("NUMBA_CACHE_DIR", str(tmp_path / "no-stamps"))  # a first run
+    store = tmp_path / "s.zarr"
+    p = _holder(store, "zarr")
+    try:
+        with pytest.raises(StoreLockedError):
+            _build(sf, store)
+    finally:
+        p.kill()
+        p.wait()
+    assert len(started) == 1 and started[0].killed and jit._early == {}
+
+
 # ------------------------------------------------------------------- progress
 class _Clock:
     def __init__(self):
