@@ -1,6 +1,5 @@
 """Dataset layouts: discovery against what the fake trees wrote and against a naive
 pathlib oracle, pairing by name, every error path, and load_disparity conventions."""
-import os
 import re
 import shutil
 import tempfile

@@ -15,7 +15,7 @@ from hypothesis import strategies as st
 
 import gtcompile
 from gtcompile.cluster._reference import reference_modes, reflect_index
-from naive_reference import reference_oracle, reference_table
+from naive_reference import reference_table
 
 NAN, INF = np.nan, np.inf
 

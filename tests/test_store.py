@@ -136,7 +136,7 @@ def test_decoder_survives_corrupt_segments(seed, flips, bh):
     """The numba decoders index without bounds checks, so every offset they follow
     must be checked: random byte damage to a segment (or its band directory) gives
     CorruptData or some table, never a crash or a read past the buffers."""
-    from gtcompile.store._codec import CorruptData, SampleMeta, decode_num_modes
+    from gtcompile.store._codec import CorruptData, decode_num_modes
 
     rng = np.random.default_rng(seed)
     t = random_table(rng, int(rng.integers(1, 40)), int(rng.integers(1, 30)), kept=0.6,

@@ -155,9 +155,9 @@ def test_kill9_at_any_moment_then_resume(tmp_path, fmt):
     plan += [("time", float(d)) for d in rng.uniform(0.5, 1.2, 2)]
     for phase, arg in plan:
         if phase == "time":
-            finished = _run_writer(path, delay=arg)
+            _run_writer(path, delay=arg)  # finished or killed: both are checked below
         else:
-            finished = _run_writer(path, kill_at=arg, phase=phase)
+            _run_writer(path, kill_at=arg, phase=phase)
         tables, _ = _check_complete(path, ns)
         seen.append(len(tables))
     assert _run_writer(path)  # resume to the end
