@@ -8,6 +8,7 @@ import logging
 import time
 from typing import Iterator, Sequence
 
+from gtcompile import jit
 from gtcompile.errors import BuildError
 from gtcompile.pipeline.commit import Committer, _store_oserror
 from gtcompile.pipeline.options import BuildOptions, default_workers
@@ -38,18 +39,16 @@ def run_local(opts: BuildOptions) -> BuildSummary:
     def execute(plan, summary, options) -> str | None:
         todo = plan.todo
         to_prune = list(plan.missing) if opts.output.prune else []
-        if not todo:
-            return open_and_build(plan, summary, options, todo, to_prune)
-        from gtcompile import jit
-        from gtcompile.pipeline.kernels import start_build_helpers_early
+        if todo:
+            from gtcompile.pipeline.kernels import start_build_helpers_early
 
-        # a first run's helpers compile while this process opens the store and imports
-        # numba; ensure_build_kernels adopts them
-        start_build_helpers_early(params)
+            # a first run's helpers compile while this process opens the store and
+            # imports numba; ensure_build_kernels adopts them
+            start_build_helpers_early(params)
         try:
             return open_and_build(plan, summary, options, todo, to_prune)
         finally:
-            jit.stop_early()
+            jit.stop_early()  # one never adopted (the store refused the build)
 
     def open_and_build(plan, summary, options, todo, to_prune) -> str | None:
         from gtcompile.store import open_store
