@@ -26,6 +26,7 @@ from gtcompile.store import open_store
 from gtcompile.table import TableParams
 
 from stored import same_table
+from fake_helpers import FakeHelper
 from fake_trees import (fake_disparity, make_eth3d, make_kitti2012, make_kitti2015,
                         make_middlebury, make_sceneflow)
 
@@ -532,21 +533,6 @@ def test_live_lock_refused_stale_lock_ok(sf, tmp_path, fmt):
     assert_store_equals(store, oracle_tables(sf.root))
 
 
-class _RunningHelper:
-    """A compile helper that runs until killed."""
-
-    killed = False
-
-    def poll(self):
-        return 0 if self.killed else None
-
-    def kill(self):
-        self.killed = True
-
-    def wait(self, timeout=None):
-        return 0
-
-
 def test_a_locked_store_stops_the_early_compile_helper(sf, tmp_path, monkeypatch):
     """A first run's compile helper starts before the build opens the store: where
     the store then refuses the build (locked by a live writer), the helper is
@@ -556,7 +542,7 @@ def test_a_locked_store_stops_the_early_compile_helper(sf, tmp_path, monkeypatch
     started = []
 
     def fake_start(code, check=True):
-        started.append(_RunningHelper())
+        started.append(FakeHelper())
         return started[-1]
 
     monkeypatch.setattr(jit, "start_helper", fake_start)

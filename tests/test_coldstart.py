@@ -12,6 +12,8 @@ import textwrap
 
 import pytest
 
+from fake_helpers import FakeHelper
+
 MESSAGE = "compiling kernels, first run only"
 #: The start of a subprocess's code: ``compiled`` lists the functions numba compiles
 #: in it (its compile events).
@@ -325,23 +327,6 @@ def test_a_helper_starts_no_blas_threads(tmp_path, monkeypatch):
         assert int(threads) > 1
 
 
-class _FakeHelper:
-    """A helper process that runs until killed (``done``: it has ended by itself)."""
-
-    def __init__(self, done=False):
-        self.killed = False
-        self.done = done
-
-    def poll(self):
-        return 0 if self.killed or self.done else None
-
-    def kill(self):
-        self.killed = True
-
-    def wait(self, timeout=None):
-        return 0
-
-
 class _FakeKernel:
     """Stands for a dispatcher: cached once ``state["cached"]`` is true (what
     ``jit.is_cached`` reads: its cache index)."""
@@ -363,7 +348,7 @@ def _fake_set(jit, state, key):
 
 @pytest.fixture
 def fake_helpers(monkeypatch, tmp_path):
-    """jit with helper processes recorded (each a _FakeHelper that has ended by
+    """jit with helper processes recorded (each a FakeHelper that has ended by
     itself), one helper slot, and its warm stamps in ``tmp_path``."""
     from gtcompile import jit
 
@@ -371,7 +356,7 @@ def fake_helpers(monkeypatch, tmp_path):
 
     def fake_start(code, check=True):
         started.append(code)
-        h = _FakeHelper(done=code.startswith("early"))  # an adopted early one finishes
+        h = FakeHelper(done=code.startswith("early"))  # an adopted early one finishes
         started.append(h)
         return h
 
