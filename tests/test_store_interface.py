@@ -391,3 +391,37 @@ def test_every_backend_keeps_the_contract(kind, tmp_path, no_settle):
     again = new().lock()
     again.acquire()
     again.release()
+
+
+@pytest.mark.parametrize("where", ["local", "memory"])
+def test_publish_writes_a_file_given_as_pieces_back_to_back(where, tmp_path, monkeypatch):
+    """A part's shard reaches the byte layer as its pieces (thousands of chunks):
+    the file holds them in order, also across writev's 1024-buffer limit and after a
+    short write."""
+    import gtcompile.store._files as files_mod
+
+    rng = np.random.default_rng(3)
+    pieces = [rng.bytes(int(n)) for n in rng.integers(0, 40, 2500)]
+    pieces[7] = b""
+    if where == "local":
+        (tmp_path / "s" / "parts").mkdir(parents=True)
+        f = LocalFiles(tmp_path / "s")
+        real = os.writev
+        calls = []
+
+        def short(fd, bufs):  # the second call writes only part of what it was given
+            calls.append(len(bufs))
+            if len(calls) == 2:
+                head = b"".join(bufs)
+                return os.write(fd, head[:len(head) // 3])
+            return real(fd, bufs)
+
+        monkeypatch.setattr(files_mod.os, "writev", short)
+    else:
+        f = FsspecFiles(_url())
+        f.make_root()
+    f.publish("parts/p1", [("c/0", pieces), ("zarr.json", b"{}")])
+    assert f.read("parts/p1/c/0") == b"".join(pieces)
+    assert f.read("parts/p1/zarr.json") == b"{}"
+    if where == "local":
+        assert max(calls) <= 1024 and len(calls) == 3

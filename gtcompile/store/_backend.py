@@ -285,7 +285,8 @@ class Files(Protocol):
 
     def publish(self, rel: str, files) -> None:
         """Create the new folder ``rel`` holding ``files`` (``[(name inside it,
-        bytes)]``, written in that order): local, assembled in a staging folder,
+        bytes)]``, written in that order; the bytes of a file may also be a list of
+        ``bytes``, its content back to back): local, assembled in a staging folder,
         made durable and renamed into place (whole or absent); object storage, one
         PUT each in order (the last one marks it complete), removed again if one
         fails."""

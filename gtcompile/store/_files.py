@@ -32,13 +32,27 @@ TMP_NAME = re.compile(r"^\..+\.tmp-\d+-[0-9a-f]+$")
 STAGING = ".staging"
 
 
+#: Buffers per ``writev`` call (Linux's IOV_MAX is 1024).
+_IOV_MAX = 1024
+
+
 def _write_file(path: Path, blobs) -> None:
-    """Create ``path`` holding ``blobs`` back to back, durably (fsync)."""
+    """Create ``path`` holding ``blobs`` back to back, durably (fsync).
+
+    ``blobs`` go to the kernel as they are (``writev``, ``_IOV_MAX`` at a time): a
+    part's shard is its thousands of compressed chunks, and joining them first cost
+    a copy of the whole shard, into memory freshly mapped for every part (a 44 MB
+    shard: 42-45 ms of CPU and ~11,000 page faults, against 14-15 ms and none)."""
     fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_CLOEXEC, 0o644)
     try:
-        mv = memoryview(b"".join(blobs))
-        while mv.nbytes:
-            mv = mv[os.write(fd, mv):]
+        writev = getattr(os, "writev", None)
+        for i in range(0, len(blobs), _IOV_MAX):
+            batch = blobs[i:i + _IOV_MAX]
+            done = writev(fd, batch) if writev is not None and len(batch) > 1 else 0
+            if done < sum(len(b) for b in batch):  # a short write: the rest one by one
+                mv = memoryview(b"".join(batch))[done:]
+                while mv.nbytes:
+                    mv = mv[os.write(fd, mv):]
         os.fsync(fd)
     finally:
         os.close(fd)
@@ -134,7 +148,7 @@ class LocalFiles:
                     if not (tmp / d).is_dir():
                         (tmp / d).mkdir()
                         dirs.append(tmp / d)
-                _write_file(target, [data])
+                _write_file(target, [data] if isinstance(data, bytes) else list(data))
             for d in reversed(dirs):
                 _fsutil.fsync_dir(d)
             os.rename(tmp, final)

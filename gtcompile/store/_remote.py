@@ -386,7 +386,8 @@ class FsspecFiles:
         base = self.path(rel)
         try:
             for sub, data in files:
-                self.fs.pipe_file(f"{base}/{sub}", data)
+                self.fs.pipe_file(f"{base}/{sub}",
+                                  data if isinstance(data, bytes) else b"".join(data))
         except BaseException:
             try:
                 self.fs.rm(base, recursive=True)

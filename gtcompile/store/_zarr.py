@@ -60,9 +60,11 @@ def _array_json(n: int, shard: int, codec, attributes: dict) -> bytes:
         "storage_transformers": []}, separators=(",", ":"), allow_nan=False).encode()
 
 
-def part_files(chunks, meta: dict, codec) -> tuple[bytes, bytes, dict]:
+def part_files(chunks, meta: dict, codec) -> tuple[bytes, list, dict]:
     """``(zarr.json, shard c/0, zarr.json without attributes as a dict)`` of a part
-    holding the compressed ``chunks`` (in order) and the part metadata ``meta``."""
+    holding the compressed ``chunks`` (in order) and the part metadata ``meta``; the
+    shard as the list of its pieces (the chunks, then the index), which the byte
+    layer writes without joining them."""
     import google_crc32c
 
     n_chunks = max(1, len(chunks))
@@ -76,7 +78,7 @@ def part_files(chunks, meta: dict, codec) -> tuple[bytes, bytes, dict]:
     tail = raw_index + google_crc32c.value(raw_index).to_bytes(4, "little")
     doc = _array_json(n, n_chunks * codec.chunk, codec, {"gtcompile_part": meta})
     bare = json.loads(_array_json(n, n_chunks * codec.chunk, codec, {}))
-    return doc, b"".join(list(chunks) + [tail]), bare
+    return doc, list(chunks) + [tail], bare
 
 
 def _group_json(attributes: dict) -> bytes:
@@ -457,7 +459,7 @@ class ZarrBackend:
         doc, shard, bare = part_files(chunks, meta, codec)
         self.files.publish(rel, [("c/0", shard), ("zarr.json", doc)])
         self._array_docs[name] = bare
-        return {"disk": len(doc) + len(shard)}
+        return {"disk": len(doc) + sum(len(b) for b in shard)}
 
     def raw_chunks(self, name: str, entry: dict, codec, spans) -> list | None:
         """The compressed chunks ``c0:c1`` of each ``(c0, c1)`` in ``spans`` of a part, as
