@@ -24,17 +24,61 @@ any ``alpha`` chosen later, with the rule of the table's ``semantics``.
 from __future__ import annotations
 
 import operator
-from typing import Any, Mapping
+from typing import Any, Mapping, NamedTuple
 
 from gtcompile.lazy import on_first_use
 from gtcompile.params import SEMANTICS, TableParams  # noqa: F401  (re-exported)
 
 np = on_first_use("numpy", globals(), "np")
 
-__all__ = ["ModeTable", "TableParams", "FORMAT_VERSION", "SEMANTICS", "concat_ranges"]
+__all__ = ["ModeTable", "TableParams", "TableTally", "tally_table", "FORMAT_VERSION",
+           "SEMANTICS", "concat_ranges"]
 
 #: Version of the table layout (and of the on-disk format that stores it).
 FORMAT_VERSION = "4.0"
+
+
+class TableTally(NamedTuple):
+    """What encoding a table (``gtcompile.store``) and a build's statistics need to know
+    about it beyond its arrays: made while the table is written, by the clustering
+    kernel (:func:`gtcompile.cluster.window_modes_tallied`), or afterwards from the
+    arrays by :func:`tally_table`.
+
+    ``row_ptr``: int64 ``(H + 1,)``, kept pixels before each row (``index`` positions);
+    ``k_max``: most modes of any kept pixel (0: none kept); ``k_ge``: how many kept
+    pixels have >= 2, >= 3 and >= 4 modes; ``count_max``: largest cluster size (0: no
+    modes).
+    """
+
+    row_ptr: Any
+    k_max: int
+    k_ge: tuple
+    count_max: int
+
+
+def tally_table(table: "ModeTable") -> TableTally:
+    """The :class:`TableTally` of ``table``, from its arrays (a few numpy passes). On
+    the way it checks what an encoder reads unchecked: ``ValueError`` unless the index
+    is strictly ascending within the image, there is one count per mean, and the
+    offsets run from 0 to the number of modes in steps >= 1."""
+    H, W = table.shape
+    P, M = table.num_kept, table.num_mode_entries
+    index, offsets = table.index, table.offsets
+    if P and (index[0] < 0 or index[-1] >= H * W or not (index[1:] > index[:-1]).all()):
+        raise ValueError("table index is not ascending within the image (not a valid table)")
+    if table.count.shape != (M,):
+        raise ValueError(f"table has {M} means but {table.count.shape[0]} counts "
+                         f"(not a valid table)")
+    k = offsets[1:] - offsets[:-1]  # modes per kept pixel
+    if offsets.shape != (P + 1,) or offsets[0] != 0 or offsets[-1] != M or (
+            P and int(k.min()) < 1):
+        raise ValueError("table offsets do not run from 0 to the number of modes in steps "
+                         ">= 1 (not a valid table)")
+    row_ptr = np.searchsorted(index, np.arange(H + 1, dtype=np.int64) * W)
+    # three compares: np.bincount on top of np.minimum costs ~3x as much
+    k_ge = tuple(int(np.count_nonzero(k >= j)) for j in (2, 3, 4))
+    return TableTally(row_ptr, int(k.max()) if P else 0, k_ge,
+                      int(table.count.max()) if M else 0)
 
 
 def concat_ranges(starts: np.ndarray, ends: np.ndarray) -> np.ndarray:

@@ -312,9 +312,9 @@ def test_changed_touched_corrupt_and_pruned_remote_sources(mem, tmp_path, monkey
     clustered = []
     import gtcompile.cluster as gc
 
-    real = gc.window_modes
-    monkeypatch.setattr(gc, "window_modes", lambda d, **kw: clustered.append(d.shape) or
-                        real(d, **kw))
+    real = gc.window_modes_tallied  # what a build calls
+    monkeypatch.setattr(gc, "window_modes_tallied", lambda d, **kw: clustered.append(d.shape)
+                        or real(d, **kw))
     plan = build(url, store, dry_run=True).plan
     assert plan["changed"] == sorted([changed, touched]) and plan["new"] == []
     s = build(url, store, workers=2)

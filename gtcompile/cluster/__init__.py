@@ -10,11 +10,11 @@ from __future__ import annotations
 
 from gtcompile.lazy import on_first_use
 from gtcompile.params import TableParams, parse_window
-from gtcompile.table import ModeTable
+from gtcompile.table import ModeTable, TableTally, tally_table
 
 np = on_first_use("numpy", globals(), "np")
 
-__all__ = ["window_modes", "valid_mask", "parse_window"]
+__all__ = ["window_modes", "window_modes_tallied", "valid_mask", "parse_window"]
 
 
 def valid_mask(disparity: np.ndarray, max_disp: float | None = 192.0) -> np.ndarray:
@@ -59,6 +59,26 @@ def window_modes(disparity, *, window=(1, 9), eps: float = 3.0, min_pts: int = 1
     ModeTable
         Carries ``disparity`` (as float32) for :meth:`ModeTable.modes`.
     """
+    return _modes(disparity, window, eps, min_pts, max_disp, semantics, num_threads,
+                  tallied=False)[0]
+
+
+def window_modes_tallied(disparity, *, window=(1, 9), eps: float = 3.0, min_pts: int = 1,
+                         max_disp: float | None = 192.0, semantics: str = "dbscan",
+                         num_threads: int | None = None) -> tuple[ModeTable, TableTally]:
+    """:func:`window_modes`, and the table's :class:`~gtcompile.table.TableTally` (row
+    pointers, most modes per pixel, pixels with >= 2/3/4 modes, largest cluster): what
+    encoding the table for a store and a build's statistics need. The ``"dbscan"``
+    kernel counts it while it writes the table (no pass of its own, where
+    :func:`~gtcompile.table.tally_table` makes several over the arrays); the
+    ``"reference"`` semantics gets it from ``tally_table``. A build encodes with it
+    (``encode_sample(..., tally=)``)."""
+    return _modes(disparity, window, eps, min_pts, max_disp, semantics, num_threads,
+                  tallied=True)
+
+
+def _modes(disparity, window, eps, min_pts, max_disp, semantics, num_threads, *,
+           tallied: bool) -> tuple:
     m, n = parse_window(window)
     params = TableParams(window=(m, n), eps=eps, min_pts=min_pts, max_disp=max_disp,
                          semantics=semantics)
@@ -83,8 +103,9 @@ def window_modes(disparity, *, window=(1, 9), eps: float = 3.0, min_pts: int = 1
     else:
         threads = int(num_threads)
     if semantics == "dbscan":
-        valid, index, offsets, mu, count = dbscan_modes(d, md, m, n, params.eps,
-                                                        params.min_pts, threads)
+        valid, index, offsets, mu, count, tally = dbscan_modes(d, md, m, n, params.eps,
+                                                               params.min_pts, threads)
+        return ModeTable(valid, index, offsets, mu, count, params, d, check=False), tally
     else:
         from gtcompile.cluster._reference import reference_modes
 
@@ -93,4 +114,5 @@ def window_modes(disparity, *, window=(1, 9), eps: float = 3.0, min_pts: int = 1
         zeroed = np.where(valid, d, np.float32(0)).astype(np.float32)
         index, offsets, mu, count = reference_modes(zeroed, valid, m, n, params.eps,
                                                     params.min_pts, md, threads)
-    return ModeTable(valid, index, offsets, mu, count, params, d, check=False)
+    table = ModeTable(valid, index, offsets, mu, count, params, d, check=False)
+    return table, (tally_table(table) if tallied else None)

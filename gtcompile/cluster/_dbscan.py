@@ -50,6 +50,8 @@ from numba import njit, types
 from numba.core import cgutils
 from numba.extending import intrinsic
 
+from gtcompile.table import TableTally
+
 __all__ = ["dbscan_modes"]
 
 # Largest number of buffer slots (kept-pixel modes) one block of rows may use.
@@ -804,14 +806,22 @@ def _prep_rows(d, max_disp, clean, valid, c, eps, marks, links, with_marks, y0, 
 
 @njit(cache=True, nogil=True, no_cfunc_wrapper=True, error_model="numpy")
 def _compact(y0, W, pix_x, pix_k, mu_buf, cnt_buf, row_np, row_nm, row_pb, row_mb, index,
-             offsets, mu, cnt):
+             offsets, mu, cnt, tally):
     """The block buffers' rows copied into the flat arrays ``index`` (P,), ``offsets``
     (P + 1,), ``mu`` and ``cnt`` (M,), allocated by the caller (P, M: the sums of
     ``row_np``, ``row_nm``). One pass; it moves a few hundred KiB, which one thread
-    does faster than a pool starts."""
+    does faster than a pool starts. It counts what it copies into ``tally`` (int64
+    (5,)): the largest modes per kept pixel, the kept pixels with >= 2, >= 3 and
+    >= 4 modes, and the largest cluster size (what :class:`gtcompile.table.TableTally`
+    holds, without a pass of its own)."""
     R = row_np.shape[0]
     p = np.int64(0)
     q = np.int64(0)
+    kmax = np.int64(0)
+    g2 = np.int64(0)
+    g3 = np.int64(0)
+    g4 = np.int64(0)
+    cmax = np.int64(0)
     for ry in range(R):
         yw = (y0 + ry) * W
         pb = row_pb[ry]
@@ -819,27 +829,47 @@ def _compact(y0, W, pix_x, pix_k, mu_buf, cnt_buf, row_np, row_nm, row_pb, row_m
         for i in range(row_np[ry]):
             index[p] = yw + pix_x[pb + i]
             offsets[p] = q
-            q += pix_k[pb + i]
+            k = np.int64(pix_k[pb + i])
+            q += k
+            if k >= 2:  # plain branches: no min/max/bool-sum overloads to compile
+                g2 += 1
+                if k >= 3:
+                    g3 += 1
+                    if k >= 4:
+                        g4 += 1
+                        if k > kmax:
+                            kmax = k
             p += 1
         base = row_mb[ry]
         for j in range(row_nm[ry]):  # a loop, not a slice copy: no shape-check code
             mu[qr + j] = mu_buf[base + j]
-            cnt[qr + j] = cnt_buf[base + j]
+            c = np.int64(cnt_buf[base + j])
+            cnt[qr + j] = c
+            if c > cmax:
+                cmax = c
         q = qr + row_nm[ry]
     offsets[p] = q
+    if kmax == 0:  # no pixel has 4 modes or more: the most is 3, 2, 1 or none
+        kmax = 3 if g3 else 2 if g2 else 1 if p else 0
+    tally[0] = kmax
+    tally[1] = g2
+    tally[2] = g3
+    tally[3] = g4
+    tally[4] = cmax
 
 
 def _compacted(y0, W, pix_x, pix_k, mu_buf, cnt_buf, row_np, row_nm, row_pb, row_mb):
-    """``(index, offsets, mu, count)`` of one block (:func:`_compact`)."""
+    """``(index, offsets, mu, count, tally)`` of one block (:func:`_compact`)."""
     P = int(row_np.sum())
     M = int(row_nm.sum())
     index = np.empty(P, np.int64)
     offsets = np.empty(P + 1, np.int64)
     mu = np.empty(M, np.float32)
     cnt = np.empty(M, np.uint16)
+    tally = np.zeros(5, np.int64)
     _compact(y0, W, pix_x, pix_k, mu_buf, cnt_buf, row_np, row_nm, row_pb, row_mb, index,
-             offsets, mu, cnt)
-    return index, offsets, mu, cnt
+             offsets, mu, cnt, tally)
+    return index, offsets, mu, cnt, tally
 
 
 def _scratch_1d(W: int, n: int) -> tuple:
@@ -937,7 +967,8 @@ def dbscan_modes(d: np.ndarray, max_disp: float, m: int, n: int, eps: float,
     Returns
     -------
     valid bool (H, W), index int64 (P,), offsets int64 (P+1,), mu float32 (M,),
-    count uint16 (M,)
+    count uint16 (M,), and the :class:`~gtcompile.table.TableTally` of those arrays
+    (counted by :func:`_compact` as it wrote them)
     """
     H, W = d.shape
     cap = m * n
@@ -969,6 +1000,7 @@ def dbscan_modes(d: np.ndarray, max_disp: float, m: int, n: int, eps: float,
     # modes.
     small = W * min(cap, _ROW_MODES) + cap
     parts = []
+    rows_np = []  # each block's kept pixels per row
     y0 = 0
     while y0 < H:
         for rowcap in (small, W * cap + cap):
@@ -1004,18 +1036,26 @@ def dbscan_modes(d: np.ndarray, max_disp: float, m: int, n: int, eps: float,
                 break
         parts.append(_compacted(y0, W, pix_x, pix_k, mu_buf, cnt_buf, row_np, row_nm,
                                 row_pb, row_mb))
+        rows_np.append(row_np)
         y0 = y1
     if not parts:  # H == 0
         index, offsets = np.zeros(0, np.int64), np.zeros(1, np.int64)
         mu, count = np.zeros(0, np.float32), np.zeros(0, np.uint16)
     elif len(parts) == 1:
-        index, offsets, mu, count = parts[0]
+        index, offsets, mu, count = parts[0][:4]
     else:
         index, mu, count = (np.concatenate([p[i] for p in parts]) for i in (0, 2, 3))
         first = np.cumsum([0] + [p[2].shape[0] for p in parts])
         offsets = np.concatenate([p[1][:-1] + f for p, f in zip(parts, first)]
                                  + [first[-1:]])
-    return valid, index, offsets, mu, count
+    row_ptr = np.zeros(H + 1, np.int64)
+    if rows_np:
+        np.cumsum(np.concatenate(rows_np), out=row_ptr[1:])
+    t = [p[4] for p in parts]
+    tally = TableTally(row_ptr, max((int(a[0]) for a in t), default=0),
+                       tuple(sum(int(a[j]) for a in t) for j in (1, 2, 3)),
+                       max((int(a[4]) for a in t), default=0))
+    return valid, index, offsets, mu, count, tally
 
 
 @njit(cache=True, nogil=True, no_cfunc_wrapper=True, error_model="numpy")

@@ -176,16 +176,17 @@ def process_sample(sample, params: TableParams, *, root=None, expect_hash=None,
     if expect_hash is not None and old == expect_hash[1]:
         return SampleResult(key=sample.key, path=path, provenance=prov, refreshed=True,
                             seconds=time.perf_counter() - t0)
-    from gtcompile.cluster import window_modes
+    from gtcompile.cluster import window_modes_tallied
     from gtcompile.datasets import load_disparity
     try:
         d = np.asarray(load_disparity(sample, data=data))
         del data
         if d.ndim != 2:
             raise ValueError(f"disparity must be 2-D (H, W), got shape {d.shape}")
-        table = window_modes(d, window=params.window, eps=params.eps,
-                             min_pts=params.min_pts, max_disp=params.max_disp,
-                             semantics=params.semantics, num_threads=num_threads)
+        table, tally = window_modes_tallied(d, window=params.window, eps=params.eps,
+                                            min_pts=params.min_pts, max_disp=params.max_disp,
+                                            semantics=params.semantics,
+                                            num_threads=num_threads)
     except (GtcompileError, OSError, ValueError) as e:
         return _failure(sample, e)
     H, W = d.shape
@@ -197,17 +198,14 @@ def process_sample(sample, params: TableParams, *, root=None, expect_hash=None,
         over = int(np.count_nonzero(d >= params.max_disp))
         if over:  # a second pass over the map only where some value is that large
             over -= int(np.count_nonzero(d == np.inf))
-    k = table.offsets[1:] - table.offsets[:-1]  # modes per kept pixel
-    # kept pixels with K >= 2, >= 3, >= 4 (three compares: np.bincount on top of
-    # np.minimum cost ~3x as much)
-    ge = [int(np.count_nonzero(k >= j)) for j in (2, 3, 4)]
+    ge = tally.k_ge  # kept pixels with K >= 2, >= 3, >= 4
     multi = (ge[0] - ge[1], ge[1] - ge[2], ge[2])
     hist = (valid - ge[0],) + multi  # plain pixels and kept ones with K = 1 are uni-modal
     encoded = None
     if codec is not None:
         from gtcompile.store import encode_sample
 
-        encoded = encode_sample(sample.key, table, prov, params, codec=codec)
+        encoded = encode_sample(sample.key, table, prov, params, codec=codec, tally=tally)
         table = None
     else:  # the disparity is not shipped back
         table = ModeTable(table.valid, table.index, table.offsets, table.mu, table.count,

@@ -52,7 +52,7 @@ import operator
 from typing import Callable, NamedTuple, Sequence
 
 from gtcompile.lazy import on_first_use
-from gtcompile.table import ModeTable, TableParams
+from gtcompile.table import ModeTable, TableParams, TableTally, tally_table
 
 np = on_first_use("numpy", globals(), "np")
 
@@ -169,11 +169,14 @@ def sample_checksum(table: ModeTable) -> str:
     return segment_checksum(*encode_table(table))
 
 
-def encode_table(table: ModeTable, band_rows: int = BAND_ROWS
-                 ) -> tuple[np.ndarray, SampleMeta]:
+def encode_table(table: ModeTable, band_rows: int = BAND_ROWS, *,
+                 tally: TableTally | None = None) -> tuple[np.ndarray, SampleMeta]:
     """Encode ``table`` into its segment (uint8 ``(nbytes,)``) and decoding metadata.
 
-    The row pointers and the band directory come from numpy (a few vectorised passes);
+    The row pointers, field widths and band directory come from ``tally`` (the one
+    :func:`gtcompile.cluster.window_modes_tallied` returned with this very table: the
+    clustering kernel counted them as it wrote the table; only their shape is checked
+    here), else from :func:`gtcompile.table.tally_table`, which also checks the table;
     one pass of a numba kernel (:func:`gtcompile.store._kernels._fill_bands`) over the
     kept pixels writes the bytes. ``tests/test_store.py`` holds the numpy oracle.
     """
@@ -185,21 +188,18 @@ def encode_table(table: ModeTable, band_rows: int = BAND_ROWS
         raise ValueError(f"table too large to store: {P} kept pixels, {M} modes (max 2**32-1)")
     if int(band_rows) < 1:
         raise ValueError(f"band_rows must be >= 1, got {band_rows!r}")
-    index, offsets = table.index, table.offsets
-    if P and (index[0] < 0 or index[-1] >= H * W or not (index[1:] > index[:-1]).all()):
-        raise ValueError("table index is not ascending within the image (not a valid table)")
-    if table.count.shape != (M,):
-        raise ValueError(f"table has {M} means but {table.count.shape[0]} counts "
-                         f"(not a valid table)")
-    k = offsets[1:] - offsets[:-1]  # modes per kept pixel
-    if offsets.shape != (P + 1,) or offsets[0] != 0 or offsets[-1] != M or (
-            P and int(k.min()) < 1):
-        # the kernel reads counts and means at these offsets unchecked
-        raise ValueError("table offsets do not run from 0 to the number of modes in steps "
-                         ">= 1 (not a valid table)")
+    offsets = table.offsets
+    if tally is None:
+        tally = tally_table(table)
+        rp = tally.row_ptr
+    else:
+        rp = np.ascontiguousarray(tally.row_ptr, dtype=np.int64)
+        if (rp.shape != (H + 1,) or rp[0] != 0 or rp[-1] != P or not (rp[1:] >= rp[:-1]).all()
+                or offsets.shape != (P + 1,) or table.count.shape != (M,)):
+            raise ValueError("the tally given is not this table's")
     cs = 2 if W <= 0x10000 else 4
-    ks = _width(int(k.max()) if P else 0)
-    ns = _width(int(table.count.max()) if M else 0)
+    ks = _width(tally.k_max)
+    ns = _width(tally.count_max)
     bh = int(band_rows)
     rows_full = table.valid.all(axis=1) if W else np.ones(H, bool)
     full = np.logical_and.reduceat(rows_full, np.arange(0, H, bh)) if H else np.zeros(0, bool)
@@ -208,7 +208,6 @@ def encode_table(table: ModeTable, band_rows: int = BAND_ROWS
     else:
         vbits = np.packbits(table.valid, axis=1).reshape(H, (W + 7) // 8)
     # kept pixels and mode entries before each row, then each band's size (§5)
-    rp = np.searchsorted(index, np.arange(H + 1, dtype=np.int64) * W)
     mp = offsets[rp]
     r0 = np.arange(0, H, bh, dtype=np.int64)
     r1 = np.minimum(H, r0 + bh)
@@ -222,8 +221,8 @@ def encode_table(table: ModeTable, band_rows: int = BAND_ROWS
     rest[:-1] = mp[r0] - rp[r0]
     rest[-1] = M - P
     seg = np.empty(int(off[-1]) + 2 * (M - P), np.uint8)
-    _fill_bands(seg, vbits, full, index, offsets, table.mu.view(np.uint32), table.count, rp,
-                mp, off, W, bh, cs, ks, ns)
+    _fill_bands(seg, vbits, full, table.index, offsets, table.mu.view(np.uint32), table.count,
+                rp, mp, off, W, bh, cs, ks, ns)
     return seg, SampleMeta(H, W, P, M, cs, ks, ns, int(seg.shape[0]), bh, off, rest)
 
 

@@ -1,9 +1,10 @@
 """Numba kernels of the sample codec (format 3: row bands, see ``docs/format.md`` §5).
 
 ``_fill_bands`` writes a table's segment (its row pointers and band
-directory come from numpy); ``_decode_bands`` decodes the rows and columns of a crop straight from the
-bytes of the bands it touches and of the low bytes of its means, checking the
-stream for consistency as it goes (a non-zero return code names what is wrong);
+directory come from its caller, ``encode_table``); ``_decode_bands`` decodes the
+rows and columns of a crop straight from the bytes of the bands it touches and of
+the low bytes of its means, checking the stream for consistency as it goes (a
+non-zero return code names what is wrong);
 ``_num_modes_bands`` reads only the valid bits, columns and mode counts. The Python
 wrappers are in :mod:`gtcompile.store._codec`. Serial on purpose: readers run in
 DataLoader workers.
@@ -90,7 +91,7 @@ def _fill_bands(seg, vbits, full, index, offsets, bits, count, rp, mp, band_off,
     uint32 means, ``count`` uint16; ``rp``/``mp`` (H + 1): kept pixels / mode entries
     before each row; ``band_off`` (B + 1): each band's first byte, the last one where
     the low mean bytes start. Layout: ``docs/format.md`` §5. The row pointers and the
-    band directory are numpy's (:func:`gtcompile.store._codec.encode_table`): the
+    band directory come from :func:`gtcompile.store._codec.encode_table`: the
     kernel holds only the per-pixel pass, and no allocation (each ``np.empty`` type is
     a compiled function of its own). Every read index is cast to unsigned (numba then
     skips the negative-index wraparound, ~30% of the kernel's time): all lie in

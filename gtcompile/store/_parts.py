@@ -258,9 +258,11 @@ def check_provenance(key: str, provenance) -> dict:
 
 
 def encode_sample(key, table, provenance, params: TableParams, *,
-                  codec: ChunkCodec | None = None) -> EncodedSample:
+                  codec: ChunkCodec | None = None, tally=None) -> EncodedSample:
     """Validate one ``(key, table, provenance)`` and encode it; with ``codec``, also
-    compress its chunks and keep only those (what a build worker sends the writer)."""
+    compress its chunks and keep only those (what a build worker sends the writer).
+    ``tally``: the table's own :class:`~gtcompile.table.TableTally`, if its producer
+    made one (see :func:`~gtcompile.store._codec.encode_table`)."""
     key = validate_key(key)
     if not isinstance(table, ModeTable):
         raise ValueError(f"sample {key!r}: expected a ModeTable, got {type(table).__name__}")
@@ -268,7 +270,7 @@ def encode_sample(key, table, provenance, params: TableParams, *,
         raise ValueError(f"sample {key!r}: table was built with {table.params.to_dict()}, "
                          f"but the store holds tables built with {params.to_dict()}")
     provenance = check_provenance(key, provenance)
-    segment, meta = encode_table(table)
+    segment, meta = encode_table(table, tally=tally)
     checksum = segment_checksum(segment, meta)
     if codec is None:
         return EncodedSample(key, segment, meta, checksum, provenance)
