@@ -154,7 +154,7 @@ SPLIT = [  # (label, [builtin-name substrings or (file, function)]); cumulative 
     ("read file", ["'read' of '_io.BufferedReader'"]),
     ("hash source", ["openssl_sha256", "xxh3_128_hexdigest"]),
     ("decode", [("datasets.py", "load_disparity")]),
-    ("cluster", [("__init__.py", "window_modes")]),
+    ("cluster", [("__init__.py", "window_modes"), ("__init__.py", "window_modes_tallied")]),
     ("encode", [("_codec.py", "encode_table")]),
     ("checksum", [("_codec.py", "segment_checksum")]),
     ("compress", [("_parts.py", "encode")]),
