@@ -1130,3 +1130,49 @@ def test_parts_are_aligned_plain_readable_and_compaction_copies_chunks(spath, fm
         assert same_table(b[k], tables[k]) and b.provenance(k) == {"k": k}
     assert b.verify_all() == {}
     b.close()
+
+
+@settings(max_examples=12, deadline=None, suppress_health_check=[HealthCheck.too_slow,
+          HealthCheck.function_scoped_fixture])
+@given(st.integers(0, 2 ** 32 - 1), st.sampled_from(["zarr", "h5"]))
+def test_the_writers_part_counts_follow_every_commit(tmp_path_factory, seed, fmt):
+    """A writer keeps how many samples each part holds across its commits instead of
+    recounting the manifest each time: after any mix of new samples, replaced ones,
+    deletions, provenance refreshes, flushes and compactions, it equals a recount, and
+    the parts it dropped are exactly the emptied ones."""
+    import collections
+
+    import gtcompile
+
+    rng = np.random.default_rng(seed)
+    d = np.full((6, 20), 10.0, np.float32)
+    d[:, 10:] = 30.0
+    table = gtcompile.window_modes(d, num_threads=1)
+    path = tmp_path_factory.mktemp("live") / f"s.{fmt}"
+    w = open_store(path, mode="a", params=table.params, part_samples=int(rng.integers(2, 6)))
+    w.compact_small_parts = int(rng.integers(0, 4))
+    keys = [f"k{i}" for i in range(12)]
+
+    def recount():
+        return collections.Counter(v[0] for v in w._state["samples"].values())
+
+    for _ in range(int(rng.integers(10, 40))):
+        op = rng.integers(0, 10)
+        key = keys[int(rng.integers(0, len(keys)))]
+        stored = key in w._state["samples"]
+        if op < 5:
+            w.put(key, table, {"n": int(rng.integers(0, 100))})
+        elif op < 7:
+            w.delete(key)
+        elif op == 7 and stored:
+            w.set_provenance(key, {"refreshed": True})
+        elif op == 8:
+            w.flush()
+        else:
+            w.compact()
+        live = w._live()
+        assert +live == recount()  # (+: without zero counts)
+        assert set(w._state["parts"]) == set(recount())  # no part kept empty
+    w.close()
+    with open_store(path) as r:
+        assert set(r.keys()) <= set(keys)

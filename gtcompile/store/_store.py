@@ -407,6 +407,17 @@ class Store:
         self._params = _validate_state(state, self._backend.path, check=check)
         self._state = state
         self._sorted: list[str] | None = None
+        self._live_of: dict | None = None  # the state _live_counts counts
+
+    def _live(self) -> "collections.Counter":
+        """Samples per part of the current state, counted once per state (a writer's
+        commit hands the next state's on: recounting 40,000 samples at every flush
+        cost ~20 ms each time). Do not modify it."""
+        if self._live_of is not self._state:
+            self._live_counts = collections.Counter(
+                v[0] for v in self._state["samples"].values())
+            self._live_of = self._state
+        return self._live_counts
 
     def _reset_handles(self) -> None:
         for reader in self._readers.values():
@@ -642,7 +653,7 @@ class Store:
     def info(self) -> dict[str, Any]:
         """Summary: format version, backend, params, counts, bytes on disk, times."""
         s = self._state
-        live = collections.Counter(v[0] for v in s["samples"].values())
+        live = self._live()
         return {
             "path": str(self.path),
             "backend": self.backend,
@@ -910,21 +921,29 @@ class StoreWriter(Store):
         state = dict(old, parts=dict(old["parts"]), samples=dict(old["samples"]),
                      failures=dict(old["failures"]))
         samples, failures, parts = state["samples"], state["failures"], state["parts"]
+        live = collections.Counter(self._live())  # kept up to date below, not recounted
         for key in deletes:
-            samples.pop(key, None)
+            was = samples.pop(key, None)
+            if was is not None:
+                live[was[0]] -= 1
             failures.pop(key, None)
         for name, (entry, keys) in new_parts.items():
             parts[name] = entry
             for slot, key in enumerate(keys):
+                was = samples.get(key)
+                if was is not None:
+                    live[was[0]] -= 1
                 samples[key] = [name, slot]
+                live[name] += 1
                 failures.pop(key, None)
         now = now_iso()
         for key, msg in (fails or {}).items():
             failures[key] = {"message": msg, "time": now}
-        live = collections.Counter(v[0] for v in samples.values())
         dead = {n: parts.pop(n) for n in list(parts) if live[n] == 0 or n in drop_parts}
         if any(live[n] for n in dead):
             raise AssertionError("dropping a part that still holds samples")
+        for n in dead:
+            live.pop(n, None)
         state["generation"] = int(old["generation"]) + 1
         state["updated"] = now
         state["gtcompile_version"] = _version()
@@ -932,6 +951,7 @@ class StoreWriter(Store):
         # parts stay readable: they record their own version and checksum algorithm)
         self._backend.commit(state, _dumps)
         self._set_state(state, check=False)
+        self._live_counts, self._live_of = live, state
         for name in dead:
             self._drop_part(name)
         self._backend.remove_parts(dead)
@@ -966,7 +986,7 @@ class StoreWriter(Store):
         """Merge mostly-dead parts, and the small ones once ``min_small`` are small
         (``None``: only when the store is over its file budget)."""
         s = self._state
-        live = collections.Counter(v[0] for v in s["samples"].values())
+        live = self._live()
 
         def small(n, e):
             lb = e.get("nbytes", 0) * live[n] / max(e.get("n", 1), 1)
