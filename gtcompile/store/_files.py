@@ -49,7 +49,7 @@ def _write_file(path: Path, blobs) -> None:
         for i in range(0, len(blobs), _IOV_MAX):
             batch = blobs[i:i + _IOV_MAX]
             done = writev(fd, batch) if writev is not None and len(batch) > 1 else 0
-            if done < sum(len(b) for b in batch):  # a short write: the rest one by one
+            if done < sum(map(len, batch)):  # a short write: the rest one by one
                 mv = memoryview(b"".join(batch))[done:]
                 while mv.nbytes:
                     mv = mv[os.write(fd, mv):]

@@ -70,7 +70,7 @@ def part_files(chunks, meta: dict, codec) -> tuple[bytes, list, dict]:
     n_chunks = max(1, len(chunks))
     n = len(chunks) * codec.chunk
     index = np.full((n_chunks, 2), _MAX_U64, np.uint64)
-    sizes = np.fromiter((len(c) for c in chunks), np.uint64, len(chunks))
+    sizes = np.fromiter(map(len, chunks), np.uint64, len(chunks))
     if len(chunks):
         index[:len(chunks), 1] = sizes
         index[:len(chunks), 0] = np.cumsum(sizes) - sizes
@@ -459,7 +459,7 @@ class ZarrBackend:
         doc, shard, bare = part_files(chunks, meta, codec)
         self.files.publish(rel, [("c/0", shard), ("zarr.json", doc)])
         self._array_docs[name] = bare
-        return {"disk": len(doc) + sum(len(b) for b in shard)}
+        return {"disk": len(doc) + sum(map(len, shard))}
 
     def raw_chunks(self, name: str, entry: dict, codec, spans) -> list | None:
         """The compressed chunks ``c0:c1`` of each ``(c0, c1)`` in ``spans`` of a part, as
