@@ -425,3 +425,33 @@ def test_publish_writes_a_file_given_as_pieces_back_to_back(where, tmp_path, mon
     assert f.read("parts/p1/zarr.json") == b"{}"
     if where == "local":
         assert max(calls) <= 1024 and len(calls) == 3
+
+
+@pytest.mark.parametrize("kind", ["local zarr", "hdf5"])
+def test_a_part_of_many_chunks_reads_back_as_written(kind, tmp_path, monkeypatch):
+    """Written in pieces (the HDF5 part in slabs of frames, here 3 at a time; the Zarr
+    shard by writev), a part of dozens of frames holds exactly those frames."""
+    import zstandard
+
+    import gtcompile.store._hdf5 as hdf5_mod
+    from gtcompile.store._store import _new_manifest
+
+    monkeypatch.setattr(hdf5_mod, "_SLAB_CHUNKS", 3)
+    b = _make(kind, tmp_path)()
+    b.prepare()
+    lock = b.lock()
+    lock.acquire()
+    m1 = _new_manifest(PARAMS, 1)
+    b.create(m1, _dumps)
+    b.ensure_layout(m1)
+    codec, chunks, meta = _part(b, "dddd000011112222", list(range(20)))
+    assert len(chunks) >= 20 and len(chunks) % 3
+    entry = {"n": 20, "nbytes": int(meta["nbytes"]),
+             **b.write_part("dddd000011112222", chunks, meta, codec)}
+    r = b.part_reader("dddd000011112222", entry)
+    whole = b"".join(zstandard.ZstdDecompressor().decompress(c) for c in chunks)
+    assert bytes(r.read([(0, r.length)])[0]) == whole
+    r.close()
+    assert b.raw_chunks("dddd000011112222", entry, codec, [(0, len(chunks))]) == [tuple(chunks)]
+    b.close()
+    lock.release()

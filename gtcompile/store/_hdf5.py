@@ -46,6 +46,9 @@ np = on_first_use("numpy", globals(), "np")
 
 __all__ = ["Hdf5Backend"]
 
+#: Frames joined into one write when a part's data is written (~0.5-1.5 MB at a time).
+_SLAB_CHUNKS = 64
+
 HDF5_SIGNATURE = b"\x89HDF\r\n\x1a\n"
 
 
@@ -463,7 +466,15 @@ class Hdf5Backend:
         try:
             with h5py.File(tmp, "x", locking=False) as f:  # a new file, never a link's target
                 g = f.create_group(f"parts/{name}")
-                d = g.create_dataset("data", data=np.frombuffer(b"".join(chunks), np.uint8))
+                total = int(sizes.sum())
+                d = g.create_dataset("data", shape=(total,), dtype=np.uint8)
+                # in slabs of _SLAB_CHUNKS frames: joining a part's thousands of frames
+                # at once copied the whole part into memory mapped afresh for each part
+                pos = 0
+                for i in range(0, len(chunks), _SLAB_CHUNKS):
+                    slab = np.frombuffer(b"".join(chunks[i:i + _SLAB_CHUNKS]), np.uint8)
+                    d[pos:pos + slab.shape[0]] = slab
+                    pos += slab.shape[0]
                 d.attrs["codec"] = "zstd"
                 d.attrs["chunk_bytes"] = codec.chunk
                 d.attrs["length"] = len(chunks) * codec.chunk
