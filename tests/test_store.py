@@ -1159,12 +1159,13 @@ def test_the_writers_part_counts_follow_every_commit(tmp_path_factory, seed, fmt
     for _ in range(int(rng.integers(10, 40))):
         op = rng.integers(0, 10)
         key = keys[int(rng.integers(0, len(keys)))]
-        stored = key in w._state["samples"]
+        # a provenance refresh needs the sample stored or buffered, and not deleted
+        refreshable = (key in w._state["samples"] or key in w._buf) and key not in w._deletes
         if op < 5:
             w.put(key, table, {"n": int(rng.integers(0, 100))})
         elif op < 7:
             w.delete(key)
-        elif op == 7 and stored:
+        elif op == 7 and refreshable:
             w.set_provenance(key, {"refreshed": True})
         elif op == 8:
             w.flush()
