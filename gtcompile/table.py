@@ -69,7 +69,7 @@ def tally_table(table: "ModeTable") -> TableTally:
     if table.count.shape != (M,):
         raise ValueError(f"table has {M} means but {table.count.shape[0]} counts "
                          f"(not a valid table)")
-    k = offsets[1:] - offsets[:-1]  # modes per kept pixel
+    k = table.k  # modes per kept pixel
     if offsets.shape != (P + 1,) or offsets[0] != 0 or offsets[-1] != M or (
             P and int(k.min()) < 1):
         raise ValueError("table offsets do not run from 0 to the number of modes in steps "
