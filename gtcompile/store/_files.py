@@ -36,26 +36,48 @@ STAGING = ".staging"
 _IOV_MAX = 1024
 
 
-def _write_file(path: Path, blobs) -> None:
-    """Create ``path`` holding ``blobs`` back to back, durably (fsync).
+def _write_blobs(fd: int, blobs) -> int:
+    """Write ``blobs`` back to back at ``fd``'s position; returns their bytes.
 
     ``blobs`` go to the kernel as they are (``writev``, ``_IOV_MAX`` at a time): a
     part's shard is its thousands of compressed chunks, and joining them first cost
     a copy of the whole shard, into memory freshly mapped for every part (a 44 MB
     shard: 42-45 ms of CPU and ~11,000 page faults, against 14-15 ms and none)."""
-    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_CLOEXEC, 0o644)
+    writev = getattr(os, "writev", None)
+    total = 0
+    for i in range(0, len(blobs), _IOV_MAX):
+        batch = blobs[i:i + _IOV_MAX]
+        n = sum(map(len, batch))
+        done = writev(fd, batch) if writev is not None and len(batch) > 1 else 0
+        if done < n:  # a short write: the rest one by one
+            mv = memoryview(b"".join(batch))[done:]
+            while mv.nbytes:
+                mv = mv[os.write(fd, mv):]
+        total += n
+    return total
+
+
+def _create(path: Path) -> int:
+    return os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_CLOEXEC, 0o644)
+
+
+def _write_file(path: Path, blobs) -> None:
+    """Create ``path`` holding ``blobs`` back to back, durably (fsync)."""
+    fd = _create(path)
     try:
-        writev = getattr(os, "writev", None)
-        for i in range(0, len(blobs), _IOV_MAX):
-            batch = blobs[i:i + _IOV_MAX]
-            done = writev(fd, batch) if writev is not None and len(batch) > 1 else 0
-            if done < sum(map(len, batch)):  # a short write: the rest one by one
-                mv = memoryview(b"".join(batch))[done:]
-                while mv.nbytes:
-                    mv = mv[os.write(fd, mv):]
+        _write_blobs(fd, blobs)
         os.fsync(fd)
     finally:
         os.close(fd)
+
+
+def _make_dirs(top: Path, target: Path, made: list) -> None:
+    """Create the folders between ``top`` (which exists) and the file ``target``,
+    appending each one made to ``made``."""
+    for d in reversed(target.relative_to(top).parents[:-1]):
+        if not (top / d).is_dir():
+            (top / d).mkdir()
+            made.append(top / d)
 
 
 class LocalFiles:
@@ -132,26 +154,32 @@ class LocalFiles:
     def replace(self, rel: str, data: bytes) -> None:
         _fsutil.atomic_write_bytes(self.path(rel), data)
 
-    def publish(self, rel: str, files) -> None:
-        folder, name = rel.rsplit("/", 1)
-        final = self.path(rel)
+    def _staging_entry(self, name: str) -> Path:
         staging = self.path(STAGING)
         staging.mkdir(exist_ok=True)
         _safe.check_no_link(staging)
-        tmp = _safe.child(self.root, staging, f"{name}.{uuid.uuid4().hex[:8]}")
+        return _safe.child(self.root, staging, f"{name}.{uuid.uuid4().hex[:8]}")
+
+    @staticmethod
+    def _fill(tmp: Path, files, dirs: list) -> None:
+        for sub, data in files:
+            target = tmp / sub
+            _make_dirs(tmp, target, dirs)
+            _write_file(target, [data] if isinstance(data, bytes) else list(data))
+
+    def _rename_into_place(self, tmp: Path, dirs: list, rel: str) -> None:
+        for d in reversed(dirs):
+            _fsutil.fsync_dir(d)
+        os.rename(tmp, self.path(rel))
+
+    def publish(self, rel: str, files) -> None:
+        folder, name = rel.rsplit("/", 1)
+        tmp = self._staging_entry(name)
         dirs = [tmp]
         try:
             tmp.mkdir()
-            for sub, data in files:
-                target = tmp / sub
-                for d in reversed(target.relative_to(tmp).parents[:-1]):
-                    if not (tmp / d).is_dir():
-                        (tmp / d).mkdir()
-                        dirs.append(tmp / d)
-                _write_file(target, [data] if isinstance(data, bytes) else list(data))
-            for d in reversed(dirs):
-                _fsutil.fsync_dir(d)
-            os.rename(tmp, final)
+            self._fill(tmp, files, dirs)
+            self._rename_into_place(tmp, dirs, rel)
         except BaseException:
             _fsutil.remove_path(tmp)
             raise
