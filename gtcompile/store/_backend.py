@@ -163,7 +163,13 @@ class Backend(Protocol):
         half way leaves nothing a manifest names (the next writer's :meth:`gc`
         removes it). Returns the backend's fields of the part's manifest entry
         (at least ``"disk"``: its bytes on disk). Nothing is visible until a
-        :meth:`commit` names the part."""
+        :meth:`commit` names the part.
+
+        Optional, not part of this protocol: a backend that can write a part's big
+        file ahead has ``stage_part()`` (:meth:`ZarrBackend.stage_part
+        <gtcompile.store._zarr.ZarrBackend.stage_part>` on local files) and takes
+        what it returned as ``write_part(..., staged=...)``; the store writer uses it
+        where it is there."""
 
     def raw_chunks(self, name: str, entry: dict, codec, spans) -> "list | None":
         """The stored (compressed) chunks ``c0:c1`` of each ``(c0, c1)`` of ``spans`` of

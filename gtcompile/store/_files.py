@@ -11,7 +11,9 @@ bytes only through one of the two, by names relative to the store's folder
 * a file is replaced by writing a temporary sibling, ``fsync``, ``os.replace`` and
   an ``fsync`` of its folder (:func:`._fsutil.atomic_write_bytes`);
 * a new folder (a part) is written completely in the staging folder ``.staging/``,
-  made durable, and renamed into place: it appears whole or not at all;
+  made durable, and renamed into place: it appears whole or not at all. Its big
+  file may also be written ahead, piece by piece, as a :class:`StagedFile`
+  (:meth:`LocalFiles.stage`), then completed by :meth:`LocalFiles.publish_staged`;
 * the writer lock is an ``flock`` (:class:`._lock.WriteLock`).
 """
 from __future__ import annotations
@@ -24,7 +26,7 @@ from pathlib import Path
 from gtcompile.store import _fsutil, _safe
 from gtcompile.store._lock import WriteLock
 
-__all__ = ["LocalFiles"]
+__all__ = ["SYNC_EVERY", "LocalFiles", "StagedFile"]
 
 #: The names :func:`._fsutil.tmp_name` makes.
 TMP_NAME = re.compile(r"^\..+\.tmp-\d+-[0-9a-f]+$")
@@ -78,6 +80,78 @@ def _make_dirs(top: Path, target: Path, made: list) -> None:
         if not (top / d).is_dir():
             (top / d).mkdir()
             made.append(top / d)
+
+
+#: A :class:`StagedFile` is made durable as it grows, each time this many bytes have
+#: been appended since it last was (``fdatasync`` on the appending thread, a build's
+#: store-writer thread): the kernel writes the file back while the build goes on,
+#: and the commit's ``fsync`` finds at most this much left to write. Without it the
+#: whole part went to the disk in that ``fsync``: ~60 ms for a 37 MB part of 256
+#: SceneFlow maps on this project's VM, which a build's last part waited for.
+SYNC_EVERY = 4 << 20
+
+
+class StagedFile:
+    """The file ``sub`` of a new folder ``folder`` (in the staging area), written
+    ahead of the folder's :meth:`LocalFiles.publish_staged`: a part's shard, to which
+    the store writer appends each sample's chunks as it buffers the sample.
+
+    Nothing names it until it is published; :meth:`abort` removes it, and a writer
+    killed meanwhile leaves it where the next writer's garbage collection removes
+    every staging leftover. After an ``OSError`` from :meth:`append` its content is
+    unknown: abort it."""
+
+    def __init__(self, folder: Path, sub: str):
+        self.folder = folder
+        self.sub = sub
+        #: bytes and pieces appended so far
+        self.nbytes = self.pieces = 0
+        self._synced = 0
+        self._fd: int | None = None
+        folder.mkdir()
+        self.dirs = [folder]
+        try:
+            target = folder / sub
+            _make_dirs(folder, target, self.dirs)
+            self._fd = _create(target)
+        except BaseException:
+            self.abort()
+            raise
+
+    @property
+    def open(self) -> bool:
+        return self._fd is not None
+
+    def append(self, blobs) -> None:
+        """Append ``blobs`` (a list of bytes-like) back to back."""
+        if self._fd is None:
+            raise ValueError(f"{self.folder / self.sub}: staged file is closed")
+        self.nbytes += _write_blobs(self._fd, blobs)
+        self.pieces += len(blobs)
+        if self.nbytes - self._synced >= SYNC_EVERY:
+            getattr(os, "fdatasync", os.fsync)(self._fd)
+            self._synced = self.nbytes
+
+    def finish(self, tail) -> None:
+        """Append ``tail`` (not counted in :attr:`pieces`), make the file durable and
+        close it."""
+        _write_blobs(self._fd, tail)
+        os.fsync(self._fd)
+        fd, self._fd = self._fd, None
+        os.close(fd)
+
+    def abort(self) -> None:
+        """Close and remove it (and its folder). Never raises."""
+        fd, self._fd = self._fd, None
+        if fd is not None:
+            try:
+                os.close(fd)
+            except OSError:
+                pass
+        try:
+            _fsutil.remove_path(self.folder)
+        except OSError:
+            pass
 
 
 class LocalFiles:
@@ -182,6 +256,27 @@ class LocalFiles:
             self._rename_into_place(tmp, dirs, rel)
         except BaseException:
             _fsutil.remove_path(tmp)
+            raise
+        _fsutil.fsync_dir(self.path(folder))
+
+    def stage(self, sub: str) -> StagedFile:
+        """A :class:`StagedFile` ``sub`` of a new folder in the staging area, for a
+        later :meth:`publish_staged`."""
+        return StagedFile(self._staging_entry("staged"), sub)
+
+    def publish_staged(self, rel: str, staged: StagedFile, tail, files) -> None:
+        """Like :meth:`publish`, for the folder of ``staged`` (from :meth:`stage`):
+        ``tail`` (a list of bytes) completes its file, ``files`` are written next to
+        it, and the folder is made durable and renamed to ``rel``. ``staged`` is
+        consumed: published, or removed if this raises."""
+        folder = rel.rsplit("/", 1)[0]
+        try:
+            _safe.check_no_link(self.path(STAGING))
+            staged.finish(tail)
+            self._fill(staged.folder, files, staged.dirs)
+            self._rename_into_place(staged.folder, staged.dirs, rel)
+        except BaseException:
+            staged.abort()
             raise
         _fsutil.fsync_dir(self.path(folder))
 

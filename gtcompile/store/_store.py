@@ -730,13 +730,31 @@ class Store:
 def _split(samples: list[EncodedSample], max_samples: int, max_bytes: int):
     group, nbytes = [], 0
     for s in samples:
-        if group and (len(group) >= max_samples or nbytes + s.meta.nbytes > max_bytes):
+        if _starts_part(len(group), nbytes, s, max_samples, max_bytes):
             yield group
             group, nbytes = [], 0
         group.append(s)
         nbytes += s.meta.nbytes
     if group:
         yield group
+
+
+def _starts_part(n: int, nbytes: int, s: EncodedSample, max_samples: int,
+                 max_bytes: int) -> bool:
+    """Whether ``s`` goes into a new part after one holding ``n`` samples of ``nbytes``
+    (how :func:`_split` groups a flush's samples, and :class:`_Stage` follows it)."""
+    return n > 0 and (n >= max_samples or nbytes + s.meta.nbytes > max_bytes)
+
+
+class _Stage:
+    """The shard of one part that a flush will write, staged ahead (the backend's
+    ``stage_part``): the keys whose chunks it holds, in order, and their bytes
+    (uncompressed, as :func:`_split` counts them)."""
+
+    __slots__ = ("file", "keys", "nbytes")
+
+    def __init__(self, file):
+        self.file, self.keys, self.nbytes = file, [], 0
 
 
 class StoreWriter(Store):
@@ -746,6 +764,14 @@ class StoreWriter(Store):
     ``put``/``delete``/``record_failure`` are buffered; :meth:`flush` commits them
     atomically (after it returns, all of it survives ``kill -9``). The read methods
     inherited from :class:`Store` see the committed state, not the buffer.
+
+    Where the backend can (a local Zarr store: ``stage_part``), each new sample's
+    chunks are also appended to the shard of the part the next flush writes, as the
+    sample is buffered, and that shard is made durable as it grows: the flush then
+    only completes it, instead of writing and syncing the whole part at once (what a
+    build's end waited for). A flush whose parts are not the staged ones (a buffered
+    sample replaced or deleted, a staging write failed) writes its parts whole, as
+    without staging; what is stored is the same either way.
     """
 
     _writable = True
@@ -762,6 +788,10 @@ class StoreWriter(Store):
         self._buf_bytes = 0
         self._deletes: set[str] = set()
         self._fails: dict[str, str] = {}
+        self._can_stage = callable(getattr(backend, "stage_part", None))
+        #: the parts of the next flush staged so far, in order (see the class
+        #: docstring); None: not staging until that flush
+        self._stages: list[_Stage] | None = [] if self._can_stage else None
 
     @classmethod
     def _open(cls, backend, params, *, overwrite: bool, **kw) -> "StoreWriter":
@@ -827,6 +857,9 @@ class StoreWriter(Store):
         old = self._buf.pop(key, None)
         if old is not None:
             self._buf_bytes -= old.meta.nbytes
+            self._unstage()  # the flush's parts are no longer the staged ones
+        else:
+            enc = self._stage(enc)
         self._buf[key] = enc
         self._buf_bytes += enc.meta.nbytes
         self._deletes.discard(key)
@@ -841,6 +874,7 @@ class StoreWriter(Store):
         old = self._buf.pop(key, None)
         if old is not None:
             self._buf_bytes -= old.meta.nbytes
+            self._unstage()
         self._fails.pop(key, None)
         self._deletes.add(key)
 
@@ -859,7 +893,7 @@ class StoreWriter(Store):
         def fn(meta, slot, reader):
             name = self._state["samples"][key][0]
             return self._stored_samples(name, meta, reader, [(slot, key)], [prov])[0]
-        enc = self._run(key, fn)
+        enc = self._stage(self._run(key, fn))
         self._buf[key] = enc
         self._buf_bytes += enc.meta.nbytes
         self._deletes.discard(key)
@@ -878,6 +912,55 @@ class StoreWriter(Store):
     def pending(self) -> int:
         """Number of buffered puts."""
         return len(self._buf)
+
+    # -------------------------------------------------------------- staging
+    def _stage(self, enc: EncodedSample) -> EncodedSample:
+        """Append the chunks of ``enc`` (a key new to the buffer, buffered last) to the
+        staged shard of the part :func:`_split` will put it in; returns ``enc`` with
+        its chunks (compressed here if it came as a segment only). A failed staging
+        write only ends staging until the next flush, which then writes its parts
+        whole (and meets the same error there, if it persists)."""
+        stages = self._stages
+        if stages is None:
+            return enc
+        chunks = enc.chunks_for(self.codec)
+        if enc.chunks is not chunks:
+            enc = enc._replace(chunks=chunks, codec=self.codec.tag)
+        st = stages[-1] if stages else None
+        try:
+            if st is None or _starts_part(len(st.keys), st.nbytes, enc, self.part_samples,
+                                          self.part_bytes):
+                file = self._backend.stage_part()
+                if file is None:
+                    self._unstage()
+                    return enc
+                st = _Stage(file)
+                stages.append(st)
+            st.file.append(list(chunks))
+        except (OSError, StoreError):  # the flush meets it again, if it persists
+            self._unstage()
+            return enc
+        st.keys.append(enc.key)
+        st.nbytes += enc.meta.nbytes
+        return enc
+
+    def _unstage(self) -> None:
+        """Remove the staged shards; stage nothing more until the next flush."""
+        stages, self._stages = self._stages, None
+        for st in stages or ():
+            st.file.abort()
+
+    def _staged_for(self, groups: list) -> list:
+        """The staged shard of each of a flush's ``groups``, if they are exactly the
+        staged parts (same keys, same order); else ``[None] * len(groups)``, having
+        removed what was staged."""
+        stages = self._stages or []
+        if len(stages) == len(groups) and all(
+                st.keys == [s.key for s in g] for st, g in zip(stages, groups)):
+            self._stages = None  # handed to the flush, which consumes each one
+            return [st.file for st in stages]
+        self._unstage()
+        return [None] * len(groups)
 
     # -------------------------------------------------------------- commits
     def _stored_samples(self, name: str, meta: PartMeta, reader, slots, provs=None):
@@ -907,10 +990,18 @@ class StoreWriter(Store):
         return [EncodedSample(key, np.array(seg), sm, meta.checksum[slot], prov)
                 for (slot, key), sm, prov, seg in zip(slots, sms, provs, segs)]
 
-    def _write_group(self, group: list[EncodedSample]) -> tuple[str, dict]:
+    def _write_group(self, group: list[EncodedSample], staged=None) -> tuple[str, dict]:
         name = uuid.uuid4().hex[:16]
-        chunks, meta = assemble_part(name, name, self._params, group, self.codec)
-        extra = self._backend.write_part(name, chunks, meta, self.codec)
+        try:
+            chunks, meta = assemble_part(name, name, self._params, group, self.codec)
+        except BaseException:
+            if staged is not None:
+                staged.abort()
+            raise
+        if staged is None:
+            extra = self._backend.write_part(name, chunks, meta, self.codec)
+        else:  # consumes it
+            extra = self._backend.write_part(name, chunks, meta, self.codec, staged=staged)
         return name, {"n": len(group), "nbytes": int(meta["nbytes"]), **extra}
 
     def _commit(self, new_parts: dict, drop_parts: Iterable[str] = (),
@@ -961,13 +1052,23 @@ class StoreWriter(Store):
         self._check_open()
         if not (self._buf or self._deletes or self._fails):
             return
+        groups = list(_split(list(self._buf.values()), self.part_samples, self.part_bytes))
+        staged = self._staged_for(groups)
         new_parts = {}
-        for group in _split(list(self._buf.values()), self.part_samples, self.part_bytes):
-            name, entry = self._write_group(group)
-            new_parts[name] = (entry, [s.key for s in group])
+        try:
+            for i, group in enumerate(groups):
+                st, staged[i] = staged[i], None
+                name, entry = self._write_group(group, st)
+                new_parts[name] = (entry, [s.key for s in group])
+        finally:
+            for st in staged:  # not reached: an earlier part failed
+                if st is not None:
+                    st.abort()
         self._commit(new_parts, deletes=self._deletes, fails=self._fails)
         self._buf, self._buf_bytes = {}, 0
         self._deletes, self._fails = set(), {}
+        if self._can_stage:
+            self._stages = []
         if self.compact_small_parts:
             try:
                 self._compact(min_small=self.compact_small_parts)
@@ -1074,6 +1175,9 @@ class StoreWriter(Store):
         does when it opens). Only call it while no :func:`write_part` is in flight:
         their parts are not committed yet and would be removed."""
         self._check_open()
+        self._unstage()  # staged shards are leftovers to the collection below
+        if self._can_stage:
+            self._stages = []
         return self._backend.gc(self._state)
 
     def close(self, *, compact: bool | str = True) -> None:
@@ -1100,6 +1204,7 @@ class StoreWriter(Store):
                 self._set_state(new, check=False)
         finally:
             try:
+                self._unstage()  # a close after a failed flush
                 super().close()
             finally:
                 self._lock.release()

@@ -436,7 +436,25 @@ class ZarrBackend:
         self.files.replace("manifest.json", dumps(manifest))
 
     # -- parts -----------------------------------------------------------------
-    def write_part(self, name: str, chunks, meta: dict, codec) -> dict:
+    def _check_part_layout(self) -> None:
+        if self.files.folders and not self.files.isdir("parts"):
+            raise StoreError(f"{self.path}: not a gtcompile Zarr store (no parts/ directory)")
+        if not self.files.folders and not self.files.isfile("parts/zarr.json"):
+            raise StoreError(f"{self.path}: not a gtcompile Zarr store (no parts/zarr.json)")
+        self.check_links()
+
+    def stage_part(self):
+        """The shard ``c/0`` of a part not written yet, as a
+        :class:`~gtcompile.store._files.StagedFile` that the store writer appends each
+        buffered sample's chunks to (see :meth:`write_part`'s ``staged``); None where
+        the byte layer writes whole files only (object storage)."""
+        stage = getattr(self.files, "stage", None)
+        if stage is None:
+            return None
+        self._check_part_layout()
+        return stage("c/0")
+
+    def write_part(self, name: str, chunks, meta: dict, codec, staged=None) -> dict:
         """Write an immutable part (lock-free) from its compressed chunks (made by
         ``codec``, a zstd :class:`~gtcompile.store._parts.ChunkCodec`); returns the
         backend's manifest entry fields for it.
@@ -447,17 +465,30 @@ class ZarrBackend:
         compressed already and nothing is re-encoded here. The shard ``c/0`` is
         written before the array's ``zarr.json``, which completes the part where
         the byte layer writes in place.
+
+        ``staged``: a shard from :meth:`stage_part` that already holds exactly
+        ``chunks``, back to back (consumed: only its index is appended, then it is
+        published; removed if this raises). Its piece and byte counts are checked.
         """
-        if self.files.folders and not self.files.isdir("parts"):
-            raise StoreError(f"{self.path}: not a gtcompile Zarr store (no parts/ directory)")
-        if codec.kind != "zstd":
-            raise ValueError(f"a Zarr part needs zstd chunks, got {codec!r}")
-        if not self.files.folders and not self.files.isfile("parts/zarr.json"):
-            raise StoreError(f"{self.path}: not a gtcompile Zarr store (no parts/zarr.json)")
-        self.check_links()
-        rel = self._part_rel(name)
-        doc, shard, bare = part_files(chunks, meta, codec)
-        self.files.publish(rel, [("c/0", shard), ("zarr.json", doc)])
+        try:
+            self._check_part_layout()
+            if codec.kind != "zstd":
+                raise ValueError(f"a Zarr part needs zstd chunks, got {codec!r}")
+            rel = self._part_rel(name)
+            doc, shard, bare = part_files(chunks, meta, codec)
+            if staged is None:
+                self.files.publish(rel, [("c/0", shard), ("zarr.json", doc)])
+            else:
+                body = shard[:-1]
+                if staged.pieces != len(body) or staged.nbytes != sum(map(len, body)):
+                    raise ValueError(f"part {name}: the staged shard holds {staged.pieces} "
+                                     f"chunks ({staged.nbytes} bytes), not this part's "
+                                     f"{len(body)}")
+                self.files.publish_staged(rel, staged, shard[-1:], [("zarr.json", doc)])
+                staged = None  # consumed
+        finally:
+            if staged is not None:
+                staged.abort()
         self._array_docs[name] = bare
         return {"disk": len(doc) + sum(map(len, shard))}
 
