@@ -36,9 +36,10 @@ Every CLI figure is CPU from ``getrusage(RUSAGE_CHILDREN)`` unless it says wall.
 The first-run figures keep the better of two runs, each into its own empty cache
 (``--cold-rounds``), and say how many cores were idle just before (what decides
 whether a compile helper process starts).
-The CLI builds run ``--rounds`` times (default 5); each round measures the bare
-pipeline too, so its ratios compare what ran in the same minute, and the targets
-take the median round.
+The CLI builds run ``--rounds`` times (default 5); in each round the bare figure
+of a ratio is measured right before and right after the two builds it divides
+(their mean is the round's baseline), so its ratios compare what ran in the same
+seconds, and the targets take the median round.
 """
 from __future__ import annotations
 
@@ -153,7 +154,7 @@ def bare_rate(paths, threads: int) -> float:
 SPLIT = [  # (label, [builtin-name substrings or (file, function)]); cumulative CPU summed
     ("read file", ["'read' of '_io.BufferedReader'"]),
     ("hash source", ["openssl_sha256", "xxh3_128_hexdigest"]),
-    ("decode", [("datasets.py", "load_disparity")]),
+    ("decode", [("datasets.py", "load_disparity"), ("discovery.py", "load_disparity")]),
     ("cluster", [("__init__.py", "window_modes"), ("__init__.py", "window_modes_tallied")]),
     ("encode", [("_codec.py", "encode_table")]),
     ("checksum", [("_codec.py", "segment_checksum")]),
@@ -393,16 +394,24 @@ def main(argv=None) -> int:
         # the median over rounds (the load of a shared machine, and even an idle VM's
         # memory management, move a build's CPU by 20-30% from one run to the next:
         # the difference of two best-of-N minima is not robust to that).
+        # The bare figure of each ratio brackets the two builds it divides: measured
+        # right before and right after them, and averaged (this VM's speed drifts
+        # within seconds: a baseline taken 10 s earlier, before the other pair of
+        # builds, moved the 2-worker ratio of one round between 0.33 and 0.96).
         rows = []
         for rnd in range(args.rounds):
-            bc_r = bare_cpu(paths[:min(big, 60)])[0]
-            br_r = bare_rate(paths[:big], cores)
             got = {}
+            bare = {}
             for workers in (1, 2):
+                def base():
+                    return (bare_cpu(paths[:min(big, 60)])[0] if workers == 1
+                            else bare_rate(paths[:big], cores))
+                before = base()
                 for n, root in ((small, rs), (big, rb)):
                     wall, cpu, _err, flt = cli_build(root, st, workers)
                     got[(workers, n)] = (wall, cpu, flt)
-            rows.append((bc_r, br_r, got))
+                bare[workers] = (before + base()) / 2
+            rows.append((bare[1], bare[2], got))
         med = statistics.median
         m1 = [(g[(1, big)][1] - g[(1, small)][1]) / (big - small) * 1e3 for _b, _r, g in rows]
         rate2 = [(big - small) / max(g[(2, big)][0] - g[(2, small)][0], 1e-9)
@@ -423,7 +432,7 @@ def main(argv=None) -> int:
             + "; 2-worker maps/s / bare " + ", ".join(f"{r:.2f}" for r in r2s))
         bc = med([b for b, _r, _g in rows])
         br = med([r for _b, r, _g in rows])
-        log(f"bare pipeline on {cores} threads (median of {args.rounds}, interleaved): "
+        log(f"bare pipeline on {cores} threads (median of {args.rounds}, bracketing the builds): "
             f"{br:.1f} maps/s")
         t_noop = c_noop = float("inf")
         for _ in range(3):
