@@ -328,3 +328,93 @@ def test_a_writer_killed_while_staging_leaves_the_last_commit(tmp_path):
         assert r.keys() == sorted(key_of(i) for i in range(4))
         for i in range(4):
             assert same_table(r[key_of(i)], table_of(i))
+
+
+def test_a_failed_manifest_commit_after_staged_parts_keeps_the_buffer(tmp_path, monkeypatch):
+    """The parts were published (renamed out of the staging area) when the manifest
+    write failed: the buffer's chunks are read back from them for the retry."""
+    from gtcompile.store._codec import encode_table
+    sizes = [encode_table(table_of(i))[1].nbytes for i in range(4)]
+    path = tmp_path / "s.zarr"
+    # parts of samples 1-2 and 3 in one flush, which the put of 3 makes
+    w = open_store(path, "a", params=PARAMS, format="zarr", part_samples=100,
+                   part_bytes=sizes[1] + sizes[2] + 1)
+    w.put(key_of(0), table_of(0))
+    w.flush()
+    w.put(key_of(1), table_of(1))
+    w.put(key_of(2), table_of(2))
+    commit = _zarr.ZarrBackend.commit
+    published = []
+    publish_staged = _files.LocalFiles.publish_staged
+
+    def counting(files, rel, *a, **k):
+        published.append(rel)
+        return publish_staged(files, rel, *a, **k)
+
+    def failing(self, manifest, dumps):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(_files.LocalFiles, "publish_staged", counting)
+    monkeypatch.setattr(_zarr.ZarrBackend, "commit", failing)
+    with pytest.raises(OSError):
+        w.put(key_of(3), table_of(3))
+    assert len(published) == 2  # both parts were renamed into parts/ before the commit
+    monkeypatch.setattr(_zarr.ZarrBackend, "commit", commit)
+    assert staging_left(path) == []
+    w.flush()
+    w.close()
+    kept = [0, 1, 2, 3]
+    with open_store(path) as r:
+        assert r.keys() == sorted(key_of(i) for i in kept)
+        assert r.verify_all() == {}
+        for i in kept:
+            assert same_table(r[key_of(i)], table_of(i))
+
+
+def big_table(i: int) -> ModeTable:
+    rng = np.random.default_rng(900 + i)
+    H, W = 200, 300
+    valid = np.ones((H, W), bool)
+    index = np.sort(rng.choice(H * W, H * W // 2, replace=False))
+    offsets = np.arange(index.shape[0] + 1, dtype=np.int64) * 2
+    mu = rng.uniform(0, 190, int(offsets[-1])).astype(np.float32)  # noise: ~raw size
+    count = rng.integers(1, 10, int(offsets[-1])).astype(np.uint16)
+    return ModeTable(valid, index, offsets, mu, count, PARAMS)
+
+
+@pytest.mark.parametrize("staging", [True, False])
+def test_a_staging_writer_buffers_no_part_bytes(tmp_path, monkeypatch, staging):
+    """Once staged, a sample's compressed chunks are on disk only: what the writer
+    keeps alive of 12 samples' ~1.8 MB of chunks (traced allocations) is a few KB; the
+    writer without staging holds all of them until its flush."""
+    import tracemalloc
+
+    from gtcompile.store import chunk_codec, encode_sample
+
+    if not staging:
+        monkeypatch.setattr(_zarr.ZarrBackend, "stage_part", None)
+    w = open_store(tmp_path / "s.zarr", "a", params=PARAMS, format="zarr", part_samples=100)
+    codec = chunk_codec("zarr")
+    tables = [big_table(i) for i in range(12)]
+    encode_sample(key_of(0), tables[0], {}, PARAMS, codec=codec)  # kernels loaded first
+    tracemalloc.start()
+    try:
+        compressed = 0
+        for i, t in enumerate(tables):
+            enc = encode_sample(key_of(i), t, {}, PARAMS, codec=codec)
+            compressed += sum(map(len, enc.chunks))
+            w.put_encoded(enc)
+            del enc
+        held = tracemalloc.get_traced_memory()[0]
+    finally:
+        tracemalloc.stop()
+    assert compressed > 1_500_000
+    if staging:
+        assert held < compressed / 20
+    else:
+        assert held > compressed * 0.9
+    w.close()
+    with open_store(tmp_path / "s.zarr") as r:
+        assert r.keys() == sorted(key_of(i) for i in range(12))
+        for i, t in enumerate(tables):
+            assert same_table(r[key_of(i)], t)

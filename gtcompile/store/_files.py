@@ -59,8 +59,8 @@ def _write_blobs(fd: int, blobs) -> int:
     return total
 
 
-def _create(path: Path) -> int:
-    return os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_CLOEXEC, 0o644)
+def _create(path: Path, access: int = os.O_WRONLY) -> int:
+    return os.open(path, access | os.O_CREAT | os.O_EXCL | os.O_CLOEXEC, 0o644)
 
 
 def _write_file(path: Path, blobs) -> None:
@@ -94,12 +94,14 @@ SYNC_EVERY = 4 << 20
 class StagedFile:
     """The file ``sub`` of a new folder ``folder`` (in the staging area), written
     ahead of the folder's :meth:`LocalFiles.publish_staged`: a part's shard, to which
-    the store writer appends each sample's chunks as it buffers the sample.
+    the store writer appends each sample's chunks as it buffers the sample (and then
+    keeps only their sizes: :meth:`read` gives the bytes back).
 
     Nothing names it until it is published; :meth:`abort` removes it, and a writer
     killed meanwhile leaves it where the next writer's garbage collection removes
-    every staging leftover. After an ``OSError`` from :meth:`append` its content is
-    unknown: abort it."""
+    every staging leftover. It stays open, and readable, until :meth:`close` or
+    :meth:`abort`, also once published (renamed). After an ``OSError`` from
+    :meth:`append` the bytes of that append are unknown (those before it are not)."""
 
     def __init__(self, folder: Path, sub: str):
         self.folder = folder
@@ -113,7 +115,7 @@ class StagedFile:
         try:
             target = folder / sub
             _make_dirs(folder, target, self.dirs)
-            self._fd = _create(target)
+            self._fd = _create(target, os.O_RDWR)  # read back by read()
         except BaseException:
             self.abort()
             raise
@@ -133,21 +135,42 @@ class StagedFile:
             self._synced = self.nbytes
 
     def finish(self, tail) -> None:
-        """Append ``tail`` (not counted in :attr:`pieces`), make the file durable and
-        close it."""
+        """Append ``tail`` (not counted in :attr:`pieces` or :attr:`nbytes`) and make the
+        file durable."""
+        if self._fd is None:
+            raise ValueError(f"{self.folder / self.sub}: staged file is closed")
         _write_blobs(self._fd, tail)
         os.fsync(self._fd)
-        fd, self._fd = self._fd, None
-        os.close(fd)
 
-    def abort(self) -> None:
-        """Close and remove it (and its folder). Never raises."""
+    def read(self, offset: int, n: int) -> bytes:
+        """The ``n`` bytes appended at ``offset`` (``0 <= offset``, ``offset + n <=
+        nbytes``)."""
+        if self._fd is None:
+            raise ValueError(f"{self.folder / self.sub}: staged file is closed")
+        if offset < 0 or n < 0 or offset + n > self.nbytes:
+            raise ValueError(f"{self.folder / self.sub}: bytes {offset}:{offset + n} are not "
+                             f"in the {self.nbytes} appended")
+        out = bytearray()
+        while len(out) < n:
+            got = os.pread(self._fd, n - len(out), offset + len(out))
+            if not got:
+                raise OSError(f"{self.folder / self.sub}: ends before byte {offset + n}")
+            out += got
+        return bytes(out)
+
+    def close(self) -> None:
+        """Close it (its bytes stay where they are). Never raises."""
         fd, self._fd = self._fd, None
         if fd is not None:
             try:
                 os.close(fd)
             except OSError:
                 pass
+
+    def abort(self) -> None:
+        """Close it and remove its folder from the staging area, if it is still there
+        (not once published). Never raises."""
+        self.close()
         try:
             _fsutil.remove_path(self.folder)
         except OSError:
@@ -267,17 +290,13 @@ class LocalFiles:
     def publish_staged(self, rel: str, staged: StagedFile, tail, files) -> None:
         """Like :meth:`publish`, for the folder of ``staged`` (from :meth:`stage`):
         ``tail`` (a list of bytes) completes its file, ``files`` are written next to
-        it, and the folder is made durable and renamed to ``rel``. ``staged`` is
-        consumed: published, or removed if this raises."""
+        it, and the folder is made durable and renamed to ``rel``. ``staged`` stays
+        open (and the caller's to close or abort), whether this returns or raises."""
         folder = rel.rsplit("/", 1)[0]
-        try:
-            _safe.check_no_link(self.path(STAGING))
-            staged.finish(tail)
-            self._fill(staged.folder, files, staged.dirs)
-            self._rename_into_place(staged.folder, staged.dirs, rel)
-        except BaseException:
-            staged.abort()
-            raise
+        _safe.check_no_link(self.path(STAGING))
+        staged.finish(tail)
+        self._fill(staged.folder, files, staged.dirs)
+        self._rename_into_place(staged.folder, staged.dirs, rel)
         _fsutil.fsync_dir(self.path(folder))
 
     def remove(self, rel: str) -> None:

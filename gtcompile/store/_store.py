@@ -748,13 +748,33 @@ def _starts_part(n: int, nbytes: int, s: EncodedSample, max_samples: int,
 
 class _Stage:
     """The shard of one part that a flush will write, staged ahead (the backend's
-    ``stage_part``): the keys whose chunks it holds, in order, and their bytes
-    (uncompressed, as :func:`_split` counts them)."""
+    ``stage_part``): the keys whose chunks it holds, in order, where each one's
+    chunks start in it, and their bytes (uncompressed, as :func:`_split` counts
+    them)."""
 
-    __slots__ = ("file", "keys", "nbytes")
+    __slots__ = ("file", "keys", "starts", "nbytes")
 
     def __init__(self, file):
-        self.file, self.keys, self.nbytes = file, [], 0
+        self.file, self.keys, self.starts, self.nbytes = file, [], [], 0
+
+
+class _Staged:
+    """What a buffered sample keeps of a compressed chunk once the chunk is in a staged
+    shard: its size (all that a staged part's index needs; :meth:`StoreWriter._restore`
+    reads the bytes back where a flush writes its parts whole). Not bytes-like: no
+    path can write it as data."""
+
+    __slots__ = ("n",)
+
+    def __init__(self, n: int):
+        self.n = n
+
+    def __len__(self) -> int:
+        return self.n
+
+
+def _is_staged(enc: EncodedSample) -> bool:
+    return bool(enc.chunks) and isinstance(enc.chunks[0], _Staged)
 
 
 class StoreWriter(Store):
@@ -766,12 +786,14 @@ class StoreWriter(Store):
     inherited from :class:`Store` see the committed state, not the buffer.
 
     Where the backend can (a local Zarr store: ``stage_part``), each new sample's
-    chunks are also appended to the shard of the part the next flush writes, as the
-    sample is buffered, and that shard is made durable as it grows: the flush then
-    only completes it, instead of writing and syncing the whole part at once (what a
-    build's end waited for). A flush whose parts are not the staged ones (a buffered
-    sample replaced or deleted, a staging write failed) writes its parts whole, as
-    without staging; what is stored is the same either way.
+    chunks are written to the shard of the part the next flush writes as the sample
+    is buffered (the buffer keeps only their sizes), and that shard is made durable
+    as it grows: the flush then only completes it, instead of writing and syncing the
+    whole part at once (what a build's end waited for), and the buffer holds no part's
+    bytes. A flush whose parts are not the staged ones (a buffered sample replaced or
+    deleted, a staging write failed) reads the staged chunks back and writes its
+    parts whole, as without staging; so does a flush retried after one that raised.
+    What is stored is the same either way.
     """
 
     _writable = True
@@ -854,10 +876,9 @@ class StoreWriter(Store):
 
     def _buffer(self, enc: EncodedSample) -> None:
         key = enc.key
-        old = self._buf.pop(key, None)
-        if old is not None:
-            self._buf_bytes -= old.meta.nbytes
+        if key in self._buf:
             self._unstage()  # the flush's parts are no longer the staged ones
+            self._buf_bytes -= self._buf.pop(key).meta.nbytes
         else:
             enc = self._stage(enc)
         self._buf[key] = enc
@@ -871,10 +892,9 @@ class StoreWriter(Store):
         """Buffer the removal of ``key`` (its sample and its failure record)."""
         self._check_open()
         validate_key(key)
-        old = self._buf.pop(key, None)
-        if old is not None:
-            self._buf_bytes -= old.meta.nbytes
+        if key in self._buf:
             self._unstage()
+            self._buf_bytes -= self._buf.pop(key).meta.nbytes
         self._fails.pop(key, None)
         self._deletes.add(key)
 
@@ -916,10 +936,11 @@ class StoreWriter(Store):
     # -------------------------------------------------------------- staging
     def _stage(self, enc: EncodedSample) -> EncodedSample:
         """Append the chunks of ``enc`` (a key new to the buffer, buffered last) to the
-        staged shard of the part :func:`_split` will put it in; returns ``enc`` with
-        its chunks (compressed here if it came as a segment only). A failed staging
-        write only ends staging until the next flush, which then writes its parts
-        whole (and meets the same error there, if it persists)."""
+        staged shard of the part :func:`_split` will put it in; returns what to buffer:
+        ``enc`` with only its chunks' sizes once they are staged (compressed here if it
+        came as a segment only). A failed staging write only ends staging until the
+        next flush, which then writes its parts whole (and meets the same error
+        there, if it persists)."""
         stages = self._stages
         if stages is None:
             return enc
@@ -936,31 +957,52 @@ class StoreWriter(Store):
                     return enc
                 st = _Stage(file)
                 stages.append(st)
+            start = st.file.nbytes
             st.file.append(list(chunks))
         except (OSError, StoreError):  # the flush meets it again, if it persists
             self._unstage()
             return enc
         st.keys.append(enc.key)
+        st.starts.append(start)
         st.nbytes += enc.meta.nbytes
-        return enc
+        return enc._replace(segment=None, chunks=tuple(_Staged(len(c)) for c in chunks))
 
-    def _unstage(self) -> None:
-        """Remove the staged shards; stage nothing more until the next flush."""
+    def _restore(self, stages) -> None:
+        """Read the chunks of every buffered sample staged in ``stages`` back into the
+        buffer (before the staged shards go)."""
+        for st in stages:
+            for key, start in zip(st.keys, st.starts):
+                enc = self._buf.get(key)
+                if enc is None or not _is_staged(enc):
+                    continue  # replaced or deleted since
+                sizes = [len(c) for c in enc.chunks]
+                raw = memoryview(st.file.read(start, sum(sizes)))
+                ends = np.cumsum([0] + sizes).tolist()
+                self._buf[key] = enc._replace(
+                    chunks=tuple(bytes(raw[a:b]) for a, b in zip(ends[:-1], ends[1:])))
+
+    def _unstage(self, *, restore: bool = True) -> None:
+        """Remove the staged shards (having read their buffered samples' chunks back,
+        unless ``restore`` is false); stage nothing more until the next flush."""
         stages, self._stages = self._stages, None
-        for st in stages or ():
-            st.file.abort()
+        try:
+            if restore and stages:
+                self._restore(stages)
+        finally:
+            for st in stages or ():
+                st.file.abort()
 
-    def _staged_for(self, groups: list) -> list:
-        """The staged shard of each of a flush's ``groups``, if they are exactly the
-        staged parts (same keys, same order); else ``[None] * len(groups)``, having
-        removed what was staged."""
+    def _staged_for(self, groups: list) -> list | None:
+        """The staged shards of a flush's ``groups`` (the flush's to close or abort), if
+        they are exactly the staged parts (same keys, same order); else None, having
+        read the staged chunks back into the buffer and removed the shards."""
         stages = self._stages or []
-        if len(stages) == len(groups) and all(
+        if stages and len(stages) == len(groups) and all(
                 st.keys == [s.key for s in g] for st, g in zip(stages, groups)):
-            self._stages = None  # handed to the flush, which consumes each one
-            return [st.file for st in stages]
+            self._stages = None
+            return stages
         self._unstage()
-        return [None] * len(groups)
+        return None
 
     # -------------------------------------------------------------- commits
     def _stored_samples(self, name: str, meta: PartMeta, reader, slots, provs=None):
@@ -992,15 +1034,10 @@ class StoreWriter(Store):
 
     def _write_group(self, group: list[EncodedSample], staged=None) -> tuple[str, dict]:
         name = uuid.uuid4().hex[:16]
-        try:
-            chunks, meta = assemble_part(name, name, self._params, group, self.codec)
-        except BaseException:
-            if staged is not None:
-                staged.abort()
-            raise
+        chunks, meta = assemble_part(name, name, self._params, group, self.codec)
         if staged is None:
             extra = self._backend.write_part(name, chunks, meta, self.codec)
-        else:  # consumes it
+        else:  # the staged shard holds the chunks; they are only sizes here
             extra = self._backend.write_part(name, chunks, meta, self.codec, staged=staged)
         return name, {"n": len(group), "nbytes": int(meta["nbytes"]), **extra}
 
@@ -1053,18 +1090,24 @@ class StoreWriter(Store):
         if not (self._buf or self._deletes or self._fails):
             return
         groups = list(_split(list(self._buf.values()), self.part_samples, self.part_bytes))
-        staged = self._staged_for(groups)
+        stages = self._staged_for(groups)
+        if stages is None:  # written whole; the buffer holds every chunk again
+            groups = list(_split(list(self._buf.values()), self.part_samples,
+                                 self.part_bytes))
         new_parts = {}
         try:
             for i, group in enumerate(groups):
-                st, staged[i] = staged[i], None
-                name, entry = self._write_group(group, st)
+                name, entry = self._write_group(group, stages[i].file if stages else None)
                 new_parts[name] = (entry, [s.key for s in group])
-        finally:
-            for st in staged:  # not reached: an earlier part failed
-                if st is not None:
-                    st.abort()
-        self._commit(new_parts, deletes=self._deletes, fails=self._fails)
+            self._commit(new_parts, deletes=self._deletes, fails=self._fails)
+        except BaseException:
+            if stages:  # keep the buffer for a retry: its chunks back from the shards
+                # (still open, published or not), which then go
+                self._stages = stages
+                self._unstage()
+            raise
+        for st in stages or ():
+            st.file.close()
         self._buf, self._buf_bytes = {}, 0
         self._deletes, self._fails = set(), {}
         if self._can_stage:
@@ -1204,7 +1247,7 @@ class StoreWriter(Store):
                 self._set_state(new, check=False)
         finally:
             try:
-                self._unstage()  # a close after a failed flush
+                self._unstage(restore=False)  # a close after a failed flush
                 super().close()
             finally:
                 self._lock.release()

@@ -467,28 +467,24 @@ class ZarrBackend:
         the byte layer writes in place.
 
         ``staged``: a shard from :meth:`stage_part` that already holds exactly
-        ``chunks``, back to back (consumed: only its index is appended, then it is
-        published; removed if this raises). Its piece and byte counts are checked.
+        ``chunks``, back to back (only their sizes are used then: only the index is
+        appended, and the folder published). Its piece and byte counts are checked.
+        It stays the caller's to close or abort, whether this returns or raises.
         """
-        try:
-            self._check_part_layout()
-            if codec.kind != "zstd":
-                raise ValueError(f"a Zarr part needs zstd chunks, got {codec!r}")
-            rel = self._part_rel(name)
-            doc, shard, bare = part_files(chunks, meta, codec)
-            if staged is None:
-                self.files.publish(rel, [("c/0", shard), ("zarr.json", doc)])
-            else:
-                body = shard[:-1]
-                if staged.pieces != len(body) or staged.nbytes != sum(map(len, body)):
-                    raise ValueError(f"part {name}: the staged shard holds {staged.pieces} "
-                                     f"chunks ({staged.nbytes} bytes), not this part's "
-                                     f"{len(body)}")
-                self.files.publish_staged(rel, staged, shard[-1:], [("zarr.json", doc)])
-                staged = None  # consumed
-        finally:
-            if staged is not None:
-                staged.abort()
+        self._check_part_layout()
+        if codec.kind != "zstd":
+            raise ValueError(f"a Zarr part needs zstd chunks, got {codec!r}")
+        rel = self._part_rel(name)
+        doc, shard, bare = part_files(chunks, meta, codec)
+        if staged is None:
+            self.files.publish(rel, [("c/0", shard), ("zarr.json", doc)])
+        else:
+            body = shard[:-1]
+            if staged.pieces != len(body) or staged.nbytes != sum(map(len, body)):
+                raise ValueError(f"part {name}: the staged shard holds {staged.pieces} "
+                                 f"chunks ({staged.nbytes} bytes), not this part's "
+                                 f"{len(body)}")
+            self.files.publish_staged(rel, staged, shard[-1:], [("zarr.json", doc)])
         self._array_docs[name] = bare
         return {"disk": len(doc) + sum(map(len, shard))}
 
