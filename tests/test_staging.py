@@ -96,7 +96,18 @@ def plain(monkeypatch, path, script, **kw):
         write(path, script, **kw)
 
 
-def check_same(a: Path, b: Path, n_keys=None):
+def staged_and_plain(tmp_path, monkeypatch, script, **kw) -> tuple[int, int]:
+    """Run ``script`` on a staging writer and on the plain one, check that they stored
+    the same, and return the staging writer's (staged, whole) part writes."""
+    calls = Calls(monkeypatch)
+    write(tmp_path / "staged.zarr", script, **kw)
+    got = calls.staged, calls.whole
+    plain(monkeypatch, tmp_path / "plain.zarr", script, **kw)
+    check_same(tmp_path / "staged.zarr", tmp_path / "plain.zarr")
+    return got
+
+
+def check_same(a: Path, b: Path):
     assert shards(a) == shards(b)
     with open_store(a) as sa, open_store(b) as sb:
         assert sa.keys() == sb.keys()
@@ -140,11 +151,9 @@ def test_parts_cut_by_bytes_are_staged_as_the_flush_cuts_them(tmp_path, monkeypa
             if i == 9:
                 w.flush()
 
-    calls = Calls(monkeypatch)
-    write(tmp_path / "staged.zarr", script, part_samples=100, part_bytes=limit)
-    assert calls.staged >= 5 and calls.whole == 0
-    plain(monkeypatch, tmp_path / "plain.zarr", script, part_samples=100, part_bytes=limit)
-    check_same(tmp_path / "staged.zarr", tmp_path / "plain.zarr")
+    staged, whole = staged_and_plain(tmp_path, monkeypatch, script, part_samples=100,
+                                     part_bytes=limit)
+    assert staged >= 5 and whole == 0
 
 
 @pytest.mark.parametrize("change", ["replace", "replace last", "delete"])
@@ -164,11 +173,7 @@ def test_changing_a_buffered_sample_writes_the_flush_whole(tmp_path, monkeypatch
         for i in range(8, 11):  # staged again after the flush
             w.put(key_of(i), table_of(i))
 
-    calls = Calls(monkeypatch)
-    write(tmp_path / "staged.zarr", script, part_samples=100)
-    assert (calls.staged, calls.whole) == (1, 1)
-    plain(monkeypatch, tmp_path / "plain.zarr", script, part_samples=100)
-    check_same(tmp_path / "staged.zarr", tmp_path / "plain.zarr")
+    assert staged_and_plain(tmp_path, monkeypatch, script, part_samples=100) == (1, 1)
     with open_store(tmp_path / "staged.zarr") as s:
         if change.startswith("replace"):
             assert same_table(s[key_of(changed)], table_of(40))
@@ -188,11 +193,7 @@ def test_new_provenance_keeps_the_staged_shard(tmp_path, monkeypatch):
         w.put(key_of(5), table_of(5), {"i": 5})
         w.flush()
 
-    calls = Calls(monkeypatch)
-    write(tmp_path / "staged.zarr", script, part_samples=100)
-    assert (calls.staged, calls.whole) == (2, 0)
-    plain(monkeypatch, tmp_path / "plain.zarr", script, part_samples=100)
-    check_same(tmp_path / "staged.zarr", tmp_path / "plain.zarr")
+    assert staged_and_plain(tmp_path, monkeypatch, script, part_samples=100) == (2, 0)
     with open_store(tmp_path / "staged.zarr") as s:
         assert s.provenance(key_of(4)) == {"i": 4, "touched": True}
         assert s.provenance(key_of(1)) == {"i": 1, "touched": True}
