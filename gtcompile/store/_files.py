@@ -120,10 +120,6 @@ class StagedFile:
             self.abort()
             raise
 
-    @property
-    def open(self) -> bool:
-        return self._fd is not None
-
     def append(self, blobs) -> None:
         """Append ``blobs`` (a list of bytes-like) back to back."""
         if self._fd is None:
