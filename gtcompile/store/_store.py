@@ -813,7 +813,8 @@ class StoreWriter(Store):
         self._can_stage = callable(getattr(backend, "stage_part", None))
         #: the parts of the next flush staged so far, in order (see the class
         #: docstring); None: not staging until that flush
-        self._stages: list[_Stage] | None = [] if self._can_stage else None
+        self._stages: list[_Stage] | None = None
+        self._restage()
 
     @classmethod
     def _open(cls, backend, params, *, overwrite: bool, **kw) -> "StoreWriter":
@@ -981,6 +982,10 @@ class StoreWriter(Store):
                 self._buf[key] = enc._replace(
                     chunks=tuple(bytes(raw[a:b]) for a, b in zip(ends[:-1], ends[1:])))
 
+    def _restage(self) -> None:
+        """Stage the samples buffered from now on (where the backend can)."""
+        self._stages = [] if self._can_stage else None
+
     def _unstage(self, *, restore: bool = True) -> None:
         """Remove the staged shards (having read their buffered samples' chunks back,
         unless ``restore`` is false); stage nothing more until the next flush."""
@@ -1110,8 +1115,7 @@ class StoreWriter(Store):
             st.file.close()
         self._buf, self._buf_bytes = {}, 0
         self._deletes, self._fails = set(), {}
-        if self._can_stage:
-            self._stages = []
+        self._restage()
         if self.compact_small_parts:
             try:
                 self._compact(min_small=self.compact_small_parts)
@@ -1219,8 +1223,7 @@ class StoreWriter(Store):
         their parts are not committed yet and would be removed."""
         self._check_open()
         self._unstage()  # staged shards are leftovers to the collection below
-        if self._can_stage:
-            self._stages = []
+        self._restage()
         return self._backend.gc(self._state)
 
     def close(self, *, compact: bool | str = True) -> None:
