@@ -971,6 +971,45 @@ def dbscan_modes(d: np.ndarray, max_disp: float, m: int, n: int, eps: float,
     (counted by :func:`_compact` as it wrote them)
     """
     H, W = d.shape
+    valid, run_block = _row_pass(d, max_disp, m, n, eps, min_pts, threads)
+    parts = []
+    rows_np = []  # each block's kept pixels per row
+    y0 = 0
+    while y0 < H:
+        y1, block = run_block(y0)
+        parts.append(_compacted(y0, W, *block))
+        rows_np.append(block[4])
+        y0 = y1
+    if not parts:  # H == 0
+        index, offsets = np.zeros(0, np.int64), np.zeros(1, np.int64)
+        mu, count = np.zeros(0, np.float32), np.zeros(0, np.uint16)
+    elif len(parts) == 1:
+        index, offsets, mu, count = parts[0][:4]
+    else:
+        index, mu, count = (np.concatenate([p[i] for p in parts]) for i in (0, 2, 3))
+        first = np.cumsum([0] + [p[2].shape[0] for p in parts])
+        offsets = np.concatenate([p[1][:-1] + f for p, f in zip(parts, first)]
+                                 + [first[-1:]])
+    row_ptr = np.zeros(H + 1, np.int64)
+    if rows_np:
+        np.cumsum(np.concatenate(rows_np), out=row_ptr[1:])
+    t = [p[4] for p in parts]
+    tally = TableTally(row_ptr, max((int(a[0]) for a in t), default=0),
+                       tuple(sum(int(a[j]) for a in t) for j in (1, 2, 3)),
+                       max((int(a[4]) for a in t), default=0))
+    return valid, index, offsets, mu, count, tally
+
+
+def _row_pass(d: np.ndarray, max_disp: float, m: int, n: int, eps: float, min_pts: int,
+              threads: int):
+    """Set up the row pass of the ``"dbscan"`` semantics over ``d`` (arguments as
+    :func:`dbscan_modes`): returns ``(valid, run_block)``. ``valid`` (bool (H, W)) is
+    filled as the rows are run; ``run_block(y0)`` runs the rows from ``y0`` in one
+    block and returns ``(y1, block)``: the block's rows are ``y0:y1``, and ``block`` is
+    ``(pix_x, pix_k, mu_buf, cnt_buf, row_np, row_nm, row_pb, row_mb)``, where the
+    buffers are views of this thread's scratch: valid until the next block or
+    clustering call on this thread."""
+    H, W = d.shape
     cap = m * n
     md = np.float32(max_disp)
     eps = float(eps)
@@ -999,10 +1038,8 @@ def dbscan_modes(d: np.ndarray, max_disp: float, m: int, n: int, eps: float,
     # flags itself and its block is redone with room for every pixel to have `cap`
     # modes.
     small = W * min(cap, _ROW_MODES) + cap
-    parts = []
-    rows_np = []  # each block's kept pixels per row
-    y0 = 0
-    while y0 < H:
+
+    def run_block(y0: int):
         for rowcap in (small, W * cap + cap):
             R = max(1, min(H - y0, _BLOCK_SLOTS // rowcap))
             y1 = y0 + R
@@ -1034,28 +1071,9 @@ def dbscan_modes(d: np.ndarray, max_disp: float, m: int, n: int, eps: float,
             run_threads(min(S, -(-R // _CHUNK_ROWS)), fn, args_of)
             if row_np.min() >= 0:
                 break
-        parts.append(_compacted(y0, W, pix_x, pix_k, mu_buf, cnt_buf, row_np, row_nm,
-                                row_pb, row_mb))
-        rows_np.append(row_np)
-        y0 = y1
-    if not parts:  # H == 0
-        index, offsets = np.zeros(0, np.int64), np.zeros(1, np.int64)
-        mu, count = np.zeros(0, np.float32), np.zeros(0, np.uint16)
-    elif len(parts) == 1:
-        index, offsets, mu, count = parts[0][:4]
-    else:
-        index, mu, count = (np.concatenate([p[i] for p in parts]) for i in (0, 2, 3))
-        first = np.cumsum([0] + [p[2].shape[0] for p in parts])
-        offsets = np.concatenate([p[1][:-1] + f for p, f in zip(parts, first)]
-                                 + [first[-1:]])
-    row_ptr = np.zeros(H + 1, np.int64)
-    if rows_np:
-        np.cumsum(np.concatenate(rows_np), out=row_ptr[1:])
-    t = [p[4] for p in parts]
-    tally = TableTally(row_ptr, max((int(a[0]) for a in t), default=0),
-                       tuple(sum(int(a[j]) for a in t) for j in (1, 2, 3)),
-                       max((int(a[4]) for a in t), default=0))
-    return valid, index, offsets, mu, count, tally
+        return y1, (pix_x, pix_k, mu_buf, cnt_buf, row_np, row_nm, row_pb, row_mb)
+
+    return valid, run_block
 
 
 @njit(cache=True, nogil=True, no_cfunc_wrapper=True, error_model="numpy")
