@@ -155,8 +155,9 @@ SPLIT = [  # (label, [builtin-name substrings or (file, function)]); cumulative 
     ("read file", ["'read' of '_io.BufferedReader'"]),
     ("hash source", ["openssl_sha256", "xxh3_128_hexdigest"]),
     ("decode", [("datasets.py", "load_disparity"), ("discovery.py", "load_disparity")]),
-    ("cluster", [("__init__.py", "window_modes"), ("__init__.py", "window_modes_tallied")]),
-    ("encode", [("_codec.py", "encode_table")]),
+    ("cluster", [("__init__.py", "window_modes"), ("__init__.py", "window_modes_tallied"),
+                 ("__init__.py", "window_modes_rows")]),
+    ("encode", [("_codec.py", "encode_table"), ("_codec.py", "encode_rows")]),
     ("checksum", [("_codec.py", "segment_checksum")]),
     ("compress", [("_parts.py", "encode")]),
 ]

@@ -31,7 +31,7 @@ from gtcompile.params import SEMANTICS, TableParams  # noqa: F401  (re-exported)
 
 np = on_first_use("numpy", globals(), "np")
 
-__all__ = ["ModeTable", "TableParams", "TableTally", "tally_table", "FORMAT_VERSION",
+__all__ = ["ModeTable", "TableParams", "TableTally", "RowModes", "tally_table", "FORMAT_VERSION",
            "SEMANTICS", "concat_ranges"]
 
 #: Version of the table layout (and of the on-disk format that stores it).
@@ -54,6 +54,38 @@ class TableTally(NamedTuple):
     k_max: int
     k_ge: tuple
     count_max: int
+
+
+class RowModes(NamedTuple):
+    """A map's modes as the clustering's row pass left them, before they are compacted
+    into a :class:`ModeTable` (what a build encodes for a store, skipping the copy;
+    ``gtcompile.store.encode_sample`` takes either). The same modes as the table
+    :func:`gtcompile.cluster.window_modes` returns for the map, held per row:
+
+    ``valid`` bool ``(H, W)``; row ``y``'s kept pixels are the ``tally.row_ptr[y+1] -
+    tally.row_ptr[y]`` entries of ``pix_x`` (int32 column) and ``pix_k`` (int32 modes
+    per pixel) from ``row_pb[y]``, in ascending column order, and their modes (mode 1
+    first, pixel after pixel) the ``mode_ptr[y+1] - mode_ptr[y]`` entries of ``mu``
+    (float32) and ``count`` (uint16) from ``row_mb[y]``. ``mode_ptr`` int64 ``(H + 1,)``:
+    mode entries before each row. The buffers may hold other data between rows, and
+    are views of the clustering thread's scratch: valid until that thread clusters
+    again.
+    """
+
+    valid: Any
+    pix_x: Any
+    pix_k: Any
+    mu: Any
+    count: Any
+    row_pb: Any
+    row_mb: Any
+    mode_ptr: Any
+    tally: TableTally
+    params: TableParams
+
+    @property
+    def shape(self) -> tuple:
+        return tuple(self.valid.shape)
 
 
 def tally_table(table: "ModeTable") -> TableTally:

@@ -101,7 +101,8 @@ class _NoClustering:
             raise AssertionError("clustering/loading happened on an up-to-date build")
 
         monkeypatch.setattr(cl, "window_modes", boom)
-        monkeypatch.setattr(cl, "window_modes_tallied", boom)  # what a build calls
+        monkeypatch.setattr(cl, "window_modes_tallied", boom)
+        monkeypatch.setattr(cl, "window_modes_rows", boom)  # what a build calls
         monkeypatch.setattr(ds, "load_disparity", boom)
 
 
@@ -253,8 +254,8 @@ def test_changed_touched_and_removed_sources(sf, tmp_path, monkeypatch):
     assert len(dry.plan["up_to_date"]) == 5 and dry.plan["new"] == []
 
     calls = []
-    real = gtcompile.cluster.window_modes_tallied  # what a build calls
-    monkeypatch.setattr(gtcompile.cluster, "window_modes_tallied",
+    real = gtcompile.cluster.window_modes_rows  # what a build calls
+    monkeypatch.setattr(gtcompile.cluster, "window_modes_rows",
                         lambda d, **kw: calls.append(1) or real(d, **kw))
     warned = []
     s = _build(sf, store, warn=warned.append)

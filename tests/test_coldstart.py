@@ -84,10 +84,13 @@ def test_cold_build_says_so_once_warm_build_does_not(cold_build):
 def test_cold_build_compiles_only_what_a_1x9_build_uses(cold_build):
     _first, _second, files, _cache = cold_build
     names = {k.split(".")[-1] for k in files}
-    assert {"_rows_1d", "_row_spans", "_span_modes", "_compact", "_fill_bands"} <= names
+    # a build encodes the row pass's buffers: the tally and the row encoder, not the
+    # compaction into a table and the table encoder
+    assert {"_rows_1d", "_row_spans", "_span_modes", "_row_tally", "_fill_rows"} <= names
     # the other row kinds, the general DBSCAN and the decoders are never compiled
     assert not names & {"_rows_steps", "_rows_general", "_row_general", "_row_steps",
-                        "_cluster_window", "_prep_rows", "_block_rows", "_decode_bands"}
+                        "_cluster_window", "_prep_rows", "_block_rows", "_decode_bands",
+                        "_compact", "_fill_bands"}
     for k, paths in files.items():  # one specialisation each
         (nbi,) = [p for p in paths if p.endswith(".nbi")]
         assert _index_entries(nbi) == 1, k
@@ -98,18 +101,22 @@ def test_warm_cache_is_detected_cheaply(cold_build):
     code = textwrap.dedent("""
         from gtcompile import jit
         from gtcompile.cluster import warmup as cw
+        from gtcompile.pipeline.kernels import _sets
         from gtcompile.store import warmup as sw
         from gtcompile.table import TableParams
-        def cold(p):
-            return jit.kernels_cold(cw.kernel_set(p), sw.kernel_set())
-        print(cold(TableParams(window=(1, 9), eps=3.0)),
-              cold(TableParams(window=(3, 9), eps=3.0)),
-              cold(TableParams(window=(1, 9), eps=3.0, min_pts=2)))
+        def cold(p):  # a build's sets
+            return jit.kernels_cold(*_sets(p))
+        p19 = TableParams(window=(1, 9), eps=3.0)
+        print(cold(p19), cold(TableParams(window=(3, 9), eps=3.0)),
+              cold(TableParams(window=(1, 9), eps=3.0, min_pts=2)),
+              jit.kernels_cold(cw.kernel_set(p19)), jit.kernels_cold(sw.kernel_set()))
     """)
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          env=dict(os.environ, NUMBA_CACHE_DIR=str(cache)), timeout=300)
     assert out.returncode == 0, out.stderr
-    assert out.stdout.split()[:3] == ["False", "True", "True"]
+    # warm for the build it ran, cold for others, and for window_modes' tables (a build
+    # compiles neither the compaction nor the table encoder)
+    assert out.stdout.split()[:5] == ["False", "True", "True", "True", "True"]
 
 
 def test_processes_of_one_machine_compile_once(tmp_path):
@@ -186,17 +193,20 @@ def test_first_window_modes_compiles_in_two_processes(tmp_path, window):
         assert _index_entries(nbi) == 1, k
 
 
-def test_a_kernel_both_processes_may_compile_is_compiled_once(tmp_path):
-    """``_compact``, which the build's process and the helper both compile after their
-    own part unless it is cached, is compiled by one of two processes that get there
-    at the same moment; the other waits on its lock and finds it cached."""
-    code = LISTEN + textwrap.dedent("""
+@pytest.mark.parametrize("here, kernel", [("_compact_here", "_compact"),
+                                          ("_tally_here", "_row_tally")])
+def test_a_kernel_both_processes_may_compile_is_compiled_once(tmp_path, here, kernel):
+    """``_compact`` (``_row_tally`` in a build), which this process and the helper both
+    compile after their own part unless it is cached, is compiled by one of two
+    processes that get there at the same moment; the other waits on its lock and
+    finds it cached."""
+    code = LISTEN + textwrap.dedent(f"""
         import sys, time
         from gtcompile.cluster import warmup
         while time.time() < float(sys.argv[1]):  # both start together
             time.sleep(0.005)
-        warmup._compact_here()
-        print(int("_compact" in compiled))
+        warmup.{here}()
+        print(int({kernel!r} in compiled))
     """)
     import time
 

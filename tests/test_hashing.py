@@ -138,8 +138,8 @@ def test_rebuild_refreshes_30_samples_without_reclustering(old, monkeypatch):
     import gtcompile.cluster as cl
 
     calls = []
-    real = cl.window_modes_tallied  # what a build calls
-    monkeypatch.setattr(cl, "window_modes_tallied",
+    real = cl.window_modes_rows  # what a build calls
+    monkeypatch.setattr(cl, "window_modes_rows",
                         lambda *a, **k: calls.append(1) or real(*a, **k))
     s = build(src, store, dataset="sceneflow", window=(1, 9), eps=3.0, workers=1)
     assert (s.built, s.rebuilt, s.refreshed) == (0, 0, 2) and not calls

@@ -312,8 +312,8 @@ def test_changed_touched_corrupt_and_pruned_remote_sources(mem, tmp_path, monkey
     clustered = []
     import gtcompile.cluster as gc
 
-    real = gc.window_modes_tallied  # what a build calls
-    monkeypatch.setattr(gc, "window_modes_tallied", lambda d, **kw: clustered.append(d.shape)
+    real = gc.window_modes_rows  # what a build calls
+    monkeypatch.setattr(gc, "window_modes_rows", lambda d, **kw: clustered.append(d.shape)
                         or real(d, **kw))
     plan = build(url, store, dry_run=True).plan
     assert plan["changed"] == sorted([changed, touched]) and plan["new"] == []

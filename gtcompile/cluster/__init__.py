@@ -10,11 +10,12 @@ from __future__ import annotations
 
 from gtcompile.lazy import on_first_use
 from gtcompile.params import TableParams, parse_window
-from gtcompile.table import ModeTable, TableTally, tally_table
+from gtcompile.table import ModeTable, RowModes, TableTally, tally_table
 
 np = on_first_use("numpy", globals(), "np")
 
-__all__ = ["window_modes", "window_modes_tallied", "valid_mask", "parse_window"]
+__all__ = ["window_modes", "window_modes_tallied", "window_modes_rows", "valid_mask",
+           "parse_window"]
 
 
 def valid_mask(disparity: np.ndarray, max_disp: float | None = 192.0) -> np.ndarray:
@@ -77,8 +78,32 @@ def window_modes_tallied(disparity, *, window=(1, 9), eps: float = 3.0, min_pts:
                   tallied=True)
 
 
-def _modes(disparity, window, eps, min_pts, max_disp, semantics, num_threads, *,
-           tallied: bool) -> tuple:
+def window_modes_rows(disparity, *, window=(1, 9), eps: float = 3.0, min_pts: int = 1,
+                      max_disp: float | None = 192.0, semantics: str = "dbscan",
+                      num_threads: int | None = None) -> RowModes | None:
+    """The modes of :func:`window_modes_tallied` as its row pass leaves them, before
+    they are compacted into a table: a :class:`~gtcompile.table.RowModes`, whose
+    buffers stay valid until this thread clusters again. What a build encodes for a
+    store (``gtcompile.store.encode_sample`` takes one), saving the copy into the
+    table's arrays (~0.35 ms of a 540x960 map's ~2.6). None for the ``"reference"``
+    semantics, and for maps whose rows do not fit one block of the row pass (about
+    2,000 rows or more): call :func:`window_modes_tallied` there."""
+    params, d, threads = _prepared(disparity, window, eps, min_pts, max_disp, semantics,
+                                   num_threads, rows=True)
+    if semantics != "dbscan":
+        return None
+    from gtcompile.cluster._dbscan import dbscan_rows
+
+    md = np.inf if params.max_disp is None else params.max_disp
+    got = dbscan_rows(d, md, *params.window, params.eps, params.min_pts, threads)
+    return None if got is None else RowModes(*got, params)
+
+
+def _prepared(disparity, window, eps, min_pts, max_disp, semantics, num_threads, *,
+              rows: bool = False) -> tuple:
+    """``(params, float32 C-contiguous map, threads)`` of a clustering call, its
+    arguments checked and its kernels compiled (``rows``: those of
+    :func:`window_modes_rows`)."""
     m, n = parse_window(window)
     params = TableParams(window=(m, n), eps=eps, min_pts=min_pts, max_disp=max_disp,
                          semantics=semantics)
@@ -91,10 +116,10 @@ def _modes(disparity, window, eps, min_pts, max_disp, semantics, num_threads, *,
     from gtcompile.cluster import warmup
 
     # an empty kernel cache: the kernels compile in two processes at once (a set
-    # look-up once they are ready)
-    warmup.ensure(params)
-    md = np.inf if params.max_disp is None else params.max_disp
-    from gtcompile.cluster._dbscan import clean_map, dbscan_modes, default_threads
+    # look-up once they are ready); a rows call of the reference semantics runs none
+    if not rows or params.semantics == "dbscan":
+        warmup.ensure(params, rows=rows)
+    from gtcompile.cluster._dbscan import default_threads
 
     if num_threads is None:
         threads = default_threads()
@@ -102,6 +127,17 @@ def _modes(disparity, window, eps, min_pts, max_disp, semantics, num_threads, *,
         raise ValueError(f"num_threads must be >= 1 or None, got {num_threads!r}")
     else:
         threads = int(num_threads)
+    return params, d, threads
+
+
+def _modes(disparity, window, eps, min_pts, max_disp, semantics, num_threads, *,
+           tallied: bool) -> tuple:
+    params, d, threads = _prepared(disparity, window, eps, min_pts, max_disp, semantics,
+                                   num_threads)
+    m, n = params.window
+    md = np.inf if params.max_disp is None else params.max_disp
+    from gtcompile.cluster._dbscan import clean_map, dbscan_modes
+
     if semantics == "dbscan":
         valid, index, offsets, mu, count, tally = dbscan_modes(d, md, m, n, params.eps,
                                                                params.min_pts, threads)

@@ -52,7 +52,7 @@ from numba.extending import intrinsic
 
 from gtcompile.table import TableTally
 
-__all__ = ["dbscan_modes"]
+__all__ = ["dbscan_modes", "dbscan_rows"]
 
 # Largest number of buffer slots (kept-pixel modes) one block of rows may use.
 _BLOCK_SLOTS = 1 << 23
@@ -858,6 +858,44 @@ def _compact(y0, W, pix_x, pix_k, mu_buf, cnt_buf, row_np, row_nm, row_pb, row_m
     tally[4] = cmax
 
 
+@njit(cache=True, nogil=True, no_cfunc_wrapper=True, error_model="numpy")
+def _row_tally(pix_k, cnt_buf, row_np, row_nm, row_pb, row_mb, tally):
+    """What :func:`_compact` counts (``tally``, int64 (5,)), read from the block
+    buffers without copying them: for an encoder that reads the rows where they are
+    (:func:`dbscan_rows`)."""
+    kmax = np.int64(0)
+    g2 = np.int64(0)
+    g3 = np.int64(0)
+    g4 = np.int64(0)
+    cmax = np.int64(0)
+    p = np.int64(0)
+    for ry in range(row_np.shape[0]):
+        pb = row_pb[ry]
+        for i in range(row_np[ry]):
+            k = np.int64(pix_k[pb + i])
+            if k >= 2:  # plain branches: no min/max/bool-sum overloads to compile
+                g2 += 1
+                if k >= 3:
+                    g3 += 1
+                    if k >= 4:
+                        g4 += 1
+                        if k > kmax:
+                            kmax = k
+        p += row_np[ry]
+        base = row_mb[ry]
+        for j in range(row_nm[ry]):
+            c = np.int64(cnt_buf[base + j])
+            if c > cmax:
+                cmax = c
+    if kmax == 0:  # no pixel has 4 modes or more: the most is 3, 2, 1 or none
+        kmax = 3 if g3 else 2 if g2 else 1 if p else 0
+    tally[0] = kmax
+    tally[1] = g2
+    tally[2] = g3
+    tally[3] = g4
+    tally[4] = cmax
+
+
 def _compacted(y0, W, pix_x, pix_k, mu_buf, cnt_buf, row_np, row_nm, row_pb, row_mb):
     """``(index, offsets, mu, count, tally)`` of one block (:func:`_compact`)."""
     P = int(row_np.sum())
@@ -998,6 +1036,30 @@ def dbscan_modes(d: np.ndarray, max_disp: float, m: int, n: int, eps: float,
                        tuple(sum(int(a[j]) for a in t) for j in (1, 2, 3)),
                        max((int(a[4]) for a in t), default=0))
     return valid, index, offsets, mu, count, tally
+
+
+def dbscan_rows(d: np.ndarray, max_disp: float, m: int, n: int, eps: float,
+                min_pts: int, threads: int = 1):
+    """The row pass of :func:`dbscan_modes` without the compaction: ``(valid, pix_x,
+    pix_k, mu_buf, cnt_buf, row_pb, row_mb, mode_ptr, tally)`` (what
+    :class:`~gtcompile.table.RowModes` holds), or None where the map's rows do not
+    fit one block of buffers (maps of about 2,000 rows or more: ``dbscan_modes``
+    handles those). The buffers are this thread's scratch."""
+    H, W = d.shape
+    if H == 0 or H > _BLOCK_SLOTS // (W * min(m * n, _ROW_MODES) + m * n):
+        return None
+    valid, run_block = _row_pass(d, max_disp, m, n, eps, min_pts, threads)
+    y1, (pix_x, pix_k, mu_buf, cnt_buf, row_np, row_nm, row_pb, row_mb) = run_block(0)
+    if y1 < H:  # a row needed room for every mode and the block shrank (rare)
+        return None
+    t = np.zeros(5, np.int64)
+    _row_tally(pix_k, cnt_buf, row_np, row_nm, row_pb, row_mb, t)
+    row_ptr = np.zeros(H + 1, np.int64)
+    np.cumsum(row_np, out=row_ptr[1:])
+    mode_ptr = np.zeros(H + 1, np.int64)
+    np.cumsum(row_nm, out=mode_ptr[1:])
+    tally = TableTally(row_ptr, int(t[0]), (int(t[1]), int(t[2]), int(t[3])), int(t[4]))
+    return valid, pix_x, pix_k, mu_buf, cnt_buf, row_pb, row_mb, mode_ptr, tally
 
 
 def _row_pass(d: np.ndarray, max_disp: float, m: int, n: int, eps: float, min_pts: int,

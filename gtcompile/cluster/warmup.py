@@ -36,9 +36,10 @@ def _kind(params) -> str:
     return "steps" if params.min_pts <= 1 else "general"
 
 
-def _kernels(params) -> list:
+def _kernels(params, rows: bool = False) -> list:
     """The top-level kernels a call with ``params`` runs (the callees are inside
-    their compiled code): the row driver of its window kind and the compaction."""
+    their compiled code): the row driver of its window kind and the compaction
+    (``rows``, :func:`gtcompile.cluster.window_modes_rows`: the tally instead)."""
     from gtcompile.cluster import _dbscan as k
 
     kind = _kind(params)
@@ -46,17 +47,27 @@ def _kernels(params) -> list:
         from gtcompile.cluster import _reference as r
 
         return [k._clean_rows, r._block_rows]
+    last = _finisher(rows)
     if kind == "1d":
-        return [k._rows_1d, k._compact]
+        return [k._rows_1d, last]
     if kind == "steps":
-        return [k._prep_rows, k._rows_steps, k._compact]
-    return ([] if params.window[0] == 1 else [k._prep_rows]) + [k._rows_general, k._compact]
+        return [k._prep_rows, k._rows_steps, last]
+    return ([] if params.window[0] == 1 else [k._prep_rows]) + [k._rows_general, last]
 
 
-def _exercise(params) -> None:
+def _finisher(rows: bool):
+    """The kernel that runs after the row pass: ``_row_tally`` for a rows call (a
+    build), ``_compact`` for a table."""
+    from gtcompile.cluster import _dbscan as k
+
+    return k._row_tally if rows else k._compact
+
+
+def _exercise(params, rows: bool = False) -> None:
     """Cluster a tiny map with ``params``: compiles exactly the specialisations a call
     uses (the types do not depend on the map's size). Calls the kernels' Python
-    drivers, as :func:`gtcompile.cluster.window_modes` does."""
+    drivers, as :func:`gtcompile.cluster.window_modes` (``rows``:
+    :func:`~gtcompile.cluster.window_modes_rows`) does."""
     from gtcompile.cluster import _dbscan as k
 
     d = np.full((6, 24), 10.0, np.float32)
@@ -65,7 +76,7 @@ def _exercise(params) -> None:
     m, n = params.window
     md = np.inf if params.max_disp is None else params.max_disp
     if params.semantics == "dbscan":
-        k.dbscan_modes(d, md, m, n, params.eps, params.min_pts, 1)
+        (k.dbscan_rows if rows else k.dbscan_modes)(d, md, m, n, params.eps, params.min_pts, 1)
     else:
         from gtcompile.cluster._reference import reference_modes
 
@@ -78,8 +89,17 @@ def _exercise(params) -> None:
 #: (:func:`_row_spans_there`), independent of ``_span_modes``.
 ROW_CODE = "from gtcompile.cluster.warmup import _row_spans_there\n_row_spans_there()\n"
 #: What a helper runs after its parts (of this set and, in a build, the store's):
-#: ``_compact``, unless the build's process got to it first (:func:`_compact_here`).
+#: ``_compact``, unless the other process got to it first (:func:`_compact_here`);
+#: for a build (rows), ``_row_tally`` (:func:`_tally_here`) instead.
 COMPACT_CODE = "from gtcompile.cluster.warmup import _compact_here\n_compact_here()\n"
+TALLY_CODE = "from gtcompile.cluster.warmup import _tally_here\n_tally_here()\n"
+
+
+def _tally_and_span_modes_here() -> None:
+    """:func:`_compact_and_span_modes_here` of a build: ``_row_tally`` instead of
+    ``_compact``."""
+    _span_modes_here()
+    _tally_here()
 
 
 def _compact_and_span_modes_here() -> None:
@@ -152,6 +172,21 @@ def _compact_here() -> None:
                      z.copy())
 
 
+def _tally_here() -> None:
+    """:func:`_compact_here` of ``_row_tally`` (a build's finisher), with the types
+    :func:`gtcompile.cluster._dbscan.dbscan_rows` passes."""
+    from gtcompile.cluster import _dbscan as k
+
+    if jit.is_cached(k._row_tally):
+        return
+    with jit.kernel_lock(k._row_tally):
+        if jit.is_cached(k._row_tally):
+            return
+        z = np.zeros(1, np.int64)
+        k._row_tally(np.empty(8, np.int32), np.empty(8, np.uint16), z, z.copy(),
+                     np.empty(1, np.int64), np.empty(1, np.int64), np.zeros(5, np.int64))
+
+
 def _row_kernels() -> list:
     from gtcompile.cluster import _dbscan as k
 
@@ -180,11 +215,11 @@ def _prep_here() -> None:
                  np.empty((1, W + 1), np.int32), True, 0, 0)
 
 
-def _rows_steps_here() -> None:
+def _rows_steps_here(rows: bool = False) -> None:
     """Compile the row pass of taller windows, ``_rows_steps``, with the argument
     types ``dbscan_modes`` passes, on an empty row range (the drivers return at once),
-    while the helper compiles the prepare pass; then ``_compact`` unless the helper
-    has (:func:`_compact_here`)."""
+    while the helper compiles the prepare pass; then ``_compact`` (``rows``:
+    ``_row_tally``) unless the helper has (:func:`_compact_here`)."""
     from gtcompile.cluster import _dbscan as k
 
     W = 8
@@ -195,7 +230,7 @@ def _rows_steps_here() -> None:
                       np.empty(W, np.int32), np.empty(W, np.int32), np.empty(W, np.float32),
                       np.empty(W, np.uint16), z, z.copy(), z.copy(), z.copy(), 8, z.copy(),
                       *k._scratch_steps(27))
-    _compact_here()
+    (_tally_here if rows else _compact_here)()
 
 
 def _prep_kernels() -> list:
@@ -210,30 +245,50 @@ def _compact_last() -> str | None:
     return None if jit.is_cached(k._compact) else COMPACT_CODE
 
 
-#: Per window kind: how its :class:`~gtcompile.jit.KernelSet` splits the work with a
-#: helper; the reference semantics and min_pts > 1 compile in this process alone.
+def _tally_last() -> str | None:
+    from gtcompile.cluster import _dbscan as k
+
+    return None if jit.is_cached(k._row_tally) else TALLY_CODE
+
+
+#: Per window kind (and table or rows): how its :class:`~gtcompile.jit.KernelSet`
+#: splits the work with a helper; the reference semantics and min_pts > 1 compile in
+#: this process alone.
 _SPLITS = {
-    "1d": dict(helper_code=_row_helper, compile_here=_compact_and_span_modes_here,
-               helper_kernels=_row_kernels, helper_last=_compact_last,
-               early_code=ROW_CODE, early_last=COMPACT_CODE),
-    "steps": dict(helper_code=_prep_helper, compile_here=_rows_steps_here,
-                  helper_kernels=_prep_kernels, helper_last=_compact_last,
-                  early_code=PREP_CODE, early_last=COMPACT_CODE),
+    ("1d", False): dict(helper_code=_row_helper, compile_here=_compact_and_span_modes_here,
+                        helper_kernels=_row_kernels, helper_last=_compact_last,
+                        early_code=ROW_CODE, early_last=COMPACT_CODE),
+    ("1d", True): dict(helper_code=_row_helper, compile_here=_tally_and_span_modes_here,
+                       helper_kernels=_row_kernels, helper_last=_tally_last,
+                       early_code=ROW_CODE, early_last=TALLY_CODE),
+    ("steps", False): dict(helper_code=_prep_helper, compile_here=_rows_steps_here,
+                           helper_kernels=_prep_kernels, helper_last=_compact_last,
+                           early_code=PREP_CODE, early_last=COMPACT_CODE),
+    ("steps", True): dict(helper_code=_prep_helper,
+                          compile_here=lambda: _rows_steps_here(rows=True),
+                          helper_kernels=_prep_kernels, helper_last=_tally_last,
+                          early_code=PREP_CODE, early_last=TALLY_CODE),
 }
 
 
-def kernel_set(params) -> jit.KernelSet:
+def kernel_set(params, rows: bool = False) -> jit.KernelSet:
     """The :class:`~gtcompile.jit.KernelSet` of clustering with ``params``
-    (a :class:`~gtcompile.params.TableParams`)."""
-    key = ("cluster", _kind(params), params.window, params.min_pts, params.semantics)
+    (a :class:`~gtcompile.params.TableParams`) into a table, or (``rows``) into
+    :class:`~gtcompile.table.RowModes` for a build
+    (:func:`~gtcompile.cluster.window_modes_rows`; the reference semantics has no
+    rows, so the same set as a table)."""
+    kind = _kind(params)
+    rows = bool(rows) and kind != "reference"
+    key = ("cluster", kind, params.window, params.min_pts, params.semantics) + (
+        ("rows",) if rows else ())
     got = _SETS.get(key)
     if got is None:
         got = _SETS[key] = jit.KernelSet(
-            key=key, kernels=lambda: _kernels(params), exercise=lambda: _exercise(params),
-            **_SPLITS.get(_kind(params), {}))
+            key=key, kernels=lambda: _kernels(params, rows),
+            exercise=lambda: _exercise(params, rows), **_SPLITS.get((kind, rows), {}))
     return got
 
 
-def ensure(params, notify=None) -> bool:
+def ensure(params, notify=None, *, rows: bool = False) -> bool:
     """:func:`gtcompile.jit.ensure_kernels` of the clustering kernels alone."""
-    return jit.ensure_kernels(kernel_set(params), notify=notify)
+    return jit.ensure_kernels(kernel_set(params, rows), notify=notify)

@@ -14,11 +14,19 @@ def ensure_build_kernels(params: TableParams, *, notify=None) -> bool:
     """Compile (or load) every kernel a build with ``params`` runs; True when some had
     to be compiled."""
     from gtcompile import jit
+
+    return jit.ensure_kernels(*_sets(params), notify=notify)
+
+
+def _sets(params: TableParams) -> tuple:
+    """The kernel sets of a build: clustering into row buffers and encoding those
+    (``"dbscan"``: ``process_sample`` encodes the rows), or into tables and encoding
+    those (``"reference"``)."""
     from gtcompile.cluster import warmup as cluster_warmup
     from gtcompile.store import warmup as store_warmup
 
-    return jit.ensure_kernels(cluster_warmup.kernel_set(params), store_warmup.kernel_set(),
-                              notify=notify)
+    rows = params.semantics == "dbscan"
+    return cluster_warmup.kernel_set(params, rows=rows), store_warmup.kernel_set(rows=rows)
 
 
 def start_build_helpers_early(params: TableParams) -> None:
@@ -27,7 +35,5 @@ def start_build_helpers_early(params: TableParams) -> None:
     compile while it starts up, and :func:`ensure_build_kernels` adopts them. Pair
     with :func:`gtcompile.jit.stop_early` where the build ends."""
     from gtcompile import jit
-    from gtcompile.cluster import warmup as cluster_warmup
-    from gtcompile.store import warmup as store_warmup
 
-    jit.start_early(cluster_warmup.kernel_set(params), store_warmup.kernel_set())
+    jit.start_early(*_sets(params))

@@ -176,17 +176,24 @@ def process_sample(sample, params: TableParams, *, root=None, expect_hash=None,
     if expect_hash is not None and old == expect_hash[1]:
         return SampleResult(key=sample.key, path=path, provenance=prov, refreshed=True,
                             seconds=time.perf_counter() - t0)
-    from gtcompile.cluster import window_modes_tallied
+    from gtcompile.cluster import window_modes_rows, window_modes_tallied
     from gtcompile.datasets import load_disparity
     try:
         d = np.asarray(load_disparity(sample, data=data))
         del data
         if d.ndim != 2:
             raise ValueError(f"disparity must be 2-D (H, W), got shape {d.shape}")
-        table, tally = window_modes_tallied(d, window=params.window, eps=params.eps,
-                                            min_pts=params.min_pts, max_disp=params.max_disp,
-                                            semantics=params.semantics,
-                                            num_threads=num_threads)
+        kw = dict(window=params.window, eps=params.eps, min_pts=params.min_pts,
+                  max_disp=params.max_disp, semantics=params.semantics,
+                  num_threads=num_threads)
+        # for a store, the row pass's buffers are encoded where they are (no compacted
+        # table); a map they cannot hold in one block, and the reference semantics,
+        # go through a table
+        table = window_modes_rows(d, **kw) if codec is not None else None
+        if table is not None:
+            tally = table.tally
+        else:
+            table, tally = window_modes_tallied(d, **kw)
     except (GtcompileError, OSError, ValueError) as e:
         return _failure(sample, e)
     H, W = d.shape

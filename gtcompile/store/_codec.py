@@ -52,11 +52,12 @@ import operator
 from typing import Callable, NamedTuple, Sequence
 
 from gtcompile.lazy import on_first_use
-from gtcompile.table import ModeTable, TableParams, TableTally, tally_table
+from gtcompile.table import ModeTable, RowModes, TableParams, TableTally, tally_table
 
 np = on_first_use("numpy", globals(), "np")
 
-__all__ = ["SampleMeta", "CorruptData", "BAND_ROWS", "encode_table", "decode_table",
+__all__ = ["SampleMeta", "CorruptData", "BAND_ROWS", "encode_table", "encode_rows",
+           "decode_table",
            "decode_num_modes", "sample_checksum", "segment_checksum", "checksum_algorithm",
            "CHECKSUM_ALGORITHM", "band_directory",
            "field_bytes", "fill_mode1"]
@@ -197,18 +198,69 @@ def encode_table(table: ModeTable, band_rows: int = BAND_ROWS, *,
         if (rp.shape != (H + 1,) or rp[0] != 0 or rp[-1] != P or not (rp[1:] >= rp[:-1]).all()
                 or offsets.shape != (P + 1,) or table.count.shape != (M,)):
             raise ValueError("the tally given is not this table's")
+    seg, lay = _layout(table.valid, rp, offsets[rp], tally, int(band_rows))
+    _fill_bands(seg, lay.vbits, lay.full, table.index, offsets, table.mu.view(np.uint32),
+                table.count, rp, lay.mp, lay.off, W, lay.bh, lay.cs, lay.ks, lay.ns)
+    return seg, lay.meta
+
+
+def encode_rows(rows: RowModes, band_rows: int = BAND_ROWS) -> tuple[np.ndarray, SampleMeta]:
+    """:func:`encode_table` of a map's modes as the clustering's row pass left them
+    (a :class:`~gtcompile.table.RowModes`, from
+    :func:`gtcompile.cluster.window_modes_rows`): the same segment and metadata as
+    ``encode_table`` of the table they compact into, without the compaction. Their
+    row and mode pointers, widths and counts come from ``rows.tally`` (counted by the
+    clustering kernels); one pass of :func:`gtcompile.store._kernels._fill_rows`
+    writes the bytes."""
+    from gtcompile.store._kernels import _fill_rows
+
+    H, W = rows.shape
+    rp = np.ascontiguousarray(rows.tally.row_ptr, dtype=np.int64)
+    mp = np.ascontiguousarray(rows.mode_ptr, dtype=np.int64)
+    if rp.shape != (H + 1,) or mp.shape != (H + 1,) or rows.row_pb.shape != (H,) \
+            or rows.row_mb.shape != (H,):
+        raise ValueError("the rows' pointers are not those of their map")
+    P, M = int(rp[-1]), int(mp[-1])
+    if P >= 2 ** 32 or M >= 2 ** 32:
+        raise ValueError(f"table too large to store: {P} kept pixels, {M} modes (max 2**32-1)")
+    if int(band_rows) < 1:
+        raise ValueError(f"band_rows must be >= 1, got {band_rows!r}")
+    seg, lay = _layout(rows.valid, rp, mp, rows.tally, int(band_rows))
+    _fill_rows(seg, lay.vbits, lay.full, rows.pix_x, rows.pix_k, rows.mu.view(np.uint32),
+               rows.count, rows.row_pb, rows.row_mb, rp, mp, lay.off, lay.bh, lay.cs, lay.ks,
+               lay.ns)
+    return seg, lay.meta
+
+
+class _Layout(NamedTuple):
+    vbits: np.ndarray
+    full: np.ndarray
+    mp: np.ndarray
+    off: np.ndarray
+    bh: int
+    cs: int
+    ks: int
+    ns: int
+    meta: SampleMeta
+
+
+def _layout(valid, rp, mp, tally: TableTally, bh: int) -> tuple[np.ndarray, _Layout]:
+    """The uninitialised segment of a map with ``valid`` (bool (H, W)), ``rp``/``mp``
+    (kept pixels / mode entries before each row) and ``tally``, in bands of ``bh``
+    rows, and what its encoder needs: the packed valid bits, which bands are all
+    valid, the band directory (§5), the field widths and the segment's metadata."""
+    H, W = valid.shape
+    P, M = int(rp[-1]), int(mp[-1])
     cs = 2 if W <= 0x10000 else 4
     ks = _width(tally.k_max)
     ns = _width(tally.count_max)
-    bh = int(band_rows)
-    rows_full = table.valid.all(axis=1) if W else np.ones(H, bool)
+    rows_full = valid.all(axis=1) if W else np.ones(H, bool)
     full = np.logical_and.reduceat(rows_full, np.arange(0, H, bh)) if H else np.zeros(0, bool)
     if full.all():  # no band stores its valid bits (most SceneFlow maps): none packed
         vbits = np.zeros((H, (W + 7) // 8), np.uint8)
     else:
-        vbits = np.packbits(table.valid, axis=1).reshape(H, (W + 7) // 8)
+        vbits = np.packbits(valid, axis=1).reshape(H, (W + 7) // 8)
     # kept pixels and mode entries before each row, then each band's size (§5)
-    mp = offsets[rp]
     r0 = np.arange(0, H, bh, dtype=np.int64)
     r1 = np.minimum(H, r0 + bh)
     nb = r1 - r0
@@ -221,9 +273,8 @@ def encode_table(table: ModeTable, band_rows: int = BAND_ROWS, *,
     rest[:-1] = mp[r0] - rp[r0]
     rest[-1] = M - P
     seg = np.empty(int(off[-1]) + 2 * (M - P), np.uint8)
-    _fill_bands(seg, vbits, full, table.index, offsets, table.mu.view(np.uint32), table.count,
-                rp, mp, off, W, bh, cs, ks, ns)
-    return seg, SampleMeta(H, W, P, M, cs, ks, ns, int(seg.shape[0]), bh, off, rest)
+    meta = SampleMeta(H, W, P, M, cs, ks, ns, int(seg.shape[0]), bh, off, rest)
+    return seg, _Layout(vbits, full, mp, off, bh, cs, ks, ns, meta)
 
 
 def _field_size(size: int, n):

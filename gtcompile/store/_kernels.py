@@ -1,7 +1,8 @@
 """Numba kernels of the sample codec (format 3: row bands, see ``docs/format.md`` §5).
 
 ``_fill_bands`` writes a table's segment (its row pointers and band
-directory come from its caller, ``encode_table``); ``_decode_bands`` decodes the
+directory come from its caller, ``encode_table``), ``_fill_rows`` the same segment
+from the clustering's row buffers (``encode_rows``: a build); ``_decode_bands`` decodes the
 rows and columns of a crop straight from the bytes of the bands it touches and of
 the low bytes of its means, checking the stream for consistency as it goes (a
 non-zero return code names what is wrong);
@@ -175,6 +176,95 @@ def _fill_bands(seg, vbits, full, index, offsets, bits, count, rp, mp, band_off,
                     seg[np.uint64(lo + 2 * g + 1)] = np.uint8((d >> np.uint32(8)) & m8)
                     seg[np.uint64(o_hi + g - q0)] = np.uint8((d >> np.uint32(16)) & m8)
                     seg[np.uint64(o_hi + Rb + g - q0)] = np.uint8(d >> np.uint32(24))
+
+
+@njit(cache=True, nogil=True, no_cfunc_wrapper=True)
+def _fill_rows(seg, vbits, full, pix_x, pix_k, bits, count, row_pb, row_mb, rp, mp, band_off,
+               bh, cs, ks, ns):
+    """:func:`_fill_bands` of a map's modes as the clustering's row pass left them
+    (:class:`gtcompile.table.RowModes`): row ``y``'s kept pixels are ``rp[y+1] -
+    rp[y]`` entries of ``pix_x`` (int32 columns) and ``pix_k`` (int32 modes) from
+    ``row_pb[y]``, and its ``mp[y+1] - mp[y]`` modes are in ``bits`` (uint32 means)
+    and ``count`` (uint16) from ``row_mb[y]``. Writes the same bytes as
+    :func:`_fill_bands` of the compacted table, each row's fields in one pass over its
+    pixels. Every read index is cast to unsigned (see :func:`_fill_bands`)."""
+    H = rp.shape[0] - 1
+    Wb = vbits.shape[1]
+    B = band_off.shape[0] - 1
+    lo = band_off[B]  # the low two bytes of the means follow the bands, as pairs
+    m8 = np.uint32(0xFF)
+    for b in range(B):
+        r0 = b * bh
+        r1 = min(H, r0 + bh)
+        nb = r1 - r0
+        p0 = rp[np.uint64(r0)]
+        m0 = mp[np.uint64(r0)]
+        q0 = m0 - p0
+        Pb = rp[np.uint64(r1)] - p0
+        Mb = mp[np.uint64(r1)] - m0
+        Rb = Mb - Pb
+        o = band_off[b]
+        seg[o] = np.uint8(1 if full[b] else 0)  # flags: bit 0 = valid bits omitted
+        o += 1
+        if not full[b]:
+            for r in range(nb):
+                for j in range(Wb):
+                    seg[o + r * Wb + j] = vbits[r0 + r, j]
+        n1 = nb + 1
+        o_rows = o + (0 if full[b] else nb * Wb)
+        o_mrows = o_rows + 4 * n1
+        o_col = o_mrows + 4 * n1
+        o_k = o_col + cs * Pb
+        o_cnt = o_k + _nbytes(ks, Pb)
+        o_hi = o_cnt + _nbytes(ns, Mb)
+        w4 = np.int64(4)  # not the literal 4: that would be a second _put
+        for r in range(n1):
+            _put(seg, o_rows, n1, r, rp[np.uint64(r0 + r)] - p0, w4)
+            _put(seg, o_mrows, n1, r, mp[np.uint64(r0 + r)] - m0, w4)
+        j = np.int64(0)   # the band's kept pixel
+        jm = np.int64(0)  # the band's mode entry
+        g = q0            # the sample's mode 2..
+        for r in range(nb):
+            y = r0 + r
+            pb = row_pb[np.uint64(y)]
+            q = row_mb[np.uint64(y)]
+            px = np.int64(0)
+            pn = np.uint32(0)  # the row's previous mode 2.. (its means are XOR deltas)
+            first_rest = True
+            for i in range(rp[np.uint64(y + 1)] - rp[np.uint64(y)]):
+                x = np.int64(pix_x[np.uint64(pb + i)])
+                _put(seg, o_col, Pb, j, x if i == 0 else x - px, cs)
+                px = x
+                kk = np.int64(pix_k[np.uint64(pb + i)])
+                if ks == 0:  # two values to a byte, low nibble first
+                    if j & 1:
+                        seg[np.uint64(o_k + (j >> 1))] |= np.uint8(kk << 4)
+                    else:
+                        seg[np.uint64(o_k + (j >> 1))] = np.uint8(kk)
+                else:
+                    _put(seg, o_k, Pb, j, kk, ks)
+                j += 1
+                for t in range(kk):
+                    c = np.int64(count[np.uint64(q + t)])
+                    if ns == 0:
+                        if jm & 1:
+                            seg[np.uint64(o_cnt + (jm >> 1))] |= np.uint8(c << 4)
+                        else:
+                            seg[np.uint64(o_cnt + (jm >> 1))] = np.uint8(c)
+                    else:
+                        _put(seg, o_cnt, Mb, jm, c, ns)
+                    jm += 1
+                    if t:  # a mode 2..: its mean
+                        w = bits[np.uint64(q + t)]
+                        d = w if first_rest else w ^ pn
+                        first_rest = False
+                        pn = w
+                        seg[np.uint64(lo + 2 * g)] = np.uint8(d & m8)
+                        seg[np.uint64(lo + 2 * g + 1)] = np.uint8((d >> np.uint32(8)) & m8)
+                        seg[np.uint64(o_hi + g - q0)] = np.uint8((d >> np.uint32(16)) & m8)
+                        seg[np.uint64(o_hi + Rb + g - q0)] = np.uint8(d >> np.uint32(24))
+                        g += 1
+                q += kk
 
 
 @njit(cache=True, nogil=True, no_cfunc_wrapper=True, no_cpython_wrapper=True)

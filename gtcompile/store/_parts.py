@@ -15,9 +15,10 @@ from typing import Callable, NamedTuple, Sequence
 
 from gtcompile.lazy import on_first_use
 from gtcompile.errors import StoreCorruptError, StoreFormatError
-from gtcompile.store._codec import SampleMeta, band_directory, encode_table, segment_checksum
+from gtcompile.store._codec import (SampleMeta, band_directory, encode_rows, encode_table,
+                                    segment_checksum)
 from gtcompile.store._keys import validate_key
-from gtcompile.table import FORMAT_VERSION, ModeTable, TableParams
+from gtcompile.table import FORMAT_VERSION, ModeTable, RowModes, TableParams
 
 np = on_first_use("numpy", globals(), "np")
 
@@ -261,16 +262,20 @@ def encode_sample(key, table, provenance, params: TableParams, *,
                   codec: ChunkCodec | None = None, tally=None) -> EncodedSample:
     """Validate one ``(key, table, provenance)`` and encode it; with ``codec``, also
     compress its chunks and keep only those (what a build worker sends the writer).
-    ``tally``: the table's own :class:`~gtcompile.table.TableTally`, if its producer
-    made one (see :func:`~gtcompile.store._codec.encode_table`)."""
+    ``table``: a :class:`~gtcompile.ModeTable`, or a build's
+    :class:`~gtcompile.table.RowModes` (the same segment, without compacting it
+    first: :func:`~gtcompile.store._codec.encode_rows`). ``tally``: the table's own
+    :class:`~gtcompile.table.TableTally`, if its producer made one (see
+    :func:`~gtcompile.store._codec.encode_table`)."""
     key = validate_key(key)
-    if not isinstance(table, ModeTable):
+    rows = isinstance(table, RowModes)
+    if not rows and not isinstance(table, ModeTable):
         raise ValueError(f"sample {key!r}: expected a ModeTable, got {type(table).__name__}")
     if table.params != params:
         raise ValueError(f"sample {key!r}: table was built with {table.params.to_dict()}, "
                          f"but the store holds tables built with {params.to_dict()}")
     provenance = check_provenance(key, provenance)
-    segment, meta = encode_table(table, tally=tally)
+    segment, meta = encode_rows(table) if rows else encode_table(table, tally=tally)
     checksum = segment_checksum(segment, meta)
     if codec is None:
         return EncodedSample(key, segment, meta, checksum, provenance)
