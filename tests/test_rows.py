@@ -191,7 +191,12 @@ def test_encode_sample_takes_rows_and_checks_their_params(motorcycle):
     assert np.array_equal(a.segment, b.segment) and a.checksum == b.checksum
     with pytest.raises(ValueError, match="built with"):
         encode_sample("k", rows, prov, TableParams(eps=2.0))
-    bad = rows._replace(row_pb=rows.row_pb[:-1])
-    with pytest.raises(ValueError, match="pointers"):
-        encode_rows(bad)
+    n = rows.pix_x.shape[0]
+    for bad in (rows._replace(row_pb=rows.row_pb[:-1]),          # a row short
+                rows._replace(row_pb=rows.row_pb + n),           # past the buffer
+                rows._replace(row_mb=rows.row_mb - rows.row_mb.max() - 1),
+                rows._replace(mode_ptr=rows.mode_ptr[::-1].copy()),
+                rows._replace(pix_x=rows.pix_x[:1])):
+        with pytest.raises(ValueError, match="pointers"):
+            encode_rows(bad)
     assert np.array_equal(encode_table(table)[0], a.segment)

@@ -217,9 +217,18 @@ def encode_rows(rows: RowModes, band_rows: int = BAND_ROWS) -> tuple[np.ndarray,
     H, W = rows.shape
     rp = np.ascontiguousarray(rows.tally.row_ptr, dtype=np.int64)
     mp = np.ascontiguousarray(rows.mode_ptr, dtype=np.int64)
-    if rp.shape != (H + 1,) or mp.shape != (H + 1,) or rows.row_pb.shape != (H,) \
-            or rows.row_mb.shape != (H,):
-        raise ValueError("the rows' pointers are not those of their map")
+    pb, mb = rows.row_pb, rows.row_mb
+    # what the kernel indexes by, checked per row (O(H)); the modes per pixel within a
+    # row are the clustering kernel's, trusted as a given tally is (encode_table)
+    if (rp.shape != (H + 1,) or mp.shape != (H + 1,) or pb.shape != (H,) or mb.shape != (H,)
+            or pb.dtype != np.int64 or mb.dtype != np.int64 or rp[0] != 0 or mp[0] != 0
+            or not ((rp[1:] >= rp[:-1]).all() and (mp[1:] - mp[:-1] >= rp[1:] - rp[:-1]).all())
+            or not (H == 0 or (pb.min() >= 0 and mb.min() >= 0
+                               and (pb + np.diff(rp)).max() <= min(rows.pix_x.shape[0],
+                                                                   rows.pix_k.shape[0])
+                               and (mb + np.diff(mp)).max() <= min(rows.mu.shape[0],
+                                                                   rows.count.shape[0])))):
+        raise ValueError("the rows' pointers are not those of their map and buffers")
     P, M = int(rp[-1]), int(mp[-1])
     if P >= 2 ** 32 or M >= 2 ** 32:
         raise ValueError(f"table too large to store: {P} kept pixels, {M} modes (max 2**32-1)")
