@@ -199,4 +199,66 @@ def test_encode_sample_takes_rows_and_checks_their_params(motorcycle):
                 rows._replace(pix_x=rows.pix_x[:1])):
         with pytest.raises(ValueError, match="pointers"):
             encode_rows(bad)
+    # a row's modes per pixel that do not add up: the kernel stops before it writes
+    # past the segment (its first pixel taking all of the row's modes but one, which
+    # would run the modes 2.. past their field)
+    y = int(np.argmax(np.diff(rows.tally.row_ptr)))  # the row with the most pixels
+    first = int(rows.row_pb[y])
+    row_modes = int(rows.mode_ptr[y + 1] - rows.mode_ptr[y])
+    for v in (0, int(rows.pix_k[first]) + 1, row_modes - 1, row_modes, 10 ** 6):
+        k = rows.pix_k.copy()
+        k[first] = v
+        with pytest.raises(ValueError, match="add up"):
+            encode_rows(rows._replace(pix_k=k))
     assert np.array_equal(encode_table(table)[0], a.segment)
+
+
+_BOUNDS_SCRIPT = """
+import numpy as np
+from gtcompile.cluster import window_modes_rows
+from gtcompile.store._codec import encode_rows
+from gtcompile.synthetic import sceneflow_like
+
+rows = window_modes_rows(sceneflow_like(48, 160, seed=2), num_threads=1)
+rng = np.random.default_rng(0)
+refused = 0
+for trial in range(300):
+    k = rows.pix_k.copy()
+    for _ in range(int(rng.integers(1, 4))):
+        y = int(rng.integers(rows.shape[0]))
+        n = int(rows.tally.row_ptr[y + 1] - rows.tally.row_ptr[y])
+        if n:
+            k[int(rows.row_pb[y]) + int(rng.integers(n))] = int(rng.integers(0, 40))
+    try:
+        encode_rows(rows._replace(pix_k=k))
+    except ValueError:
+        refused += 1
+# the map's last row with pixels, its first pixel taking all of the row's modes but
+# one: unchecked, its modes 2.. would run past the end of the segment
+n = np.diff(rows.tally.row_ptr)
+y = int(np.nonzero(n)[0][-1])
+assert n[y] >= 3
+k = rows.pix_k.copy()
+k[int(rows.row_pb[y])] = int(rows.mode_ptr[y + 1] - rows.mode_ptr[y]) - 1
+try:
+    encode_rows(rows._replace(pix_k=k))
+except ValueError:
+    refused += 1
+print("refused", refused)
+"""
+
+
+def test_the_row_encoder_stays_in_bounds_on_rows_that_do_not_add_up(tmp_path):
+    """Rows whose modes per pixel were changed at random, encoded by kernels compiled
+    *with* bounds checks (a fresh cache, NUMBA_BOUNDSCHECK=1): an index past any
+    buffer raises IndexError there, where the production build would write stray
+    memory; each is encoded or refused with a ValueError."""
+    import os
+    import subprocess
+    import sys
+
+    env = dict(os.environ, NUMBA_BOUNDSCHECK="1", NUMBA_CACHE_DIR=str(tmp_path / "nb"))
+    out = subprocess.run([sys.executable, "-c", _BOUNDS_SCRIPT], capture_output=True,
+                         text=True, env=env, timeout=600)
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert int(out.stdout.split()[-1]) > 200  # most changes do not add up

@@ -218,8 +218,8 @@ def encode_rows(rows: RowModes, band_rows: int = BAND_ROWS) -> tuple[np.ndarray,
     rp = np.ascontiguousarray(rows.tally.row_ptr, dtype=np.int64)
     mp = np.ascontiguousarray(rows.mode_ptr, dtype=np.int64)
     pb, mb = rows.row_pb, rows.row_mb
-    # what the kernel indexes by, checked per row (O(H)); the modes per pixel within a
-    # row are the clustering kernel's, trusted as a given tally is (encode_table)
+    # what the kernel indexes by, checked per row (O(H)); the kernel checks that each
+    # row's modes per pixel add up to its modes
     if (rp.shape != (H + 1,) or mp.shape != (H + 1,) or pb.shape != (H,) or mb.shape != (H,)
             or pb.dtype != np.int64 or mb.dtype != np.int64 or rp[0] != 0 or mp[0] != 0
             or not ((rp[1:] >= rp[:-1]).all() and (mp[1:] - mp[:-1] >= rp[1:] - rp[:-1]).all())
@@ -235,9 +235,9 @@ def encode_rows(rows: RowModes, band_rows: int = BAND_ROWS) -> tuple[np.ndarray,
     if int(band_rows) < 1:
         raise ValueError(f"band_rows must be >= 1, got {band_rows!r}")
     seg, lay = _layout(rows.valid, rp, mp, rows.tally, int(band_rows))
-    _fill_rows(seg, lay.vbits, lay.full, rows.pix_x, rows.pix_k, rows.mu.view(np.uint32),
-               rows.count, rows.row_pb, rows.row_mb, rp, mp, lay.off, lay.bh, lay.cs, lay.ks,
-               lay.ns)
+    if _fill_rows(seg, lay.vbits, lay.full, rows.pix_x, rows.pix_k, rows.mu.view(np.uint32),
+                  rows.count, pb, mb, rp, mp, lay.off, lay.bh, lay.cs, lay.ks, lay.ns):
+        raise ValueError("the rows' modes per pixel do not add up to their modes")
     return seg, lay.meta
 
 
