@@ -222,12 +222,7 @@ def encode_rows(rows: RowModes, band_rows: int = BAND_ROWS) -> tuple[np.ndarray,
     # row's modes per pixel add up to its modes
     if (rp.shape != (H + 1,) or mp.shape != (H + 1,) or pb.shape != (H,) or mb.shape != (H,)
             or pb.dtype != np.int64 or mb.dtype != np.int64 or rp[0] != 0 or mp[0] != 0
-            or not ((rp[1:] >= rp[:-1]).all() and (mp[1:] - mp[:-1] >= rp[1:] - rp[:-1]).all())
-            or not (H == 0 or (pb.min() >= 0 and mb.min() >= 0
-                               and (pb + np.diff(rp)).max() <= min(rows.pix_x.shape[0],
-                                                                   rows.pix_k.shape[0])
-                               and (mb + np.diff(mp)).max() <= min(rows.mu.shape[0],
-                                                                   rows.count.shape[0])))):
+            or not (H == 0 or _rows_fit(rows, rp, mp, pb, mb))):
         raise ValueError("the rows' pointers are not those of their map and buffers")
     P, M = int(rp[-1]), int(mp[-1])
     if P >= 2 ** 32 or M >= 2 ** 32:
@@ -239,6 +234,14 @@ def encode_rows(rows: RowModes, band_rows: int = BAND_ROWS) -> tuple[np.ndarray,
                   rows.count, pb, mb, rp, mp, lay.off, lay.bh, lay.cs, lay.ks, lay.ns):
         raise ValueError("the rows' modes per pixel do not add up to their modes")
     return seg, lay.meta
+
+
+def _rows_fit(rows: RowModes, rp, mp, pb, mb) -> bool:
+    """Each row's pixels and modes (>= its pixels) lie inside the rows' buffers."""
+    dr, dm = np.diff(rp), np.diff(mp)
+    return bool(dr.min() >= 0 and (dm - dr).min() >= 0 and pb.min() >= 0 and mb.min() >= 0
+                and (pb + dr).max() <= min(rows.pix_x.shape[0], rows.pix_k.shape[0])
+                and (mb + dm).max() <= min(rows.mu.shape[0], rows.count.shape[0]))
 
 
 class _Layout(NamedTuple):

@@ -188,8 +188,9 @@ def _fill_rows(seg, vbits, full, pix_x, pix_k, bits, count, row_pb, row_mb, rp, 
     and ``count`` (uint16) from ``row_mb[y]``. Writes the same bytes as
     :func:`_fill_bands` of the compacted table, each row's fields in one pass over its
     pixels. Every read index is cast to unsigned (see :func:`_fill_bands`); the caller
-    checks the pointers against the buffers, and this kernel that each row's modes per
-    pixel add up to its modes (1 where they do not: nothing past them is written)."""
+    checks the pointers against the buffers, and this kernel, before each row's pass,
+    that the row's modes per pixel are >= 1 and add up to its modes (1 where they do
+    not: nothing past them is read or written)."""
     H = rp.shape[0] - 1
     Wb = vbits.shape[1]
     B = band_off.shape[0] - 1
@@ -231,8 +232,16 @@ def _fill_rows(seg, vbits, full, pix_x, pix_k, bits, count, row_pb, row_mb, rp, 
             pb = row_pb[np.uint64(y)]
             q = row_mb[np.uint64(y)]
             n = rp[np.uint64(y + 1)] - rp[np.uint64(y)]
-            # the last mode this row's pixel i may use leaves one for each pixel after it
-            q_last = q + mp[np.uint64(y + 1)] - mp[np.uint64(y)] - n + 1
+            # the row's modes per pixel, each >= 1, add up to its modes: then no pixel
+            # reads or writes past the row's (a reduction of its own, before the pass)
+            tot = np.int64(0)
+            neg = np.int64(0)  # the sign bit of any kk - 1 < 0 (an OR: no branch)
+            for i in range(n):
+                kk = np.int64(pix_k[np.uint64(pb + i)])
+                tot += kk
+                neg |= kk - 1
+            if neg < 0 or tot != mp[np.uint64(y + 1)] - mp[np.uint64(y)]:
+                return 1
             px = np.int64(0)
             pn = np.uint32(0)  # the row's previous mode 2.. (its means are XOR deltas)
             first_rest = True
@@ -241,8 +250,6 @@ def _fill_rows(seg, vbits, full, pix_x, pix_k, bits, count, row_pb, row_mb, rp, 
                 _put(seg, o_col, Pb, j, x if i == 0 else x - px, cs)
                 px = x
                 kk = np.int64(pix_k[np.uint64(pb + i)])
-                if kk < 1 or q + kk > q_last + i:  # more modes than the row has left
-                    return 1
                 if ks == 0:  # two values to a byte, low nibble first
                     if j & 1:
                         seg[np.uint64(o_k + (j >> 1))] |= np.uint8(kk << 4)
@@ -272,8 +279,6 @@ def _fill_rows(seg, vbits, full, pix_x, pix_k, bits, count, row_pb, row_mb, rp, 
                         seg[np.uint64(o_hi + Rb + g - q0)] = np.uint8(d >> np.uint32(24))
                         g += 1
                 q += kk
-            if q != q_last + n - 1:  # fewer modes than the row's
-                return 1
     return 0
 
 
