@@ -226,7 +226,11 @@ def _fill_rows(seg, vbits, full, pix_x, pix_k, bits, count, row_pb, row_mb, rp, 
             _put(seg, o_mrows, n1, r, mp[np.uint64(r0 + r)] - m0, w4)
         j = np.int64(0)   # the band's kept pixel
         jm = np.int64(0)  # the band's mode entry
-        g = q0            # the sample's mode 2..
+        # where the band's next mode 2.. goes: its low bytes (a pair) and its high ones;
+        # cursors, not offsets from a mode counter: LLVM's loop strength reduction took
+        # 0.53 s of this kernel's ~1.7 s compile over the four offsets, 0.17 s over these
+        ol = lo + 2 * q0
+        oh = o_hi
         for r in range(nb):
             y = r0 + r
             pb = row_pb[np.uint64(y)]
@@ -273,11 +277,12 @@ def _fill_rows(seg, vbits, full, pix_x, pix_k, bits, count, row_pb, row_mb, rp, 
                         d = w if first_rest else w ^ pn
                         first_rest = False
                         pn = w
-                        seg[np.uint64(lo + 2 * g)] = np.uint8(d & m8)
-                        seg[np.uint64(lo + 2 * g + 1)] = np.uint8((d >> np.uint32(8)) & m8)
-                        seg[np.uint64(o_hi + g - q0)] = np.uint8((d >> np.uint32(16)) & m8)
-                        seg[np.uint64(o_hi + Rb + g - q0)] = np.uint8(d >> np.uint32(24))
-                        g += 1
+                        seg[np.uint64(ol)] = np.uint8(d & m8)
+                        seg[np.uint64(ol + 1)] = np.uint8((d >> np.uint32(8)) & m8)
+                        seg[np.uint64(oh)] = np.uint8((d >> np.uint32(16)) & m8)
+                        seg[np.uint64(oh + Rb)] = np.uint8(d >> np.uint32(24))
+                        ol += 2
+                        oh += 1
                 q += kk
     return 0
 
