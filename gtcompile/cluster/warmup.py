@@ -155,21 +155,19 @@ def _row_spans_there() -> None:
 
 def _compact_here() -> None:
     """Compile ``_compact`` with the types every row kind passes (on an empty block),
-    unless it is cached: under its own lock (:func:`gtcompile.jit.kernel_lock`), so
-    that of the build's process and the helper, which both call this after their own
-    part, the first compiles it and the other then finds it cached."""
+    unless it is cached: under its own lock (:func:`_compile_once`), so that of the
+    build's process and the helper, which both call this after their own part, the
+    first compiles it and the other then finds it cached."""
     from gtcompile.cluster import _dbscan as k
 
-    if jit.is_cached(k._compact):
-        return
-    with jit.kernel_lock(k._compact):
-        if jit.is_cached(k._compact):
-            return
+    def call():
         W = 8
         z = np.zeros(1, np.int64)
         k._compacted(0, W, np.empty(W, np.int32), np.empty(W, np.int32),
                      np.empty(W, np.float32), np.empty(W, np.uint16), z, z.copy(), z.copy(),
                      z.copy())
+
+    _compile_once(k._compact, call)
 
 
 def _tally_here() -> None:
@@ -177,14 +175,23 @@ def _tally_here() -> None:
     :func:`gtcompile.cluster._dbscan.dbscan_rows` passes."""
     from gtcompile.cluster import _dbscan as k
 
-    if jit.is_cached(k._row_tally):
-        return
-    with jit.kernel_lock(k._row_tally):
-        if jit.is_cached(k._row_tally):
-            return
+    def call():
         z = np.zeros(1, np.int64)
         k._row_tally(np.empty(8, np.int32), np.empty(8, np.uint16), z, z.copy(),
                      np.empty(1, np.int64), np.empty(1, np.int64), np.zeros(5, np.int64))
+
+    _compile_once(k._row_tally, call)
+
+
+def _compile_once(kernel, call) -> None:
+    """``call()`` (which compiles ``kernel``) unless ``kernel`` is cached, under the
+    kernel's own lock (:func:`gtcompile.jit.kernel_lock`): of two processes that get
+    here at once, the later one finds it cached."""
+    if jit.is_cached(kernel):
+        return
+    with jit.kernel_lock(kernel):
+        if not jit.is_cached(kernel):
+            call()
 
 
 def _row_kernels() -> list:
