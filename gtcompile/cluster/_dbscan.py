@@ -1046,7 +1046,7 @@ def dbscan_rows(d: np.ndarray, max_disp: float, m: int, n: int, eps: float,
     fit one block of buffers (maps of about 2,000 rows or more: ``dbscan_modes``
     handles those). The buffers are this thread's scratch."""
     H, W = d.shape
-    if H == 0 or H > _BLOCK_SLOTS // (W * min(m * n, _ROW_MODES) + m * n):
+    if H == 0 or H > _BLOCK_SLOTS // _first_rowcap(W, m * n):
         return None
     valid, run_block = _row_pass(d, max_disp, m, n, eps, min_pts, threads)
     y1, (pix_x, pix_k, mu_buf, cnt_buf, row_np, row_nm, row_pb, row_mb) = run_block(0)
@@ -1060,6 +1060,12 @@ def dbscan_rows(d: np.ndarray, max_disp: float, m: int, n: int, eps: float,
     np.cumsum(row_nm, out=mode_ptr[1:])
     tally = TableTally(row_ptr, int(t[0]), (int(t[1]), int(t[2]), int(t[3])), int(t[4]))
     return valid, pix_x, pix_k, mu_buf, cnt_buf, row_pb, row_mb, mode_ptr, tally
+
+
+def _first_rowcap(W: int, cap: int) -> int:
+    """Mode slots per row of a block's first try (:func:`_row_pass`): a few modes per
+    pixel, plus one window's worth."""
+    return W * min(cap, _ROW_MODES) + cap
 
 
 def _row_pass(d: np.ndarray, max_disp: float, m: int, n: int, eps: float, min_pts: int,
@@ -1099,7 +1105,7 @@ def _row_pass(d: np.ndarray, max_disp: float, m: int, n: int, eps: float, min_pt
     # on average is far more than real maps need; a row that could overflow the region
     # flags itself and its block is redone with room for every pixel to have `cap`
     # modes.
-    small = W * min(cap, _ROW_MODES) + cap
+    small = _first_rowcap(W, cap)
 
     def run_block(y0: int):
         for rowcap in (small, W * cap + cap):
