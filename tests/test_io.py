@@ -252,6 +252,23 @@ def test_npy_roundtrip_dtypes(tmp_path, dtype, order):
     np.testing.assert_array_equal(got, _nan_where_nonfinite(a.astype(np.float32)))
 
 
+
+@pytest.mark.parametrize("block", [1, 7, 64, 10 ** 6])
+def test_pfm_infinities_become_nan_in_every_block(tmp_path, monkeypatch, block):
+    """The infinities are set to NaN a block of values at a time: those of every
+    block, the last (partial) one included, whatever the block size."""
+    monkeypatch.setattr(gio, "_INF_BLOCK", block)
+    rng = np.random.default_rng(11)
+    a = rng.uniform(0, 100, (23, 31)).astype(np.float32)
+    flat = a.reshape(-1)
+    flat[rng.choice(flat.size, 40, replace=False)] = np.inf
+    flat[rng.choice(flat.size, 10, replace=False)] = -np.inf
+    flat[[0, flat.size - 1]] = np.inf
+    flat[rng.choice(flat.size, 10, replace=False)] = np.nan
+    p = tmp_path / "a.pfm"
+    p.write_bytes(_pfm_bytes(a, little=True))
+    np.testing.assert_array_equal(gio.read_disparity(p), _nan_where_nonfinite(a))
+
 def test_write_disparity_dispatch(tmp_path):
     a = np.array([[1.0, np.nan], [2.5, 64.0]])
     for name in ("x.pfm", "x.PFM", "x.png", "x.npy"):
