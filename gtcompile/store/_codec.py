@@ -47,6 +47,7 @@ disparity=d)``) puts the ground truth back.
 """
 from __future__ import annotations
 
+import functools
 import hashlib
 import operator
 from typing import Callable, NamedTuple, Sequence
@@ -237,11 +238,13 @@ def encode_rows(rows: RowModes, band_rows: int = BAND_ROWS) -> tuple[np.ndarray,
 
 
 def _rows_fit(rows: RowModes, rp, mp, pb, mb) -> bool:
-    """Each row's pixels and modes (>= its pixels) lie inside the rows' buffers."""
-    dr, dm = np.diff(rp), np.diff(mp)
-    return bool(dr.min() >= 0 and (dm - dr).min() >= 0 and pb.min() >= 0 and mb.min() >= 0
-                and (pb + dr).max() <= min(rows.pix_x.shape[0], rows.pix_k.shape[0])
-                and (mb + dm).max() <= min(rows.mu.shape[0], rows.count.shape[0]))
+    """Each row's pixels and modes (>= its pixels) lie inside the rows' buffers (the
+    ufuncs' reductions called directly: ``ndarray.min`` goes through Python)."""
+    dr, dm = rp[1:] - rp[:-1], mp[1:] - mp[:-1]
+    lo, hi = np.minimum.reduce, np.maximum.reduce
+    return bool(lo(dr) >= 0 and lo(dm - dr) >= 0 and lo(pb) >= 0 and lo(mb) >= 0
+                and hi(pb + dr) <= min(rows.pix_x.shape[0], rows.pix_k.shape[0])
+                and hi(mb + dm) <= min(rows.mu.shape[0], rows.count.shape[0]))
 
 
 class _Layout(NamedTuple):
@@ -256,34 +259,50 @@ class _Layout(NamedTuple):
     meta: SampleMeta
 
 
+@functools.lru_cache(maxsize=64)
+def _bands(H: int, bh: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(edges, rows, base)`` of ``H`` rows in bands of ``bh`` (read-only): each band's
+    first row and, last, ``H`` (int64 ``(B + 1,)``); each band's rows; and the bytes
+    of a band that do not depend on its data (flags, ``rows``, ``mrows``; §5)."""
+    edges = np.minimum(np.arange(0, H + bh, bh, dtype=np.int64), H)
+    nb = edges[1:] - edges[:-1]
+    base = 1 + 8 * (nb + 1)
+    for a in (edges, nb, base):
+        a.flags.writeable = False
+    return edges, nb, base
+
+
 def _layout(valid, rp, mp, tally: TableTally, bh: int) -> tuple[np.ndarray, _Layout]:
     """The uninitialised segment of a map with ``valid`` (bool (H, W)), ``rp``/``mp``
     (kept pixels / mode entries before each row) and ``tally``, in bands of ``bh``
     rows, and what its encoder needs: the packed valid bits, which bands are all
-    valid, the band directory (§5), the field widths and the segment's metadata."""
+    valid, the band directory (§5), the field widths and the segment's metadata.
+    About 20 numpy calls on arrays of one value per band (a fifth of a millisecond
+    went on twice as many), and one pass over ``valid`` where every pixel is valid."""
     H, W = valid.shape
     P, M = int(rp[-1]), int(mp[-1])
+    Wb = (W + 7) // 8
     cs = 2 if W <= 0x10000 else 4
     ks = _width(tally.k_max)
     ns = _width(tally.count_max)
-    rows_full = valid.all(axis=1) if W else np.ones(H, bool)
-    full = np.logical_and.reduceat(rows_full, np.arange(0, H, bh)) if H else np.zeros(0, bool)
-    if full.all():  # no band stores its valid bits (most SceneFlow maps): none packed
-        vbits = np.zeros((H, (W + 7) // 8), np.uint8)
+    edges, nb, base = _bands(H, bh)
+    B = nb.shape[0]
+    if valid.all():  # no band stores its valid bits (most SceneFlow maps): none packed
+        full = np.ones(B, bool)
+        vbits = np.zeros((0, Wb), np.uint8)  # never read: every band is full
+        size = base
     else:
-        vbits = np.packbits(valid, axis=1).reshape(H, (W + 7) // 8)
-    # kept pixels and mode entries before each row, then each band's size (§5)
-    r0 = np.arange(0, H, bh, dtype=np.int64)
-    r1 = np.minimum(H, r0 + bh)
-    nb = r1 - r0
-    Pb, Mb = rp[r1] - rp[r0], mp[r1] - mp[r0]
-    size = (1 + np.where(full, 0, nb * ((W + 7) // 8)) + 8 * (nb + 1) + _field_size(cs, Pb)
-            + _field_size(ks, Pb) + _field_size(ns, Mb) + 2 * (Mb - Pb))
-    off = np.zeros(r0.shape[0] + 1, np.int64)
+        full = np.logical_and.reduceat(valid.all(axis=1), edges[:-1])
+        vbits = np.packbits(valid, axis=1).reshape(H, Wb)
+        size = base + np.where(full, 0, nb * Wb)
+    # kept pixels and mode entries before each band, then each band's size (§5)
+    rpe, mpe = rp[edges], mp[edges]
+    Pb, Mb = rpe[1:] - rpe[:-1], mpe[1:] - mpe[:-1]
+    size = size + cs * Pb + _field_size(ks, Pb) + _field_size(ns, Mb) + 2 * (Mb - Pb)
+    off = np.empty(B + 1, np.int64)
+    off[0] = 0
     np.cumsum(size, out=off[1:])
-    rest = np.empty(r0.shape[0] + 1, np.int64)
-    rest[:-1] = mp[r0] - rp[r0]
-    rest[-1] = M - P
+    rest = mpe - rpe  # modes 2.. before each band; the last: all of them (M - P)
     seg = np.empty(int(off[-1]) + 2 * (M - P), np.uint8)
     meta = SampleMeta(H, W, P, M, cs, ks, ns, int(seg.shape[0]), bh, off, rest)
     return seg, _Layout(vbits, full, mp, off, bh, cs, ks, ns, meta)
