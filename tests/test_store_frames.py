@@ -36,3 +36,23 @@ def test_chunks_are_plain_frames_of_the_padded_segment(seed):
     ours = sum(len(f) for f in chunks[:n])
     plain = sum(len(ref.compress(padded[i * c:(i + 1) * c].tobytes())) for i in range(n))
     assert n >= 5 and ours <= 1.01 * plain
+
+
+def test_a_padded_last_chunk_of_noise_is_judged_by_its_bytes_not_its_padding():
+    """The last chunk of a segment holds low mean bytes (noise-like) and zero
+    padding: it is stored like the other noise chunks, in the fast frame, although
+    the padding alone would let level 3 shrink it below RAW_SHARE."""
+    from gtcompile.store._parts import FAST_LEVEL, RAW_SHARE, ZSTD_LEVEL, zstd_compressor
+
+    d = np.asarray(sceneflow_like(seed=3), np.float32)
+    seg, meta = encode_table(gtcompile.window_modes(d, num_threads=1))
+    codec = chunk_codec("zarr")
+    c = codec.chunk
+    full = seg.shape[0] // c
+    assert int(meta.band_off[-1]) <= full * c < seg.shape[0]  # a padded chunk of low bytes
+    last = np.zeros(c, np.uint8)
+    last[:seg.shape[0] - full * c] = seg[full * c:]
+    g = zstd_compressor(ZSTD_LEVEL, c).compress(last.tobytes())
+    assert len(g) <= RAW_SHARE * c  # what the padding alone would have earned it
+    chunks = codec.encode(seg, int(meta.band_off[-1]))
+    assert chunks[-1] == zstd_compressor(FAST_LEVEL, c).compress(last.tobytes())

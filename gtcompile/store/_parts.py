@@ -67,7 +67,12 @@ FAST_LEVEL = -7
 #: frame without trying :data:`ZSTD_LEVEL`: zstd found no match in it, so the chunk
 #: is noise-like and level 3 would only have spent ~0.1 ms to land above
 #: :data:`RAW_SHARE` too (on ``sceneflow_like`` maps 2 of 337 chunks would have come
-#: out of level 3 at or below it; those are stored ~15% larger).
+#: out of level 3 at or below it; those are stored ~15% larger). The last chunk of a
+#: segment is zero-padded: its frame is measured against the bytes before the padding,
+#: which the padding's one long match does not make any less noise-like (measured
+#: against the whole chunk, it went on to level 3 in 99 of 100 maps: 0.07 ms per map,
+#: 8% of compressing one, to Huffman-code ~9 KB of noise 0.8 KB smaller, 0.5% of a
+#: store, and decode that chunk more slowly).
 RAWISH_SHARE = 0.97
 
 
@@ -164,13 +169,12 @@ class ChunkCodec:
         enc = zstd_compressor(self.level, c).compress
         fast = zstd_compressor(FAST_LEVEL, c).compress
         limit = RAW_SHARE * c
-        rawish = RAWISH_SHARE * c
         first_noise = n if noise_from is None else -(-int(noise_from) // c)
 
-        def one(data, i: int) -> bytes:
+        def one(data, i: int, used: int = c) -> bytes:
             if i >= first_noise:
                 f = fast(data)
-                if len(f) > rawish:
+                if len(f) > RAWISH_SHARE * used:  # the last chunk: its bytes before the padding
                     return f
                 g = enc(data)
                 return g if len(g) <= limit else f
@@ -182,7 +186,7 @@ class ChunkCodec:
         if n > full * c:
             last = np.zeros(c, np.uint8)
             last[:n - full * c] = segment[full * c:]
-            out.append(one(memoryview(last), full))
+            out.append(one(memoryview(last), full, n - full * c))
         return tuple(out)
 
 PART_FORMAT = "gtcompile-mode-part"
