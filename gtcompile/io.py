@@ -250,16 +250,16 @@ def _looks_like(head: bytes) -> str:
 
 
 #: Values per block of :func:`_finite_or_nan` (its mask is one byte per value).
-_INF_BLOCK = 1 << 20
+_INF_BLOCK = 1 << 18
 
 
 def _finite_or_nan(a: np.ndarray) -> np.ndarray:
     """Non-finite values of the float32 array ``a`` set to NaN, in place, a block of
-    :data:`_INF_BLOCK` values at a time (the mask of a block is at most 1 MiB: decoding
-    peaks at the file's bytes plus the map, not plus two full-size masks of a large
-    map). A 540x960 or KITTI map is one block: three numpy calls, not 24 (blocks of
-    2**16 values cost 0.15 ms of a SceneFlow map, all of it holding the GIL between
-    calls; two decoding threads then ran slower than one)."""
+    :data:`_INF_BLOCK` values at a time (the mask of a block is 256 KiB: decoding peaks
+    at the file's bytes plus the map, not plus two full-size masks). A 540x960 or
+    KITTI map is two blocks: six numpy calls, not the 24 that blocks of 2**16 values
+    took (0.15 ms of a SceneFlow map when timed alone, GIL held between the calls;
+    two threads decoding maps then ran slower than one)."""
     flat = a.reshape(-1) if a.flags.c_contiguous else None
     if flat is None:
         a[np.isinf(a)] = np.nan
