@@ -42,7 +42,12 @@ def test_a_padded_last_chunk_of_noise_is_judged_by_its_bytes_not_its_padding():
     """The last chunk of a segment holds low mean bytes (noise-like) and zero
     padding: it is stored like the other noise chunks, in the fast frame, although
     the padding alone would let level 3 shrink it below RAW_SHARE."""
-    from gtcompile.store._parts import FAST_LEVEL, RAW_SHARE, ZSTD_LEVEL, zstd_compressor
+    from gtcompile.store._parts import (
+        FAST_LEVEL,
+        RAW_SHARE,
+        ZSTD_LEVEL,
+        zstd_compressor,
+    )
 
     d = np.asarray(sceneflow_like(seed=3), np.float32)
     seg, meta = encode_table(gtcompile.window_modes(d, num_threads=1))
