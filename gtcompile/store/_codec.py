@@ -199,10 +199,12 @@ def encode_table(table: ModeTable, band_rows: int = BAND_ROWS, *,
         if (rp.shape != (H + 1,) or rp[0] != 0 or rp[-1] != P or not (rp[1:] >= rp[:-1]).all()
                 or offsets.shape != (P + 1,) or table.count.shape != (M,)):
             raise ValueError("the tally given is not this table's")
-    seg, lay = _layout(table.valid, rp, offsets[rp], tally, int(band_rows))
+    mp = offsets[rp]
+    seg, lay = _layout(table.valid, rp, mp, tally, int(band_rows))
+    m = lay.meta
     _fill_bands(seg, lay.vbits, lay.full, table.index, offsets, table.mu.view(np.uint32),
-                table.count, rp, lay.mp, lay.off, W, lay.bh, lay.cs, lay.ks, lay.ns)
-    return seg, lay.meta
+                table.count, rp, mp, m.band_off, W, m.bh, m.cs, m.ks, m.ns)
+    return seg, m
 
 
 def encode_rows(rows: RowModes, band_rows: int = BAND_ROWS) -> tuple[np.ndarray, SampleMeta]:
@@ -231,10 +233,11 @@ def encode_rows(rows: RowModes, band_rows: int = BAND_ROWS) -> tuple[np.ndarray,
     if int(band_rows) < 1:
         raise ValueError(f"band_rows must be >= 1, got {band_rows!r}")
     seg, lay = _layout(rows.valid, rp, mp, rows.tally, int(band_rows))
+    m = lay.meta
     if _fill_rows(seg, lay.vbits, lay.full, rows.pix_x, rows.pix_k, rows.mu.view(np.uint32),
-                  rows.count, pb, mb, rp, mp, lay.off, lay.bh, lay.cs, lay.ks, lay.ns):
+                  rows.count, pb, mb, rp, mp, m.band_off, m.bh, m.cs, m.ks, m.ns):
         raise ValueError("the rows' modes per pixel do not add up to their modes")
-    return seg, lay.meta
+    return seg, m
 
 
 def _rows_fit(rows: RowModes, rp, mp, pb, mb) -> bool:
@@ -248,14 +251,11 @@ def _rows_fit(rows: RowModes, rp, mp, pb, mb) -> bool:
 
 
 class _Layout(NamedTuple):
+    """What an encoder kernel needs beyond the segment's metadata (which holds the
+    band directory and the field widths)."""
+
     vbits: np.ndarray
     full: np.ndarray
-    mp: np.ndarray
-    off: np.ndarray
-    bh: int
-    cs: int
-    ks: int
-    ns: int
     meta: SampleMeta
 
 
@@ -306,7 +306,7 @@ def _layout(valid, rp, mp, tally: TableTally, bh: int) -> tuple[np.ndarray, _Lay
     rest = mpe - rpe  # modes 2.. before each band; the last: all of them (M - P)
     seg = np.empty(int(off[-1]) + 2 * (M - P), np.uint8)
     meta = SampleMeta(H, W, P, M, cs, ks, ns, int(seg.shape[0]), bh, off, rest)
-    return seg, _Layout(vbits, full, mp, off, bh, cs, ks, ns, meta)
+    return seg, _Layout(vbits, full, meta)
 
 
 def _field_size(size: int, n):
