@@ -28,7 +28,7 @@ from gtcompile.errors import DatasetLayoutError, DisparityReadError
 from gtcompile.locations import is_url, url_protocol
 
 __all__ = ["is_url", "remote_stamp", "source_stamp", "same_stamp", "open_regular",
-           "read_source", "read_text_url", "source_sha256", "source_hash", "hash_bytes",
+           "missing_reason", "read_source", "read_text_url", "source_sha256", "source_hash", "hash_bytes",
            "recorded_hash", "same_content", "HASH_ALGORITHM", "HASH_ALGORITHMS", "url_fs",
            "fs_read_text"]
 
@@ -171,6 +171,16 @@ def _file_kind(mode: int) -> str:
     return f"not a regular file (mode {stat.filemode(mode)})"
 
 
+def missing_reason(path) -> str:
+    """Why a local ``path`` that ``os.stat`` did not find cannot be read: a symbolic
+    link whose target does not exist (named, as the link holds it), or no file."""
+    try:
+        target = os.readlink(path)
+    except OSError:
+        return "no such file"
+    return f"is a symbolic link to {target!r}, which does not exist"
+
+
 def open_regular(path) -> int:
     """A read-only descriptor of ``path`` if it is a regular file, judged after
     following links (a dataset tree's links are followed), else
@@ -179,7 +189,7 @@ def open_regular(path) -> int:
     try:
         st = os.stat(path)
     except FileNotFoundError:
-        raise DisparityReadError(path, "no such file") from None
+        raise DisparityReadError(path, missing_reason(path)) from None
     except OSError as err:
         raise DisparityReadError(path, f"cannot open: {err.strerror or err}") from None
     if stat.S_ISDIR(st.st_mode):
@@ -191,7 +201,7 @@ def open_regular(path) -> int:
         fd = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0)
                      | getattr(os, "O_CLOEXEC", 0))
     except FileNotFoundError:
-        raise DisparityReadError(path, "no such file") from None
+        raise DisparityReadError(path, missing_reason(path)) from None
     except IsADirectoryError:
         raise DisparityReadError(path, "is a directory, not a disparity file") from None
     except OSError as err:

@@ -1,5 +1,6 @@
 """Dataset layouts: discovery against what the fake trees wrote and against a naive
 pathlib oracle, pairing by name, every error path, and load_disparity conventions."""
+import os
 import re
 import shutil
 import tempfile
@@ -543,6 +544,51 @@ def test_glob_follows_symlinks_skips_hidden_and_dirs(tmp_path):
     assert keys == ["link/x/a.pfm"]
     assert [s.key for s in discover(tmp_path / "root", "glob", pattern=".hid/*.pfm")] == \
         [".hid/b.pfm"]
+
+
+def _break(path: Path, how: str) -> None:
+    """Replace the file ``path`` by a broken link, a FIFO or a link to itself."""
+    path.unlink()
+    if how == "dangling":
+        path.symlink_to(path.parent / "gone" / "x.pfm")
+    elif how == "fifo":
+        os.mkfifo(path)
+    else:
+        path.symlink_to(path.name)  # a loop: stat fails with ELOOP
+
+
+@pytest.mark.parametrize("how", ["dangling", "fifo", "loop"])
+def test_a_source_that_cannot_be_read_is_discovered_not_skipped(tmp_path, how):
+    """A broken link, a FIFO or a link loop where a disparity file belongs is a sample
+    like any other (reading it then says what is wrong), in every way a layout lists
+    a tree: the SceneFlow walk, glob's walk (``**``) and listing (``*``), the other
+    view's and the images' listings, and isfile."""
+    tree = make_sceneflow(tmp_path / "sf", n=3, size=(8, 16), with_images=True)
+    want = [s.key for s in discover(tree.root, "sceneflow", views=("left", "right"))]
+    left = sorted(Path(tree.root).glob("FlyingThings3D/disparity/TRAIN/A/0000/left/*.pfm"))
+    bad = left[1]
+    _break(bad, how)
+    # the right view of another frame, and that frame's left image
+    _break(Path(str(left[2]).replace("/left/", "/right/")), how)
+    img = Path(str(left[2]).replace("/disparity/", "/frames_cleanpass/")).with_suffix(".png")
+    _break(img, how)
+    got = discover(tree.root, "sceneflow", views=("left", "right"))
+    assert [s.key for s in got] == want
+    third = next(s for s in got if s.path == left[2])
+    assert third.other_view_key is not None and third.left_image == img
+    assert [s.key for s in discover(tree.root, "glob", pattern="**/*.pfm")] == \
+        sorted(str(p.relative_to(tree.root)) for p in Path(tree.root).rglob("*.pfm"))
+    rel = bad.parent.relative_to(tree.root)
+    keys = [s.key for s in discover(tree.root, "glob", pattern=f"{rel}/*.pfm")]
+    assert f"{rel}/{bad.name}" in keys and len(keys) == 3
+    assert LOCAL.isfile(str(bad))
+    with pytest.raises(DisparityReadError) as e:
+        load_disparity(next(s for s in got if s.path == bad))
+    assert str(bad) in str(e.value)
+    assert {"dangling": "is a symbolic link to", "fifo": "is a FIFO",
+            "loop": "symbolic links"}[how] in str(e.value)
+    if how == "dangling":
+        assert str(bad.parent / "gone" / "x.pfm") in str(e.value)  # the target, named
 
 
 # ------------------------------------------------------------------------- options

@@ -465,6 +465,33 @@ def test_6_fifo_as_a_source_does_not_hang_verify_sources(tmp_path, fmt):
     assert "Traceback" not in r.stderr
 
 
+def test_6_broken_link_as_a_source_is_reported_not_skipped(tmp_path):
+    """A dataset tree's broken link where a disparity file belongs stops the build
+    with a one-line error naming the link and its target (the samples before it
+    kept), and with --keep-going is recorded as a failure while the rest is built:
+    it is never silently left out of the store."""
+    tree = make_sceneflow(tmp_path / "sf", n=3, size=(24, 48), with_images=False)
+    srcs = sorted(Path(tree.root).rglob("*.pfm"))
+    bad = srcs[len(srcs) // 2]
+    key = str(bad.relative_to(tree.root))
+    bad.unlink()
+    bad.symlink_to(tmp_path / "elsewhere" / "gone.pfm")
+    r = run("build", tree.root, "-o", tmp_path / "a.zarr", "--dataset", "sceneflow",
+            "--views", "left,right", "--workers", 1, "--quiet")
+    assert_one_line_error(r, str(bad), "is a symbolic link to",
+                          str(tmp_path / "elsewhere" / "gone.pfm"))
+    with open_store(tmp_path / "a.zarr") as st:
+        assert sorted(st.keys()) == sorted(str(p.relative_to(tree.root))
+                                           for p in srcs if p < bad)
+    r = run("build", tree.root, "-o", tmp_path / "b.zarr", "--dataset", "sceneflow",
+            "--views", "left,right", "--keep-going", "--quiet")
+    assert r.exit_code == 1 and "Traceback" not in r.output
+    with open_store(tmp_path / "b.zarr") as st:
+        assert sorted(st.keys()) == sorted(str(p.relative_to(tree.root))
+                                           for p in srcs if p != bad)
+        assert key in st.failures()
+
+
 def test_6_provenance_source_outside_the_root_is_not_read(good, tmp_path):
     tree, src = good["zarr"]
     store = H.copy_store(src, tmp_path / "s.zarr")

@@ -66,11 +66,14 @@ class Tree(Protocol):
 
     def listing(self, loc: str) -> tuple[list[str], list[str]]:
         """Non-hidden ``(dirs, files)`` directly in ``loc``, each sorted; ``([], [])``
-        if it is not a directory."""
+        if it is not a directory. A *file* is any entry that is not a directory after
+        following links: a broken link, a FIFO or a socket too, so that a layout
+        takes it as a sample like any other and reading it says what is wrong,
+        instead of the sample silently missing from the build."""
 
-    def entries(self, loc: str, keep: Callable[[str], bool]) -> list[tuple[str, str | None]]:
-        """``(name, "dir" | "file" | None)`` of the entries of ``loc`` (hidden ones
-        too) whose name passes ``keep``."""
+    def entries(self, loc: str, keep: Callable[[str], bool]) -> list[tuple[str, str]]:
+        """``(name, "dir" | "file")`` of the entries of ``loc`` (hidden ones too) whose
+        name passes ``keep`` (a file as in :meth:`listing`)."""
 
     def walk(self, top: str) -> Iterator[tuple[tuple[str, ...], list[str]]]:
         """``(relative dir parts, non-hidden file names)`` of every non-hidden
@@ -82,7 +85,8 @@ class Tree(Protocol):
 
     def isdir(self, loc: str) -> bool: ...
 
-    def isfile(self, loc: str) -> bool: ...
+    def isfile(self, loc: str) -> bool:
+        """``loc`` is an entry that is not a directory (a *file* of :meth:`listing`)."""
 
     def exists(self, loc: str) -> bool: ...
 
@@ -106,9 +110,20 @@ def _child(base: Path, name: str) -> Path:
     return _make_child(base, name)
 
 
+def _is_dir(e: os.DirEntry) -> bool:
+    """The entry is a directory after following links. A link that cannot be
+    followed (a loop, no permission) is not: it is listed as a file, and reading it
+    names the error."""
+    try:
+        return e.is_dir()
+    except OSError:
+        return False
+
+
 def _listing(path: str) -> tuple[list[str], list[str]]:
     """Non-hidden (dirs, files) directly in ``path`` (symlinks followed), each sorted;
-    ([], []) if ``path`` is not a directory."""
+    ([], []) if ``path`` is not a directory. Every entry that is not a directory is a
+    file, broken links and FIFOs included (:meth:`Tree.listing`)."""
     dirs: list[str] = []
     files: list[str] = []
     try:
@@ -121,13 +136,7 @@ def _listing(path: str) -> tuple[list[str], list[str]]:
         for e in it:
             if e.name.startswith("."):
                 continue
-            try:
-                if e.is_dir():
-                    dirs.append(e.name)
-                elif e.is_file():
-                    files.append(e.name)
-            except OSError:
-                continue  # vanished while listing
+            (dirs if _is_dir(e) else files).append(e.name)
     dirs.sort()
     files.sort()
     return dirs, files
@@ -151,13 +160,10 @@ def _walk(top: str) -> Iterator[tuple[tuple[str, ...], list[str]]]:
             for e in it:
                 if e.name.startswith("."):
                     continue
-                try:
-                    if e.is_dir():
-                        subdirs.append(e)
-                    elif e.is_file():
-                        files.append(e.name)
-                except OSError:
-                    continue
+                if _is_dir(e):
+                    subdirs.append(e)
+                else:  # broken links and FIFOs too (see _listing)
+                    files.append(e.name)
         yield rel, files
         dev = chain[-1][0]
         for e in subdirs:
@@ -175,8 +181,8 @@ def _walk(top: str) -> Iterator[tuple[tuple[str, ...], list[str]]]:
 
 
 
-def _local_entries(path: str, keep) -> list[tuple[str, str | None]]:
-    """``(name, "dir" | "file" | None)`` of the entries of ``path`` (hidden ones too,
+def _local_entries(path: str, keep) -> list[tuple[str, str]]:
+    """``(name, "dir" | "file")`` of the entries of ``path`` (hidden ones too,
     symlinks followed) whose name passes ``keep``; only those are classified."""
     try:
         it = list(os.scandir(path))
@@ -186,11 +192,7 @@ def _local_entries(path: str, keep) -> list[tuple[str, str | None]]:
     for e in it:
         if not keep(e.name):
             continue
-        try:
-            kind = "dir" if e.is_dir() else "file" if e.is_file() else None
-        except OSError:
-            kind = None
-        out.append((e.name, kind))
+        out.append((e.name, "dir" if _is_dir(e) else "file"))
     return out
 
 
@@ -202,6 +204,12 @@ def _local_ident(path: str):
     except OSError:
         return None
     return (s.st_dev, s.st_ino)
+
+
+def _local_isfile(path: str) -> bool:
+    """``path`` is an entry that is not a directory after following links (a broken
+    link or a FIFO too: :meth:`Tree.listing`'s files)."""
+    return os.path.lexists(path) and not os.path.isdir(path)
 
 
 class LocalTree:
@@ -216,7 +224,7 @@ class LocalTree:
     entries = staticmethod(_local_entries)
     ident = staticmethod(_local_ident)
     isdir = staticmethod(os.path.isdir)
-    isfile = staticmethod(os.path.isfile)
+    isfile = staticmethod(_local_isfile)
     exists = staticmethod(os.path.exists)
     basename = staticmethod(os.path.basename)
     dirname = staticmethod(os.path.dirname)

@@ -71,7 +71,11 @@ class SampleResult:
 
 def _failure(sample, exc: BaseException) -> SampleResult:
     path = os.fspath(sample.path)
-    if isinstance(exc, OSError):
+    if isinstance(exc, FileNotFoundError) and not is_url(path):
+        from gtcompile.sources import missing_reason
+
+        msg = f"{path}: {missing_reason(path)}"
+    elif isinstance(exc, OSError):
         reason = exc.strerror or str(exc)
         msg = f"{path}: cannot read ({reason})"
     else:
