@@ -228,6 +228,9 @@ def test_input_validation():
         gtcompile.window_modes(np.ones((3, 3), f32), min_pts=0)
     with pytest.raises(ValueError, match="semantics"):
         gtcompile.window_modes(np.ones((3, 3), f32), semantics="paper")
+    for dtype in (bool, np.complex64, object, "U3"):  # never cast into a number
+        with pytest.raises(ValueError, match="real numbers"):
+            gtcompile.window_modes(np.ones((3, 3), dtype))
     t = gtcompile.window_modes(np.ones((3, 3), np.float64) * 5, window="3x3")
     assert t.params.window == (3, 3)
 

@@ -110,8 +110,9 @@ def _prepared(disparity, window, eps, min_pts, max_disp, semantics, num_threads,
     d = np.asarray(disparity)
     if d.ndim != 2:
         raise ValueError(f"disparity must be 2-D (H, W), got shape {d.shape}")
-    if not np.issubdtype(d.dtype, np.number):
-        raise ValueError(f"disparity must be numeric, got dtype {d.dtype}")
+    if not (np.issubdtype(d.dtype, np.integer) or np.issubdtype(d.dtype, np.floating)):
+        raise ValueError(f"disparity must be real numbers (an integer or float dtype), got "
+                         f"dtype {d.dtype}")
     d = np.ascontiguousarray(d, dtype=np.float32)
     from gtcompile.cluster import warmup
 
