@@ -32,7 +32,7 @@ from gtcompile.params import SEMANTICS, TableParams  # noqa: F401  (re-exported)
 np = on_first_use("numpy", globals(), "np")
 
 __all__ = ["ModeTable", "TableParams", "TableTally", "RowModes", "tally_table", "FORMAT_VERSION",
-           "SEMANTICS", "concat_ranges"]
+           "SEMANTICS", "concat_ranges", "as_disparity"]
 
 #: Version of the table layout (and of the on-disk format that stores it).
 FORMAT_VERSION = "4.0"
@@ -111,6 +111,19 @@ def tally_table(table: "ModeTable") -> TableTally:
     k_ge = tuple(int(np.count_nonzero(k >= j)) for j in (2, 3, 4))
     return TableTally(row_ptr, int(k.max()) if P else 0, k_ge,
                       int(table.count.max()) if M else 0)
+
+
+def as_disparity(disparity) -> np.ndarray:
+    """``disparity`` as a 2-D array of real numbers (integer or float dtype), else
+    ``ValueError``: a bool, complex, object or string array is never cast into one
+    (a complex map would silently lose its imaginary part)."""
+    d = np.asarray(disparity)
+    if d.ndim != 2:
+        raise ValueError(f"disparity must be 2-D (H, W), got shape {d.shape}")
+    if not (np.issubdtype(d.dtype, np.integer) or np.issubdtype(d.dtype, np.floating)):
+        raise ValueError(f"disparity must be real numbers (an integer or float dtype), got "
+                         f"dtype {d.dtype}")
+    return d
 
 
 def concat_ranges(starts: np.ndarray, ends: np.ndarray) -> np.ndarray:

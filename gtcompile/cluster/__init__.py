@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from gtcompile.lazy import on_first_use
 from gtcompile.params import TableParams, parse_window
-from gtcompile.table import ModeTable, RowModes, TableTally, tally_table
+from gtcompile.table import ModeTable, RowModes, TableTally, as_disparity, tally_table
 
 np = on_first_use("numpy", globals(), "np")
 
@@ -107,13 +107,7 @@ def _prepared(disparity, window, eps, min_pts, max_disp, semantics, num_threads,
     m, n = parse_window(window)
     params = TableParams(window=(m, n), eps=eps, min_pts=min_pts, max_disp=max_disp,
                          semantics=semantics)
-    d = np.asarray(disparity)
-    if d.ndim != 2:
-        raise ValueError(f"disparity must be 2-D (H, W), got shape {d.shape}")
-    if not (np.issubdtype(d.dtype, np.integer) or np.issubdtype(d.dtype, np.floating)):
-        raise ValueError(f"disparity must be real numbers (an integer or float dtype), got "
-                         f"dtype {d.dtype}")
-    d = np.ascontiguousarray(d, dtype=np.float32)
+    d = np.ascontiguousarray(as_disparity(disparity), dtype=np.float32)
     from gtcompile.cluster import warmup
 
     # an empty kernel cache: the kernels compile in two processes at once (a set
