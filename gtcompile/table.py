@@ -171,7 +171,8 @@ class ModeTable:
         if not isinstance(params, TableParams):
             params = TableParams.from_dict(params)
         self.params = params
-        self.disparity = None if disparity is None else np.asarray(disparity, dtype=np.float32)
+        self.disparity = (None if disparity is None
+                          else as_disparity(disparity).astype(np.float32, copy=False))
         if check:
             self.check()
 
@@ -372,7 +373,7 @@ class ModeTable:
         """
         mu = self.mu
         if disparity is not None:
-            d = np.asarray(disparity, dtype=np.float32)
+            d = as_disparity(disparity).astype(np.float32, copy=False)
             if d.shape != self.shape:
                 raise ValueError(f"disparity must have shape {self.shape}, got {d.shape}")
         if disparity is not None and self.num_kept:

@@ -396,6 +396,8 @@ def test_motorcycle_roundtrip(spath, motorcycle):
             s.read("Motorcycle/disp0.pfm", crop=(y, y + 1, 0, W), disparity=other)
         with pytest.raises(ValueError, match="whole map of shape"):
             s.read("Motorcycle/disp0.pfm", crop=(0, 5, 0, 5), disparity=motorcycle[:5, :5])
+        with pytest.raises(ValueError, match="real numbers"):  # not cast, imaginary part lost
+            s.read("Motorcycle/disp0.pfm", disparity=motorcycle.astype(np.complex64))
         info = s.info()
     assert info["bytes_on_disk"] < t.valid.size * 1.0  # compressed well under 1 B/px
 

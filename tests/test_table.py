@@ -150,3 +150,8 @@ def test_with_disparity_fills_only_missing_mode1_means():
     assert got.modes(0, 1)[0].tolist() == [1.5, 9.0] and got.modes(1, 1)[0].tolist() == [5.5]
     with pytest.raises(ValueError, match="disparity must have shape"):
         t.with_disparity(d[:2])
+    for bad in (d.astype(np.complex64), d > 1):  # never cast into a ground truth
+        with pytest.raises(ValueError, match="real numbers"):
+            t.with_disparity(bad)
+        with pytest.raises(ValueError, match="real numbers"):
+            ModeTable(t.valid, t.index, t.offsets, t.mu, t.count, t.params, bad)

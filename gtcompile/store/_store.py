@@ -40,7 +40,7 @@ from gtcompile.store._safe import part_name
 from gtcompile.store._zarr import ZarrBackend
 from gtcompile.locations import STORE_BACKENDS, is_url, names_hdf5, store_format
 from gtcompile.params import params_text
-from gtcompile.table import FORMAT_VERSION, ModeTable, TableParams
+from gtcompile.table import FORMAT_VERSION, ModeTable, TableParams, as_disparity
 
 np = on_first_use("numpy", globals(), "np")
 
@@ -568,7 +568,7 @@ class Store:
         fills them later).
         """
         if disparity is not None:
-            disparity = np.asarray(disparity)
+            disparity = as_disparity(disparity)
 
         def fn(meta, slot, reader):
             sm = meta.samples[slot]
