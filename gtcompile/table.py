@@ -372,18 +372,19 @@ class ModeTable:
         truth, since the store does not repeat it -- are set to ``disparity`` there.
         """
         mu = self.mu
+        d = None
         if disparity is not None:
             d = as_disparity(disparity).astype(np.float32, copy=False)
             if d.shape != self.shape:
                 raise ValueError(f"disparity must have shape {self.shape}, got {d.shape}")
-        if disparity is not None and self.num_kept:
+        if d is not None and self.num_kept:
             first = self.offsets[:-1]
             missing = np.isnan(mu[first])
             if missing.any():
                 mu = mu.copy()
                 mu[first[missing]] = d.reshape(-1)[self.index[missing]]
         return ModeTable(self.valid, self.index, self.offsets, mu, self.count,
-                         self.params, disparity, check=False)
+                         self.params, d, check=False)  # d: checked and cast once
 
     # -------------------------------------------------------------- builders
     @classmethod
