@@ -480,6 +480,29 @@ def test_list_layout_errors(tmp_path, sceneflow):
         discover(root, "list", list_file=lf)
     lf.write_text(f"{root / k[0]}\n")  # absolute paths under ROOT are fine
     assert [s.key for s in discover(root, "list", list_file=lf)] == [k[0]]
+    # the images a list names are held to the disparity's rules: under ROOT, and there
+    m = sceneflow.meta[k[0]]
+    li, ri = (Path(m[f"{s}_image"]).relative_to(root).as_posix() for s in ("left", "right"))
+    outside = tmp_path / "elsewhere.png"
+    outside.write_bytes(Path(m["left_image"]).read_bytes())
+    for line, want in [
+            (f"../elsewhere.png {ri} {k[0]}", f"{lf}:1: left image path '../elsewhere.png' "
+                                               f"is not inside the dataset root {root}"),
+            (f"{li} {outside} {k[0]}", f"{lf}:1: right image path '{outside}' is not "
+                                        f"inside the dataset root {root}"),
+            (f"{li} {li[:-4]}_gone.png {k[0]}", f"{lf}:1: listed right image "
+                                                 f"{root / li[:-4]}_gone.png does not exist")]:
+        lf.write_text(line + "\n")
+        with pytest.raises(DatasetLayoutError, match=E(want)):
+            discover(root, "list", list_file=lf, column=2, image_columns=(0, 1))
+    lf.write_text(f"{root / li} ./{ri} {k[0]}\n- - {k[1]}\n")  # absolute, normalised; none
+    got = discover(root, "list", list_file=lf, column=2, image_columns=(0, 1))
+    assert (got[0].left_image, got[0].right_image) == (m["left_image"], m["right_image"])
+    assert (got[1].left_image, got[1].right_image) == (None, None)
+    lf.write_text(f"{li} - {k[0]}\n")
+    with pytest.raises(DatasetLayoutError, match=E(f"{lf}:1: one image column is '-' (no "
+                                                   f"image) and the other is not")):
+        discover(root, "list", list_file=lf, column=2, image_columns=(0, 1))
     lf.write_text("# only a comment\n\n")
     with pytest.raises(DatasetLayoutError, match="lists no files"):
         discover(root, "list", list_file=lf)

@@ -158,6 +158,16 @@ def test_list_layout_with_a_list_file_local_or_at_a_url(mem, tmp_path):
     mem.pipe(_native(f"{url}/out.txt"), b"memory://elsewhere/a.png\n")
     with pytest.raises(DatasetLayoutError, match=r"out.txt:1: path .* is not inside"):
         discover(url, "list", list_file=f"{url}/out.txt")
+    # and so is an image URL outside ROOT, or one that does not exist
+    first = lst.read_text().split("\n")[1].split()  # after the comment line
+    for i, bad, why in [(0, "memory://elsewhere/a.png", "left image path .* is not inside"),
+                        (1, f"{url}/{tree.keys()[0]}.gone.png",
+                         "listed right image .* does not exist")]:
+        fields = list(first)
+        fields[i] = bad
+        mem.pipe(_native(f"{url}/img.txt"), " ".join(fields).encode() + b"\n")
+        with pytest.raises(DatasetLayoutError, match=f"img.txt:1: {why}"):
+            discover(url, "list", list_file=f"{url}/img.txt", column=-1, image_columns=(0, 1))
     with pytest.raises(DatasetLayoutError, match=r"list file memory://.*/nope.txt does not "
                                                  r"exist"):
         discover(url, "list", list_file=f"{url}/nope.txt")

@@ -12,6 +12,10 @@ from gtcompile.locations import is_url
 from gtcompile.sources import read_text_url
 
 
+#: What an image column holds on a line whose sample has no images.
+NO_IMAGE = "-"
+
+
 def _key_of(tree, root: str, raw: str) -> str | None:
     """Normalised POSIX key of a path given relative to (or absolute under) ROOT, or
     (a root at a URL) a URL under ROOT; None if it leaves ROOT."""
@@ -35,6 +39,20 @@ def _key_of(tree, root: str, raw: str) -> str | None:
         return None
     return p
 
+
+
+def _listed_image(tree, root: str, lf: str, lineno: int, side: str, raw: str):
+    """The path of an image named on line ``lineno`` of list file ``lf``: under ROOT
+    (by the disparity's rule) and an existing file, else a DatasetLayoutError naming
+    the line. A list that names its images means them: none is silently dropped."""
+    key = _key_of(tree, root, raw)
+    if key is None:
+        raise DatasetLayoutError(f"{lf}:{lineno}: {side} image path {raw!r} is not inside "
+                                 f"the dataset root {root}")
+    path = tree.join(root, key)
+    if not tree.isfile(path):
+        raise DatasetLayoutError(f"{lf}:{lineno}: listed {side} image {path} does not exist")
+    return tree.path(tree.abspath(path))
 
 
 def _list_location(lf) -> str:
@@ -63,8 +81,10 @@ class ListLayout(Layout):
 
     ``column`` (0-based; negative counts from the end, ``-1`` = last) selects the
     disparity path; ``image_columns=(l, r)`` optionally names the columns of the
-    left and right images. Every listed disparity file must exist (the error names
-    the list file, the line and the path); a key listed twice is an error. Paths
+    left and right images. Every listed disparity file, and every listed image, must
+    exist and lie under ROOT (the error names the list file, the line and the path);
+    ``-`` in both image columns says that a line's sample has no images. A key listed
+    twice is an error. Paths
     with spaces are not supported. Keys are the listed paths normalised (``a/./b``
     -> ``a/b``); subset = first path component of the key; view ``"left"``; split
     None; ``sparse`` as given (default False). No value convention is applied by
@@ -114,10 +134,14 @@ class ListLayout(Layout):
                                          f"not exist")
             left = right = None
             if opts.image_columns:
-                li, ri = (fields[c] if tree.remote and "://" in fields[c]
-                          else tree.join(root, fields[c]) for c in opts.image_columns)
-                if tree.isfile(li) and tree.isfile(ri):
-                    left, right = tree.path(tree.abspath(li)), tree.path(tree.abspath(ri))
+                shown = [fields[c] for c in opts.image_columns]
+                if shown.count(NO_IMAGE) == 1:
+                    raise DatasetLayoutError(f"{lf}:{lineno}: one image column is "
+                                             f"{NO_IMAGE!r} (no image) and the other is not: "
+                                             f"{s!r}")
+                if NO_IMAGE not in shown:
+                    left, right = (_listed_image(tree, root, lf, lineno, side, raw)
+                                   for side, raw in zip(("left", "right"), shown))
             out.append(self._sample(tree, root, root_path, key, "left", _subset_of(key), None,
                                     None, left, right, opts.sparse))
         if not out:
