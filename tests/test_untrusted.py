@@ -508,6 +508,31 @@ def test_6_provenance_source_outside_the_root_is_not_read(good, tmp_path):
     assert "not a path under the root" in r.output, r.output
 
 
+def test_6_provenance_source_outside_the_root_is_not_looked_for_by_a_build(tmp_path):
+    """A stored sample whose source is not in the tree any more is "missing" (pruned
+    by --prune), not "other": the planner never stats a source the store names
+    outside ROOT, even where such a file exists."""
+    from gtcompile.pipeline.plan import plan_build
+
+    tree = make_sceneflow(tmp_path / "sf", n=3, size=(24, 48), with_images=False)
+    store = build(tree, tmp_path / "s.zarr")
+    gone = keys_of(store)[0]
+    outside = Path(tree.root).parent / "outside.pfm"  # exists, beside the root
+    gio.write_pfm(outside, np.ones((24, 48), np.float32))
+    name = H.first_part(store)
+
+    def edit(doc):
+        s = doc["attributes"]["gtcompile_part"]["samples"]
+        s["provenance"][s["key"].index(gone)]["source"] = "../outside.pfm"
+    H.edit_part_json(store, name, edit)
+    os.remove(Path(tree.root) / gone)
+    plan = plan_build(tree.root, store, dataset="sceneflow")
+    assert plan.missing == [gone] and plan.other == 0
+    r = run("build", tree.root, "-o", store, "--dataset", "sceneflow", "--prune", "--quiet")
+    assert r.exit_code == 0, r.output
+    assert gone not in keys_of(store) and outside.exists()
+
+
 # ---------------------------------------------------- 7. stale HDF5 sidecar
 def test_7_sidecar_newer_than_the_h5_says_what_to_do(good, tmp_path):
     store = H.copy_store(good["hdf5"][1], tmp_path / "s.h5")

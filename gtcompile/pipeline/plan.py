@@ -12,6 +12,7 @@ from gtcompile.errors import BuildError, DatasetLayoutError
 from gtcompile.locations import store_format
 from gtcompile.pipeline.paths import _relpath_under, dataset_root, store_location
 from gtcompile.pipeline.summary import _params_text
+from gtcompile.store import validate_key
 from gtcompile.params import TableParams
 
 __all__ = ["plan_build", "BuildPlan"]
@@ -181,9 +182,21 @@ def plan_build(root, store, *, dataset: str | None = None, params: TableParams |
         if k in seen:
             continue
         src = (p or {}).get("source")
-        if src is None or not tree.exists(tree.join(root, src)):
-            plan.missing.append(k)
+        if not _under_root(src) or not tree.exists(tree.join(root, src)):
+            plan.missing.append(k)  # a source named outside ROOT is not looked for
         else:
             plan.other += 1
     plan.missing.sort()
     return plan
+
+
+def _under_root(source) -> bool:
+    """Whether a store's provenance field ``source`` names a path under the dataset
+    root (a relative POSIX path without ``.``/``..`` components, what builds record),
+    so that the planner may look for it there. The store may come from someone else:
+    a source like ``../../x`` is never stat'ed."""
+    try:
+        validate_key(source)
+    except ValueError:
+        return False
+    return True
