@@ -672,9 +672,13 @@ def stats(store, as_json):
               help="Weight of the centre's mode in the plotted mixture.")
 @click.option("--b", "scale", type=click.FloatRange(min=0.0, min_open=True), default=0.8,
               show_default=True, help="Laplacian scale b of the plotted mixture.")
+@click.option("--sources", type=LocationType(exists=True, file_okay=False),
+              help="Dataset root the store was built from: the plotted pixels' mode 1 "
+                   "is their ground truth, read from the sample's source there (the store "
+                   "does not keep it; without --sources it is not plotted).")
 @_json_option
 @_domain_errors
-def show(store, key, output, first, pixels, alpha, scale, as_json):
+def show(store, key, output, first, pixels, alpha, scale, sources, as_json):
     """Draw the mode-count map of sample KEY of STORE (and chosen pixels' targets).
 
     Colours: invalid black, K=1 dark grey, K=2 / K=3 / K>=4 distinct colours, with a
@@ -685,12 +689,19 @@ def show(store, key, output, first, pixels, alpha, scale, as_json):
 
     if first == (key is not None):
         raise click.UsageError("give either KEY or --first")
-    data = render_show(store, key, output, pixels=pixels, alpha=alpha, b=scale)
+    data = render_show(store, key, output, pixels=pixels, alpha=alpha, b=scale,
+                       sources=sources)
     if as_json:
         _echo_json(data)
     else:
         click.echo(f"wrote {output} ({data['key']}: {data['shape'][0]}x{data['shape'][1]}, "
                    f"{100 * data['multimodal_share']:.1f}% of valid pixels multi-modal)")
+        if pixels and sources is None:
+            built = data["recorded_root"]
+            click.echo("note: the pixels' mode 1 is their ground truth, which the store does "
+                       "not keep; --sources ROOT plots it"
+                       + (f" (the store says it was built from {built})" if built else ""),
+                       err=True)
 
 
 # ----------------------------------------------------------------------- sample

@@ -7,6 +7,7 @@ import os
 import subprocess
 import sys
 import textwrap
+from pathlib import Path
 
 import click
 import numpy as np
@@ -15,6 +16,7 @@ from click.testing import CliRunner
 from PIL import Image
 
 import gtcompile
+from gtcompile.io import write_pfm
 from gtcompile.report import COLOURS, mixture, recluster_keys
 from gtcompile.store import open_store
 from gtcompile.table import TableParams, mode_weights
@@ -278,8 +280,8 @@ def test_show_picture_and_mixture(built, tmp_path):
     y, x = divmod(int(kept), tb.shape[1])
     out = tmp_path / "m.png"
     d = json.loads(run("show", store, "--first", "-o", out, "--pixel", f"{y},{x}",
-                       "--pixel", "0,0", "--json").stdout)
-    assert d["key"] == key
+                       "--pixel", "0,0", "--sources", sf.root, "--json").stdout)
+    assert d["key"] == key and d["ground_truth"] == str(Path(sf.root) / key)
     img = np.asarray(Image.open(out).convert("RGB"))
     H, W = tb.shape
     assert img.shape[0] > H and img.shape[1] >= W
@@ -293,6 +295,25 @@ def test_show_picture_and_mixture(built, tmp_path):
     assert pix["argmax"] == int(np.argmax(p))
     # the plain pixel's target is plotted from the source's own disparity
     assert d["pixels"][1]["mu"] == pytest.approx([float(sf.arrays[key][0, 0])])
+    # without --sources nothing outside the store is read: mode 1 is not plotted, and
+    # the note names the root the store recorded (for the user to pass, or not)
+    r = run("show", store, "--first", "-o", out, "--pixel", f"{y},{x}", "--pixel", "0,0")
+    assert f"--sources ROOT plots it (the store says it was built from {sf.root})" in r.stderr
+    d = json.loads(run("show", store, "--first", "-o", out, "--pixel", f"{y},{x}",
+                       "--pixel", "0,0", "--json").stdout)
+    assert d["ground_truth"] is None and d["recorded_root"] == str(sf.root)
+    assert d["pixels"][0]["mu"][0] is None and d["pixels"][1]["mu"] == [None]  # JSON null
+    assert d["pixels"][0]["mu"][1:] == pytest.approx(mu[1:].tolist())
+    # a source that changed shape since the build is a one-line error naming it
+    src = Path(sf.root) / key
+    write_pfm(src, np.ones((8, 8), np.float32))
+    r = run("show", store, "--first", "-o", out, "--pixel", "0,0", "--sources", sf.root,
+            ok=False)
+    assert r.exit_code == 1 and f"{src}: the source is 8x8, the stored table 24x48" in r.output
+    src.unlink()
+    r = run("show", store, "--first", "-o", out, "--pixel", "0,0", "--sources", sf.root,
+            ok=False)
+    assert r.exit_code == 1 and str(src) in r.output and "Traceback" not in r.output
 
     r = run("show", store, "nope/x.pfm", "-o", out, ok=False)
     assert r.exit_code == 1 and "no sample" in r.output

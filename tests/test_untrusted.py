@@ -533,6 +533,39 @@ def test_6_provenance_source_outside_the_root_is_not_looked_for_by_a_build(tmp_p
     assert gone not in keys_of(store) and outside.exists()
 
 
+def test_6_show_reads_no_source_the_store_names(good, tmp_path):
+    """``gtcompile show --pixel`` plots mode 1 from the ground truth only under a root
+    the user names (--sources): never under the root the store's provenance records,
+    and never a source the provenance names outside that root."""
+    tree, src = good["zarr"]
+    store = H.copy_store(src, tmp_path / "s.zarr")
+    name = H.first_part(store)
+    planted = tmp_path / "planted"  # where the edited store says it was built
+    key = keys_of(store)[0]
+    (planted / key).parent.mkdir(parents=True)
+    gio.write_pfm(planted / key, np.full((24, 48), 77.0, np.float32))
+    outside = Path(tree.root).parent / "outside.pfm"
+    gio.write_pfm(outside, np.full((24, 48), 55.0, np.float32))
+
+    def root_is_planted(doc):
+        for p in doc["attributes"]["gtcompile_part"]["samples"]["provenance"]:
+            p["root"] = str(planted)
+    H.edit_part_json(store, name, root_is_planted)
+    r = run("show", store, key, "-o", tmp_path / "m.png", "--pixel", "0,0", "--json")
+    assert r.exit_code == 0, r.output
+    d = json.loads(r.stdout)
+    assert d["ground_truth"] is None and d["pixels"][0]["mu"] == [None]  # 77 never read
+    assert d["recorded_root"] == str(planted)  # reported, for the user to judge
+
+    def source_is_outside(doc):
+        s = doc["attributes"]["gtcompile_part"]["samples"]
+        s["provenance"][s["key"].index(key)]["source"] = "../outside.pfm"
+    H.edit_part_json(store, name, source_is_outside)
+    r = run("show", store, key, "-o", tmp_path / "m.png", "--pixel", "0,0", "--sources",
+            tree.root)
+    assert_one_line_error(r, "not a path under the root")
+
+
 # ---------------------------------------------------- 7. stale HDF5 sidecar
 def test_7_sidecar_newer_than_the_h5_says_what_to_do(good, tmp_path):
     store = H.copy_store(good["hdf5"][1], tmp_path / "s.h5")

@@ -15,7 +15,7 @@ __all__ = ["render_show"]
 
 
 def render_show(path, key: str | None, output, *, pixels: Iterable[tuple[int, int]] = (),
-                alpha: float = 0.8, b: float = 0.8) -> dict[str, Any]:
+                alpha: float = 0.8, b: float = 0.8, sources=None) -> dict[str, Any]:
     """Write a PNG of a sample's mode-count map (and target plots of chosen pixels).
 
     Parameters
@@ -30,12 +30,21 @@ def render_show(path, key: str | None, output, *, pixels: Iterable[tuple[int, in
         Pixels whose target mixture is plotted below the map.
     alpha, b : float
         Weight of mode 1 and Laplacian scale of the plotted mixtures.
+    sources : path or URL, optional
+        The dataset root the store was built from. The plotted pixels' mode 1 (a
+        plain pixel's only mode) is the ground truth, which the store does not keep:
+        with ``sources`` it is read from the sample's source under this root (a
+        missing or changed source is an error); without it nothing outside the store
+        is read and those means are not plotted (``ground_truth`` None). The root the
+        store recorded is never used on its own: a store may come from someone else.
 
     Returns
     -------
     dict
-        ``key``, ``shape``, ``counts`` (pixels per colour), ``multimodal_share`` and,
-        per chosen pixel, its modes, weights and the mixture's argmax.
+        ``key``, ``shape``, ``counts`` (pixels per colour), ``multimodal_share``,
+        ``ground_truth`` (the source read, or None), ``recorded_root`` (the root the
+        store names, or None) and, per chosen pixel, its modes, weights and the
+        mixture's argmax.
     """
     from PIL import Image, ImageDraw, ImageFont
 
@@ -78,14 +87,17 @@ def render_show(path, key: str | None, output, *, pixels: Iterable[tuple[int, in
         draw.text((x0 + 16, H + 6), text, fill=(0, 0, 0), font=font)
         x0 += 20 + int(draw.textlength(text, font=font)) + 10
     num_disp = int(params.max_disp) if params.max_disp is not None else 192
-    disp = _source_disparity(prov, table.shape) if pixels else None
-    if disp is not None:
-        table = table.with_disparity(disp)
+    read = None
+    if pixels and sources is not None:
+        table = table.with_disparity(_source_disparity(prov, table.shape, sources))
+        read = _source_path(prov, sources)
     plotted = []
     for j, (y, x) in enumerate(pixels):
         mu, cnt = table.modes(y, x)
         top = H + legend_h + j * plot_h
-        entry: dict[str, Any] = {"pixel": [y, x], "mu": [float(v) for v in mu],
+        # a mean not known (mode 1 without the ground truth) is None: JSON null, not NaN
+        entry: dict[str, Any] = {"pixel": [y, x],
+                                 "mu": [float(v) if np.isfinite(v) else None for v in mu],
                                  "count": [int(c) for c in cnt]}
         if mu.size == 0:
             draw.text((8, top + 8), f"pixel ({y}, {x}): invalid ground truth (no target)",
@@ -102,7 +114,7 @@ def render_show(path, key: str | None, output, *, pixels: Iterable[tuple[int, in
             what = "uni-modal at its ground truth" if cnt[0] == 0 else \
                 f"K={mu.size}, mode 1 at its ground truth"
             draw.text((8, top + 8), f"pixel ({y}, {x}): {what} (the store does not keep "
-                      f"the ground truth and the source is not available to plot it)",
+                      f"the ground truth: --sources ROOT plots it)",
                       fill=(0, 0, 0), font=font)
             plotted.append(entry)
             continue
@@ -120,7 +132,15 @@ def render_show(path, key: str | None, output, *, pixels: Iterable[tuple[int, in
     return {"key": key, "output": out, "shape": [H, W],
             "counts": {lab: int(c) for lab, c in zip(_LABELS, counts)},
             "multimodal_share": float(counts[2:].sum() / valid) if valid else 0.0,
+            "ground_truth": read,
+            "recorded_root": (prov or {}).get("root") if isinstance(prov, dict) else None,
             "pixels": plotted}
+
+
+def _source_path(prov: dict, root) -> str:
+    from gtcompile.inspect._common import _sample_from_provenance
+
+    return os.fspath(_sample_from_provenance(prov.get("key", ""), prov, root).path)
 
 
 def _plot(draw, font, p, mu, w, box, title) -> None:

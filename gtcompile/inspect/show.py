@@ -43,18 +43,25 @@ def colour_map(nm: np.ndarray) -> np.ndarray:
     return lut[np.minimum(np.asarray(nm), 4)]
 
 
-def _source_disparity(prov: dict | None, shape) -> np.ndarray | None:
-    """The sample's ground truth, if its recorded source is still on disk."""
-    if not prov or not prov.get("root") or not prov.get("source"):
-        return None
-    try:
-        d = _load_for(prov)
-    except (GtcompileError, OSError, ValueError, TypeError):
-        return None
-    return d if d.shape == tuple(shape) else None
-
-
-def _load_for(prov: dict) -> np.ndarray:
+def _source_disparity(prov: dict | None, shape, root) -> np.ndarray:
+    """The sample's ground truth, read from its recorded ``source`` under ``root``, the
+    dataset root the caller names (never the root the store recorded: the store may
+    come from someone else). A one-line :class:`GtcompileError` when it cannot be read
+    or no longer has the table's shape."""
     from gtcompile.datasets import load_disparity
-    sample = _sample_from_provenance(prov.get("key", ""), prov, prov["root"])
-    return load_disparity(sample)
+
+    key = (prov or {}).get("key", "")
+    if not prov:
+        raise GtcompileError(f"sample {key!r} has no provenance: its source under {root} "
+                             f"is unknown")
+    sample = _sample_from_provenance(key, prov, root)
+    try:
+        d = load_disparity(sample)
+    except OSError as e:
+        raise GtcompileError(f"{sample.path}: cannot read the sample's source "
+                             f"({e.strerror or e})") from None
+    if d.shape != tuple(shape):
+        raise GtcompileError(f"{sample.path}: the source is {d.shape[0]}x{d.shape[1]}, the "
+                             f"stored table {shape[0]}x{shape[1]}: it changed since the "
+                             f"build (or --sources names another dataset)")
+    return d
