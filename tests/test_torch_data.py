@@ -560,3 +560,66 @@ def test_read_image_errors(tmp_path):
     (tmp_path / "bad.png").write_bytes(b"not a png")
     with pytest.raises(OSError, match="bad.png cannot be read"):
         read_image(tmp_path / "bad.png")
+
+
+def _png_declaring(path, h, w, colour_type=2):
+    """A PNG whose header declares ``h x w`` pixels (8-bit RGB) over a few bytes of
+    image data: what a header check refuses before anything is decoded."""
+    import struct
+    import zlib
+
+    def chunk(ctype, data):
+        return (struct.pack(">I", len(data)) + ctype + data
+                + struct.pack(">I", zlib.crc32(ctype + data)))
+    ihdr = struct.pack(">IIBBBBB", w, h, 8, colour_type, 0, 0, 0)
+    path.write_bytes(b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr)
+                     + chunk(b"IDAT", zlib.compress(b"\0" * 64)) + chunk(b"IEND", b""))
+    return path
+
+
+def test_read_image_refuses_before_decoding(tmp_path):
+    """A dataset tree is untrusted input: a FIFO where an image belongs is refused
+    (a DataLoader worker would block on it for good), and an image's size is checked
+    from its header, against the pixel cap and the ground truth's shape, before
+    Pillow decodes (allocates) anything."""
+    import threading
+
+    from gtcompile.io import MAX_PIXELS
+
+    fifo = tmp_path / "fifo.png"
+    os.mkfifo(fifo)
+    got = []
+
+    def read():
+        try:
+            read_image(fifo)
+        except OSError as e:
+            got.append(str(e))
+    t = threading.Thread(target=read, daemon=True)
+    t.start()
+    t.join(30)
+    assert not t.is_alive(), "read_image blocked on a FIFO"
+    assert got and got[0].startswith(f"image {fifo} cannot be read: is a FIFO")
+
+    side = int(MAX_PIXELS ** 0.5) + 1  # just over the cap, under Pillow's bomb limits
+    with pytest.raises(OSError, match=f"declares {side}x{side} pixels, more than the "
+                                      f"{MAX_PIXELS}"):
+        read_image(_png_declaring(tmp_path / "big.png", side, side))
+    with pytest.raises(OSError, match="huge.png cannot be read: .*decompression bomb"):
+        read_image(_png_declaring(tmp_path / "huge.png", 30000, 30000))  # Pillow's own
+    with pytest.raises(ValueError, match="image .*wide.png is 500x600 pixels, expected 24x48"):
+        read_image(_png_declaring(tmp_path / "wide.png", 500, 600), (24, 48))
+    img = np.arange(24 * 48 * 3, dtype=np.uint8).reshape(24, 48, 3)
+    from PIL import Image
+    Image.fromarray(img).save(tmp_path / "ok.png")
+    assert np.array_equal(read_image(tmp_path / "ok.png", (24, 48)), img)
+
+
+def test_dataset_refuses_an_image_of_the_wrong_size_before_decoding_it(tmp_path):
+    tree = make_sceneflow(tmp_path / "sf", n=1, size=(24, 48))
+    ds = StereoModesDataset(tree.root, None, "sceneflow")
+    key = ds.samples[0].key
+    _png_declaring(Path(tree.meta[key]["right_image"]), 2400, 4800)
+    with pytest.raises(ValueError, match=f"{key}: ground truth is 24x48 but image "
+                                         f".* is 2400x4800 pixels, expected 24x48"):
+        ds[0]

@@ -62,12 +62,20 @@ _SPARSE_WINDOW = (3, 9)
 # --------------------------------------------------------------------------- helpers
 
 
-def read_image(path) -> np.ndarray:
+def read_image(path, shape: tuple[int, int] | None = None) -> np.ndarray:
     """Read an image file as RGB.
+
+    Only a regular file is opened (judged after following links; a FIFO or a device
+    in a dataset tree would block or never end), and its size is checked from the
+    header before anything is decoded: against gtcompile's pixel cap
+    (:data:`gtcompile.io.MAX_PIXELS`, the disparity readers' own) and, if given,
+    ``shape``. A small file that declares a huge image is refused, not decoded.
 
     Parameters
     ----------
     path : str or os.PathLike
+    shape : (H, W), optional
+        The size the image must have (its ground truth's).
 
     Returns
     -------
@@ -79,19 +87,43 @@ def read_image(path) -> np.ndarray:
     FileNotFoundError
         The file does not exist.
     OSError
-        Pillow cannot decode it (the message names the file).
+        It is not a regular file, declares more pixels than the cap, or Pillow cannot
+        decode it (the message names the file).
+    ValueError
+        It is not ``shape`` pixels (``"image <path> is HxW pixels, expected HxW"``).
     """
     from PIL import Image
 
+    from gtcompile.errors import DisparityReadError
+    from gtcompile.io import max_pixels
+    from gtcompile.sources import open_regular
+
+    name = os.fspath(path)
     try:
-        with Image.open(path) as img:
+        fd = open_regular(name)
+    except DisparityReadError as e:
+        if not os.path.lexists(name):
+            raise FileNotFoundError(f"image {name} does not exist") from None
+        raise OSError(f"image {name} cannot be read: {e.reason}") from None
+    try:
+        with os.fdopen(fd, "rb") as f, Image.open(f) as img:
+            w, h = img.size  # from the header: nothing is decoded yet
+            if w * h > max_pixels():
+                raise OSError(f"image {name} cannot be read: it declares {h}x{w} pixels, "
+                              f"more than the {max_pixels()} (gtcompile.io.MAX_PIXELS) "
+                              f"that gtcompile decodes")
+            if shape is not None and (h, w) != tuple(shape):
+                raise ValueError(f"image {name} is {h}x{w} pixels, expected "
+                                 f"{shape[0]}x{shape[1]}")
             if img.mode != "RGB":
                 img = img.convert("RGB")
             arr = np.asarray(img)
-    except FileNotFoundError:
-        raise FileNotFoundError(f"image {os.fspath(path)} does not exist") from None
-    except OSError as e:
-        raise OSError(f"image {os.fspath(path)} cannot be read: {e}") from None
+    except (ValueError, OSError) as e:
+        if str(e).startswith(f"image {name} "):
+            raise
+        raise OSError(f"image {name} cannot be read: {e}") from None
+    except Image.DecompressionBombError as e:
+        raise OSError(f"image {name} cannot be read: {e}") from None
     return arr
 
 
@@ -642,12 +674,12 @@ class StereoModesDataset(torch.utils.data.Dataset):
         gs = self._other_sample(s) if flip else s  # the ground truth used
         mirrored = gs.view == "right"
         lp, rp = self._images[index]
-        left, right = read_image(lp), read_image(rp)
         gt = load_disparity(gs)
-        if left.shape[:2] != gt.shape or right.shape[:2] != gt.shape:
-            raise ValueError(f"{gs.key}: ground truth is {gt.shape[0]}x{gt.shape[1]} but the "
-                             f"images {lp} and {rp} are {left.shape[0]}x{left.shape[1]} and "
-                             f"{right.shape[0]}x{right.shape[1]}")
+        try:  # each image's size is checked from its header, before it is decoded
+            left, right = read_image(lp, gt.shape), read_image(rp, gt.shape)
+        except ValueError as e:
+            raise ValueError(f"{gs.key}: ground truth is {gt.shape[0]}x{gt.shape[1]} but "
+                             f"{e}") from None
         if mirrored:
             left, right = right[:, ::-1], left[:, ::-1]
             gt = gt[:, ::-1]
