@@ -245,13 +245,14 @@ def test_ctrl_c_during_export_exits_130_and_a_rerun_resumes(big, tmp_path):
     out = tmp_path / "out"
 
     def some_done():
-        # completed samples only (not the staging folder), and a folder the export
-        # renames while the walk is inside it just means "look again"
-        try:
-            return sum(".gtcompile-tmp" not in p.parts
-                       for p in out.glob("**/count/zarr.json")) >= 3
-        except FileNotFoundError:
-            return False
+        # completed samples only (not the staging folder). os.walk skips a folder the
+        # export renames while the walk is inside it; a glob raised there, and once the
+        # tree grew, nearly every look raised, so the signal came after the last sample
+        done = 0
+        for top, dirs, files in os.walk(out):
+            dirs[:] = [d for d in dirs if d != ".gtcompile-tmp"]
+            done += os.path.basename(top) == "count" and "zarr.json" in files
+        return done >= 3
 
     proc = subprocess.Popen([EXE, "export", str(store), str(out), "--sources", str(big.root),
                              "--json"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
@@ -265,7 +266,7 @@ def test_ctrl_c_during_export_exits_130_and_a_rerun_resumes(big, tmp_path):
     assert proc.returncode == 130, err
     d = one_object(stdout)
     assert d["kind"] == "interrupted" and d["total"] == len(big.keys(view="left"))
-    assert 3 <= d["saved"] < d["total"] and f"{d['saved']} of {d['total']}" in err
+        assert 3 <= d["saved"] < d["total"] and f"{d['saved']} of {d['total']}" in err
     r = subprocess.run([EXE, "export", str(store), str(out), "--sources", str(big.root),
                         "--json"], capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr
