@@ -266,7 +266,7 @@ def test_ctrl_c_during_export_exits_130_and_a_rerun_resumes(big, tmp_path):
     assert proc.returncode == 130, err
     d = one_object(stdout)
     assert d["kind"] == "interrupted" and d["total"] == len(big.keys(view="left"))
-        assert 3 <= d["saved"] < d["total"] and f"{d['saved']} of {d['total']}" in err
+    assert 3 <= d["saved"] < d["total"] and f"{d['saved']} of {d['total']}" in err
     r = subprocess.run([EXE, "export", str(store), str(out), "--sources", str(big.root),
                         "--json"], capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr
