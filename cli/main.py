@@ -19,6 +19,8 @@ import sys
 
 import click
 
+from gtcompile_cli.interrupts import interrupt_guard
+
 __all__ = ["main", "WindowType", "PixelType", "MaxDispType", "ViewsType", "StoreType",
            "LocationType"]
 
@@ -531,8 +533,10 @@ def build(root, store, dataset, window, eps, min_pts, max_disp, semantics, split
         from gtcompile.pipeline.memory import tune_malloc
 
         tune_malloc()
-    summary = run_build(root, store, executor=executor, scheduler=scheduler,
-                        batch_size=batch_size, notify=None if quiet else _note, **kw)
+    with interrupt_guard() as guard:  # a Ctrl-C that a destructor swallowed still stops it
+        kw["progress"] = guard.wrap(progress)
+        summary = run_build(root, store, executor=executor, scheduler=scheduler,
+                            batch_size=batch_size, notify=None if quiet else _note, **kw)
     if as_json and not summary.failed:  # a failure prints its one JSON object below
         _echo_json(summary.to_dict())
     elif not quiet and not as_json:
@@ -582,14 +586,16 @@ def export(store, out, sources, fmt, overwrite, as_json, quiet):
     from gtcompile.progress import ProgressPrinter
 
     progress = None if quiet else ProgressPrinter(sys.stderr, label="export")
-    try:
-        summary = run_export(store, out, sources=sources, format=fmt, overwrite=overwrite,
-                             progress=progress)
-    except ExportInterrupted as e:
-        raise _interrupted(str(e), out=e.out, saved=e.saved, total=e.total) from None
-    except KeyboardInterrupt:  # while checking the store and OUT: nothing new written
-        raise _interrupted(f"export interrupted before it wrote any sample to {out}; "
-                           f"rerun the same command to resume", out=out, saved=None) from None
+    with interrupt_guard() as guard:  # a Ctrl-C that a destructor swallowed still stops it
+        try:
+            summary = run_export(store, out, sources=sources, format=fmt,
+                                 overwrite=overwrite, progress=guard.wrap(progress))
+        except ExportInterrupted as e:
+            raise _interrupted(str(e), out=e.out, saved=e.saved, total=e.total) from None
+        except KeyboardInterrupt:  # while checking the store and OUT: nothing new written
+            raise _interrupted(f"export interrupted before it wrote any sample to {out}; "
+                               f"rerun the same command to resume", out=out,
+                               saved=None) from None
     if as_json:
         _echo_json(summary.to_dict())
     elif not quiet:
