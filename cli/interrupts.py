@@ -15,7 +15,7 @@ import contextlib
 import signal
 import sys
 import threading
-from typing import Callable, Iterator
+from collections.abc import Callable, Iterator
 
 __all__ = ["InterruptGuard", "interrupt_guard"]
 
