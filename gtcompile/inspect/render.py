@@ -89,8 +89,8 @@ def render_show(path, key: str | None, output, *, pixels: Iterable[tuple[int, in
     num_disp = int(params.max_disp) if params.max_disp is not None else 192
     read = None
     if pixels and sources is not None:
-        table = table.with_disparity(_source_disparity(prov, table.shape, sources))
-        read = _source_path(prov, sources)
+        table = table.with_disparity(_source_disparity(key, prov, table.shape, sources))
+        read = _source_path(key, prov, sources)
     plotted = []
     for j, (y, x) in enumerate(pixels):
         mu, cnt = table.modes(y, x)
@@ -137,10 +137,10 @@ def render_show(path, key: str | None, output, *, pixels: Iterable[tuple[int, in
             "pixels": plotted}
 
 
-def _source_path(prov: dict, root) -> str:
+def _source_path(key: str, prov: dict, root) -> str:
     from gtcompile.inspect._common import _sample_from_provenance
 
-    return os.fspath(_sample_from_provenance(prov.get("key", ""), prov, root).path)
+    return os.fspath(_sample_from_provenance(key, prov, root).path)
 
 
 def _plot(draw, font, p, mu, w, box, title) -> None:

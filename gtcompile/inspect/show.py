@@ -43,14 +43,13 @@ def colour_map(nm: np.ndarray) -> np.ndarray:
     return lut[np.minimum(np.asarray(nm), 4)]
 
 
-def _source_disparity(prov: dict | None, shape, root) -> np.ndarray:
-    """The sample's ground truth, read from its recorded ``source`` under ``root``, the
-    dataset root the caller names (never the root the store recorded: the store may
-    come from someone else). A one-line :class:`GtcompileError` when it cannot be read
-    or no longer has the table's shape."""
+def _source_disparity(key: str, prov: dict | None, shape, root) -> np.ndarray:
+    """The ground truth of sample ``key``, read from its recorded ``source`` under
+    ``root``, the dataset root the caller names (never the root the store recorded:
+    the store may come from someone else). A one-line :class:`GtcompileError` when it
+    cannot be read or no longer has the table's shape."""
     from gtcompile.datasets import load_disparity
 
-    key = (prov or {}).get("key", "")
     if not prov:
         raise GtcompileError(f"sample {key!r} has no provenance: its source under {root} "
                              f"is unknown")
