@@ -614,6 +614,33 @@ def test_a_source_that_cannot_be_read_is_discovered_not_skipped(tmp_path, how):
         assert str(bad.parent / "gone" / "x.pfm") in str(e.value)  # the target, named
 
 
+@pytest.mark.parametrize("dataset, pattern", [
+    ("glob", "*/*.pfm"), ("glob", "b/*.pfm"), ("glob", "**/*.pfm"), ("glob", "b/**"),
+    ("glob", "*/[01].pfm")])
+def test_a_folder_that_cannot_be_listed_is_an_error_not_an_empty_folder(
+        tmp_path, monkeypatch, dataset, pattern):
+    """Permissions (or a failing disk) that stop a folder being listed fail the
+    discovery with a one-line error naming the folder, in every way a pattern lists a
+    tree, instead of its files silently missing from the build. (The suite may run as
+    root, whom chmod does not stop: the listing is made to fail instead.)"""
+    for d in "ab":
+        (tmp_path / d).mkdir()
+        for i in range(2):
+            (tmp_path / d / f"{i}.pfm").write_bytes(b"")
+    assert len(discover(tmp_path, dataset, pattern=pattern)) in (2, 4)
+    real = os.scandir
+    denied = str(tmp_path / "b")
+
+    def scandir(path="."):
+        if os.fspath(path).rstrip("/") == denied:
+            raise PermissionError(13, "Permission denied", denied)
+        return real(path)
+    monkeypatch.setattr(os, "scandir", scandir)
+    with pytest.raises(DatasetLayoutError, match=f"cannot list {re.escape(denied)}: "
+                                                 f"Permission denied"):
+        discover(tmp_path, dataset, pattern=pattern)
+
+
 # ------------------------------------------------------------------------- options
 
 

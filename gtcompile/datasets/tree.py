@@ -183,11 +183,16 @@ def _walk(top: str) -> Iterator[tuple[tuple[str, ...], list[str]]]:
 
 def _local_entries(path: str, keep) -> list[tuple[str, str]]:
     """``(name, "dir" | "file")`` of the entries of ``path`` (hidden ones too,
-    symlinks followed) whose name passes ``keep``; only those are classified."""
+    symlinks followed) whose name passes ``keep``; only those are classified. ``[]``
+    if ``path`` is not a directory; one that cannot be listed (permissions) is a
+    :class:`DatasetLayoutError`, as in :func:`_listing`, never an empty folder."""
     try:
-        it = list(os.scandir(path))
-    except OSError:
+        with os.scandir(path) as scan:
+            it = list(scan)
+    except (FileNotFoundError, NotADirectoryError):
         return []
+    except OSError as err:
+        raise DatasetLayoutError(f"cannot list {path}: {err.strerror or err}") from None
     out = []
     for e in it:
         if not keep(e.name):
