@@ -599,6 +599,12 @@ def test_a_source_that_cannot_be_read_is_discovered_not_skipped(tmp_path, how):
     assert [s.key for s in got] == want
     third = next(s for s in got if s.path == left[2])
     assert third.other_view_key is not None and third.left_image == img
+    with pytest.raises(FileNotFoundError) as e:  # the pair's check says what is wrong
+        third.image_paths()
+    assert f"image {img} of {third.key} " + {
+        "dangling": f"is a symbolic link to '{img.parent / 'gone' / 'x.pfm'}', which does not "
+                    f"exist", "fifo": "is a FIFO, not a regular file",
+        "loop": "cannot be read"}[how] in str(e.value)
     assert [s.key for s in discover(tree.root, "glob", pattern="**/*.pfm")] == \
         sorted(str(p.relative_to(tree.root)) for p in Path(tree.root).rglob("*.pfm"))
     rel = bad.parent.relative_to(tree.root)

@@ -4,10 +4,12 @@ of one discovery and the registry :data:`LAYOUTS` (filled by
 from __future__ import annotations
 
 import dataclasses
+import os
+import stat
 from pathlib import Path
 
 from gtcompile.errors import DatasetOptionError
-from gtcompile.sources import source_stamp
+from gtcompile.sources import missing_reason, source_stamp
 
 #: Values of ``split`` accepted by :func:`discover`.
 SPLITS = ("train", "test", "all")
@@ -102,19 +104,37 @@ class Sample:
             raise DatasetOptionError(f"pass_ must be one of {PASSES}, got {pass_!r}")
         left, right = LAYOUTS.get(self.dataset, _UNKNOWN).pair_images(self, pass_)
         for p in (left, right):
-            if not _is_file(p):
-                raise FileNotFoundError(f"image {p} of {self.key} does not exist")
+            problem = _image_problem(p)
+            if problem is not None:
+                raise FileNotFoundError(f"image {p} of {self.key} {problem}")
         return left, right
 
 
-def _is_file(p) -> bool:
-    """A local path or a URL names an existing file."""
+def _image_problem(p) -> str | None:
+    """Why the image ``p`` (a local path or a URL) cannot be read, or None: "does not
+    exist" (a dangling link says so, and names its target), "is a directory", "is a
+    FIFO, not a regular file" (a device or a socket likewise: only regular files are
+    read)."""
     if isinstance(p, str) and "://" in p:
         try:
-            return source_stamp(p)["size"] is not None
+            return None if source_stamp(p)["size"] is not None else "does not exist"
         except OSError:
-            return False
-    return Path(p).is_file()
+            return "does not exist"
+    try:
+        st = os.stat(p)
+    except FileNotFoundError:
+        if os.path.islink(p):
+            return missing_reason(p)
+        return "does not exist"
+    except OSError as e:
+        return f"cannot be read ({e.strerror or e})"
+    if stat.S_ISDIR(st.st_mode):
+        return "is a directory"
+    if not stat.S_ISREG(st.st_mode):
+        kind = ("a FIFO" if stat.S_ISFIFO(st.st_mode) else "a socket"
+                if stat.S_ISSOCK(st.st_mode) else "a device")
+        return f"is {kind}, not a regular file; only regular files are read"
+    return None
 
 
 # --------------------------------------------------------------------------- layouts
