@@ -28,7 +28,7 @@ from gtcompile.errors import DatasetLayoutError, DisparityReadError
 from gtcompile.locations import is_url, url_protocol
 
 __all__ = ["is_url", "remote_stamp", "source_stamp", "same_stamp", "open_regular",
-           "missing_reason", "read_source", "read_text_url", "source_sha256", "source_hash",
+           "not_regular_reason", "missing_reason", "read_source", "read_text_url", "source_sha256", "source_hash",
            "hash_bytes", "recorded_hash", "same_content", "HASH_ALGORITHM", "HASH_ALGORITHMS",
            "url_fs", "fs_read_text"]
 
@@ -181,36 +181,50 @@ def missing_reason(path) -> str:
     return f"is a symbolic link to {target!r}, which does not exist"
 
 
-def open_regular(path) -> int:
-    """A read-only descriptor of ``path`` if it is a regular file, judged after
-    following links (a dataset tree's links are followed), else
-    :class:`DisparityReadError`: a FIFO, a device or a socket is never opened for
-    reading (it could block forever or never end)."""
+def not_regular_reason(path) -> str | None:
+    """Why the local ``path`` cannot be read as a regular file, judged after following
+    links (a dataset tree's links are followed), or None when it can:
+    :func:`missing_reason` where nothing is there, ``"is a directory"``, ``"is a FIFO,
+    not a regular file; only regular files are read"`` (a device or a socket
+    likewise), or ``"cannot open: <why>"``. Only a stat: nothing is opened."""
     try:
         st = os.stat(path)
     except FileNotFoundError:
-        raise DisparityReadError(path, missing_reason(path)) from None
+        return missing_reason(path)
     except OSError as err:
-        raise DisparityReadError(path, f"cannot open: {err.strerror or err}") from None
-    if stat.S_ISDIR(st.st_mode):
-        raise DisparityReadError(path, "is a directory, not a disparity file")
-    if not stat.S_ISREG(st.st_mode):
-        raise DisparityReadError(path, f"is {_file_kind(st.st_mode)}, not a regular file; "
-                                       f"only regular files are read")
+        return f"cannot open: {err.strerror or err}"
+    return _mode_reason(st.st_mode)
+
+
+def _mode_reason(mode: int) -> str | None:
+    if stat.S_ISDIR(mode):
+        return "is a directory"
+    if not stat.S_ISREG(mode):
+        return f"is {_file_kind(mode)}, not a regular file; only regular files are read"
+    return None
+
+
+def open_regular(path) -> int:
+    """A read-only descriptor of ``path`` if it is a regular file, judged after
+    following links, else :class:`DisparityReadError` with the reason
+    (:func:`not_regular_reason`): a FIFO, a device or a socket is never opened for
+    reading (it could block forever or never end)."""
+    reason = not_regular_reason(path)
+    if reason is not None:
+        raise DisparityReadError(path, reason)
     try:  # non-blocking: if a FIFO replaced the file since the stat, open cannot hang
         fd = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0)
                      | getattr(os, "O_CLOEXEC", 0))
     except FileNotFoundError:
         raise DisparityReadError(path, missing_reason(path)) from None
     except IsADirectoryError:
-        raise DisparityReadError(path, "is a directory, not a disparity file") from None
+        raise DisparityReadError(path, "is a directory") from None
     except OSError as err:
         raise DisparityReadError(path, f"cannot open: {err.strerror or err}") from None
-    st = os.fstat(fd)
-    if not stat.S_ISREG(st.st_mode):
+    reason = _mode_reason(os.fstat(fd).st_mode)
+    if reason is not None:
         os.close(fd)
-        raise DisparityReadError(path, f"is {_file_kind(st.st_mode)}, not a regular file; "
-                                       f"only regular files are read")
+        raise DisparityReadError(path, reason)
     os.set_blocking(fd, True)
     return fd
 

@@ -604,7 +604,7 @@ def test_a_source_that_cannot_be_read_is_discovered_not_skipped(tmp_path, how):
     assert f"image {img} of {third.key} " + {
         "dangling": f"is a symbolic link to '{img.parent / 'gone' / 'x.pfm'}', which does not "
                     f"exist", "fifo": "is a FIFO, not a regular file",
-        "loop": "cannot be read"}[how] in str(e.value)
+        "loop": "cannot open: Too many levels of symbolic links"}[how] in str(e.value)
     assert [s.key for s in discover(tree.root, "glob", pattern="**/*.pfm")] == \
         sorted(str(p.relative_to(tree.root)) for p in Path(tree.root).rglob("*.pfm"))
     rel = bad.parent.relative_to(tree.root)

@@ -5,11 +5,10 @@ from __future__ import annotations
 
 import dataclasses
 import os
-import stat
 from pathlib import Path
 
 from gtcompile.errors import DatasetOptionError
-from gtcompile.sources import missing_reason, source_stamp
+from gtcompile.sources import not_regular_reason, source_stamp
 
 #: Values of ``split`` accepted by :func:`discover`.
 SPLITS = ("train", "test", "all")
@@ -112,29 +111,16 @@ class Sample:
 
 def _image_problem(p) -> str | None:
     """Why the image ``p`` (a local path or a URL) cannot be read, or None: "does not
-    exist" (a dangling link says so, and names its target), "is a directory", "is a
-    FIFO, not a regular file" (a device or a socket likewise: only regular files are
-    read)."""
+    exist", or (local) :func:`gtcompile.sources.not_regular_reason`'s: a dangling link
+    with its target, a directory, a FIFO or a device."""
     if isinstance(p, str) and "://" in p:
         try:
             return None if source_stamp(p)["size"] is not None else "does not exist"
         except OSError:
             return "does not exist"
-    try:
-        st = os.stat(p)
-    except FileNotFoundError:
-        if os.path.islink(p):
-            return missing_reason(p)
+    if not os.path.lexists(p):
         return "does not exist"
-    except OSError as e:
-        return f"cannot be read ({e.strerror or e})"
-    if stat.S_ISDIR(st.st_mode):
-        return "is a directory"
-    if not stat.S_ISREG(st.st_mode):
-        kind = ("a FIFO" if stat.S_ISFIFO(st.st_mode) else "a socket"
-                if stat.S_ISSOCK(st.st_mode) else "a device")
-        return f"is {kind}, not a regular file; only regular files are read"
-    return None
+    return not_regular_reason(p)
 
 
 # --------------------------------------------------------------------------- layouts

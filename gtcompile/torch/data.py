@@ -99,14 +99,18 @@ def read_image(path, shape: tuple[int, int] | None = None) -> np.ndarray:
     from gtcompile.sources import open_regular
 
     name = os.fspath(path)
+    if not os.path.lexists(name):
+        raise FileNotFoundError(f"image {name} does not exist")
     try:
-        fd = open_regular(name)
+        f = os.fdopen(open_regular(name), "rb")
     except DisparityReadError as e:
-        if not os.path.lexists(name):
-            raise FileNotFoundError(f"image {name} does not exist") from None
         raise OSError(f"image {name} cannot be read: {e.reason}") from None
-    try:
-        with os.fdopen(fd, "rb") as f, Image.open(f) as img:
+    with f:
+        try:
+            img = Image.open(f)
+        except (OSError, Image.DecompressionBombError) as e:
+            raise OSError(f"image {name} cannot be read: {e}") from None
+        with img:
             w, h = img.size  # from the header: nothing is decoded yet
             if w * h > max_pixels():
                 raise OSError(f"image {name} cannot be read: it declares {h}x{w} pixels, "
@@ -115,16 +119,11 @@ def read_image(path, shape: tuple[int, int] | None = None) -> np.ndarray:
             if shape is not None and (h, w) != tuple(shape):
                 raise ValueError(f"image {name} is {h}x{w} pixels, expected "
                                  f"{shape[0]}x{shape[1]}")
-            if img.mode != "RGB":
-                img = img.convert("RGB")
-            arr = np.asarray(img)
-    except (ValueError, OSError) as e:
-        if str(e).startswith(f"image {name} "):
-            raise
-        raise OSError(f"image {name} cannot be read: {e}") from None
-    except Image.DecompressionBombError as e:
-        raise OSError(f"image {name} cannot be read: {e}") from None
-    return arr
+            try:
+                rgb = img if img.mode == "RGB" else img.convert("RGB")
+                return np.asarray(rgb)
+            except (OSError, Image.DecompressionBombError) as e:
+                raise OSError(f"image {name} cannot be read: {e}") from None
 
 
 def resize_disparity(disparity: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
