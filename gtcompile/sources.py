@@ -28,9 +28,9 @@ from gtcompile.errors import DatasetLayoutError, DisparityReadError
 from gtcompile.locations import is_url, url_protocol
 
 __all__ = ["is_url", "remote_stamp", "source_stamp", "same_stamp", "open_regular",
-           "not_regular_reason", "missing_reason", "read_source", "read_text_url", "source_sha256", "source_hash",
-           "hash_bytes", "recorded_hash", "same_content", "HASH_ALGORITHM", "HASH_ALGORITHMS",
-           "url_fs", "fs_read_text"]
+           "not_regular_reason", "missing_reason", "read_source", "read_text_url",
+           "source_sha256", "source_hash", "hash_bytes", "recorded_hash", "same_content",
+           "HASH_ALGORITHM", "HASH_ALGORITHMS", "url_fs", "fs_read_text"]
 
 #: The gtcompile extra that installs the file system of a protocol.
 EXTRAS = {"s3": "s3", "s3a": "s3", "gs": "gcs", "gcs": "gcs"}
