@@ -89,8 +89,8 @@ def render_show(path, key: str | None, output, *, pixels: Iterable[tuple[int, in
     num_disp = int(params.max_disp) if params.max_disp is not None else 192
     read = None
     if pixels and sources is not None:
-        table = table.with_disparity(_source_disparity(key, prov, table.shape, sources))
-        read = _source_path(key, prov, sources)
+        disp, read = _source_disparity(key, prov, table.shape, sources)
+        table = table.with_disparity(disp)
     plotted = []
     for j, (y, x) in enumerate(pixels):
         mu, cnt = table.modes(y, x)
@@ -135,12 +135,6 @@ def render_show(path, key: str | None, output, *, pixels: Iterable[tuple[int, in
             "ground_truth": read,
             "recorded_root": (prov or {}).get("root") if isinstance(prov, dict) else None,
             "pixels": plotted}
-
-
-def _source_path(key: str, prov: dict, root) -> str:
-    from gtcompile.inspect._common import _sample_from_provenance
-
-    return os.fspath(_sample_from_provenance(key, prov, root).path)
 
 
 def _plot(draw, font, p, mu, w, box, title) -> None:

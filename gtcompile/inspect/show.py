@@ -3,6 +3,8 @@ mixture of a pixel and the sample's source disparity (no Pillow here; see
 :mod:`gtcompile.inspect.render`)."""
 from __future__ import annotations
 
+import os
+
 import numpy as np
 
 from gtcompile.errors import GtcompileError
@@ -43,11 +45,12 @@ def colour_map(nm: np.ndarray) -> np.ndarray:
     return lut[np.minimum(np.asarray(nm), 4)]
 
 
-def _source_disparity(key: str, prov: dict | None, shape, root) -> np.ndarray:
-    """The ground truth of sample ``key``, read from its recorded ``source`` under
-    ``root``, the dataset root the caller names (never the root the store recorded:
-    the store may come from someone else). A one-line :class:`GtcompileError` when it
-    cannot be read or no longer has the table's shape."""
+def _source_disparity(key: str, prov: dict | None, shape, root) -> tuple[np.ndarray, str]:
+    """``(ground truth, its path)`` of sample ``key``, read from its recorded ``source``
+    under ``root``, the dataset root the caller names (never the root the store
+    recorded: the store may come from someone else). A one-line
+    :class:`GtcompileError` when it cannot be read or no longer has the table's
+    shape."""
     from gtcompile.datasets import load_disparity
 
     if not prov:
@@ -63,4 +66,4 @@ def _source_disparity(key: str, prov: dict | None, shape, root) -> np.ndarray:
         raise GtcompileError(f"{sample.path}: the source is {d.shape[0]}x{d.shape[1]}, the "
                              f"stored table {shape[0]}x{shape[1]}: it changed since the "
                              f"build (or --sources names another dataset)")
-    return d
+    return d, os.fspath(sample.path)
