@@ -7,8 +7,9 @@ nothing from gtcompile and shares none of its helpers):
 * ``sme``: the single-modal estimator of SMNet / PDSNet as the ADL authors' code
   computes it (``single_modal_estimator``): walk out from the first argmax while
   the values do not increase (docs/training.md).
-* ``dme``: the paper's dominant-modal estimator, split at local minima, with the
-  tie rule of docs/training.md.
+* ``dme``: the paper's dominant-modal estimator: every peak's mode is its SME walk,
+  a minimum that two walks share goes to the higher peak (docs/training.md), with
+  the tie rule there.
 * ``dme_reference``: the authors' dominant-modal estimator
   (``dominant_modal_estimator`` in ADL's ``disparity_estimator.py``) as issue #11
   and docs/algorithm.md describe it in words: the blur is the *mean* of 5
@@ -92,9 +93,13 @@ def sme(p, strict: bool = False) -> float:
 
 # ------------------------------------------------------------ DME, the paper
 def paper_modes(p) -> list[tuple[int, int]]:
-    """The modes ``[(lo, hi), ...]`` left to right: the values grouped into runs of
-    equal values; an inner run lower than both neighbouring runs is a local minimum,
-    and a new mode begins at its first index."""
+    """The modes ``[(lo, hi), ...]`` left to right. A peak is a run of equal values
+    higher than the runs beside it (one at an end of ``p`` needs only its one
+    neighbour lower; a ``p`` of one run is one peak). Each peak's mode is the SME
+    walk from its first index (:func:`sme_interval`'s non-strict walk); two
+    neighbouring walks meet on the minimum between them. The peaks take their walks
+    in the order the authors' code finds modes, highest first (lowest index on equal
+    heights), each keeping the bins that no earlier one took."""
     q = _exact(p)
     runs = []                                   # [start, end, value]
     for d, v in enumerate(q):
@@ -102,12 +107,32 @@ def paper_modes(p) -> list[tuple[int, int]]:
             runs[-1][1] = d
         else:
             runs.append([d, d, v])
-    starts = [0]
-    for i in range(1, len(runs) - 1):
-        if runs[i][2] < runs[i - 1][2] and runs[i][2] < runs[i + 1][2]:
-            starts.append(runs[i][0])
-    ends = [s - 1 for s in starts[1:]] + [len(q) - 1]
-    return list(zip(starts, ends))
+    peaks = []
+    for i, (start, _end, v) in enumerate(runs):
+        left_lower = i == 0 or runs[i - 1][2] < v
+        right_lower = i == len(runs) - 1 or runs[i + 1][2] < v
+        if left_lower and right_lower:
+            peaks.append((start, v))
+    owner = [None] * len(q)
+    for start, _v in sorted(peaks, key=lambda pk: (-pk[1], pk[0])):
+        lo = start
+        while lo - 1 >= 0 and q[lo - 1] <= q[lo]:
+            lo -= 1
+        hi = start
+        while hi + 1 < len(q) and q[hi + 1] <= q[hi]:
+            hi += 1
+        for d in range(lo, hi + 1):
+            if owner[d] is None:
+                owner[d] = start
+    assert None not in owner, "every bin lies on a peak's walk"
+    modes = []
+    for d, who in enumerate(owner):
+        if modes and modes[-1][2] == who:
+            modes[-1][1] = d
+        else:
+            assert all(m[2] != who for m in modes), "a mode is one interval"
+            modes.append([d, d, who])
+    return [(lo, hi) for lo, hi, _who in modes]
 
 
 def dme(p) -> float:

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 torch = pytest.importorskip("torch")
 
@@ -90,7 +92,8 @@ def test_known_values():
     # SME: argmax d=1, mode [0, 3] (0, 30, 0, 0 -> walks over the zero plateau)
     assert sme(p).item() == pytest.approx(1.0)
     assert sme(p, strict=True).item() == pytest.approx(1.0)
-    # DME: modes [0, 1] (30) and [2, 9] (46): the broad one wins
+    # DME: modes [0, 3] (30: the zeros go to the higher peak) and [4, 9] (46): the
+    # broad one wins
     assert dme(p).item() == pytest.approx((4 * 8 + 5 * 10 + 6 * 10 + 7 * 10 + 8 * 8) / 46)
     tie = _vol([HAND[5]])     # [0,8,8,0 | 0,0,0,8,8,0]: tie, argmax (d=1) in the first
     assert dme(tie).item() == pytest.approx(1.5)
@@ -98,6 +101,29 @@ def test_known_values():
     assert dme(three).item() == pytest.approx((8 * 1 + 9 * 15) / 16)
     zero = _vol([HAND[10]])
     assert [f(zero).item() for f in (soft_argmax, sme, dme)] == [0.0, 0.0, 0.0]
+
+
+def test_dme_gives_a_shared_minimum_to_the_higher_peak():
+    # both modes' SME walks reach the valley d=2; it goes to the higher peak (d=1), so
+    # the modes are [0, 2] (0.61) and [3, 4] (0.39). Up to 0.4.0 the valley went to
+    # the right mode: [0, 1] (0.41) lost to [2, 4] (0.59), and the mirror image of this
+    # p gave the other mode (2.7705 there, 2.8983 here).
+    p = torch.tensor([0.06, 0.35, 0.20, 0.25, 0.14], dtype=torch.float64).view(1, 5, 1, 1)
+    want = (0.35 * 1 + 0.20 * 2) / 0.61
+    assert dme(p).item() == pytest.approx(want)
+    assert dme(p.flip(1)).item() == pytest.approx(4 - want)
+    assert sme(p).item() == pytest.approx(want)  # SME's walk from the argmax agrees
+
+
+@settings(max_examples=200, deadline=None)
+@given(order=st.permutations(list(range(12))), zeros=st.integers(0, 11),
+       dt=st.sampled_from([torch.float64, torch.float32]))
+def test_dme_of_a_mirrored_distribution_is_mirrored(order, zeros, dt):
+    # distinct powers of two (and zeros): no two peaks are equal and no two sets of
+    # bins have the same mass, so no tie rule decides, and every sum is exact
+    v = [0.0 if k < zeros else 2.0 ** (k - 12) for k in order]
+    p = torch.tensor(v, dtype=dt).view(1, 12, 1, 1)
+    assert dme(p.flip(1)).item() == pytest.approx(11 - dme(p).item(), abs=1e-6)
 
 
 def test_low_precision_and_errors():

@@ -136,21 +136,46 @@ def sme(p: torch.Tensor, *, strict: bool = False) -> torch.Tensor:
 
 
 def _paper_segments(q: torch.Tensor) -> torch.Tensor:
-    """Mode id of every candidate: a new mode starts at the first index of each
-    local-minimum plateau (reached by a strict descent, left by a strict ascent)."""
+    """Mode id of every candidate. The modes are cut at each local-minimum plateau
+    (reached by a strict descent, left by a strict ascent), and the plateau goes to
+    the neighbouring mode with the higher peak (the left one when the peaks are
+    equal): where both modes' SME walks reach it, the mode found first keeps it.
+    Computed along the last axis of a ``(B, H, W, D)`` copy, where torch's cumulative
+    min/max run ~3x faster than along ``D`` of ``(B, D, H, W)``
+    (and faster again on int32)."""
     B, D, H, W = q.shape
     if D == 1:
         return torch.zeros_like(q, dtype=torch.int64)
-    sgn = torch.sign(q[:, 1:] - q[:, :-1]).to(torch.int8)     # sgn[:, d-1] = sign(p(d) - p(d-1))
-    sgn = torch.cat([torch.zeros_like(sgn[:, :1]), sgn], 1)   # (B, D, H, W); index d
-    idx = _index(q)
-    # first index e > d with a non-zero slope, D if none
-    nz = torch.where(sgn != 0, idx, torch.full_like(idx, D))
-    nxt = torch.cummin(nz.flip(1), dim=1).values.flip(1)     # first e >= d
-    nxt = torch.cat([nxt[:, 1:], torch.full_like(nxt[:, :1], D)], 1)   # first e > d
-    nxt_sign = torch.cat([sgn, torch.zeros_like(sgn[:, :1])], 1).gather(1, nxt)
-    split = (sgn == -1) & (nxt_sign == 1)
-    return torch.cumsum(split.to(torch.int64), dim=1)
+    v = q.permute(0, 2, 3, 1).contiguous()                     # (B, H, W, D)
+    sgn = torch.sign(v[..., 1:] - v[..., :-1]).to(torch.int8)  # sgn[..., d-1] = sign(p(d) - p(d-1))
+    sgn = torch.cat([torch.zeros_like(sgn[..., :1]), sgn], -1)  # index d
+    # indices in int32 (cummin/cummax run ~3x faster than in int64), int64 to gather
+    idx = torch.arange(D, device=q.device, dtype=torch.int32).expand_as(sgn)
+    end = torch.full_like(sgn[..., :1], D, dtype=torch.int64)
+    big = torch.full((), D, dtype=torch.int32, device=q.device)
+    zero = torch.zeros((), dtype=torch.int32, device=q.device)
+
+    def first_at_or_after(mask):   # first e >= d with mask[e], D if none
+        e = torch.where(mask, idx, big).flip(-1)
+        return torch.cummin(e, dim=-1).values.flip(-1).long()
+
+    def last_at_or_before(mask):   # last e <= d with mask[e], 0 if none
+        return torch.cummax(torch.where(mask, idx, zero), dim=-1).values.long()
+
+    nxt = torch.cat([first_at_or_after(sgn != 0)[..., 1:], end], -1)   # first e > d with a slope
+    nxt_sign = torch.cat([sgn, torch.zeros_like(sgn[..., :1])], -1).gather(-1, nxt)
+    start = (sgn == -1) & (nxt_sign == 1)   # the first index of a minimum plateau
+    # the left mode's peak: where its last ascent before the plateau lands (p(0) if none)
+    left_peak = v.gather(-1, last_at_or_before(sgn == 1))
+    # the right mode's peak: the last index before its first descent (p(D-1) if none)
+    down = torch.cat([first_at_or_after(sgn == -1), end], -1).gather(-1, nxt)
+    right_peak = v.gather(-1, down - 1)
+    keep_left = start & (left_peak >= right_peak)
+    # the ascent that ends a plateau the left mode keeps starts the next mode instead
+    last = last_at_or_before(sgn != 0)
+    last = torch.cat([torch.zeros_like(last[..., :1]), last[..., :-1]], -1)   # last e < d
+    cut = (start & ~keep_left) | ((sgn == 1) & keep_left.gather(-1, last))
+    return torch.cumsum(cut.to(torch.int64), dim=-1).permute(0, 3, 1, 2).contiguous()
 
 
 def _box5(q: torch.Tensor) -> torch.Tensor:
@@ -183,9 +208,12 @@ def dme(p: torch.Tensor, *, variant: str = "paper") -> torch.Tensor:
 
     ``variant="paper"`` (the paper's definition): the distribution is split into all
     its modes at its local minima. A minimum is a plateau entered by a strict
-    descent and left by a strict ascent; the new mode starts at the plateau's
-    *first* index (so the minimum belongs to the mode on its right). Leading and
-    trailing flat runs never split. The mode with the largest total probability is
+    descent and left by a strict ascent. The SME walks of the two modes around it
+    (downhill from each peak, over equal values) both reach the plateau; it goes to
+    the mode with the higher peak, the left one when the peaks are equal (as the
+    authors' code gives shared bins to the mode it finds first). So the estimate of
+    a mirrored ``p`` is mirrored too, unless peaks tie. Leading and trailing flat runs
+    never split. The mode with the largest total probability is
     kept; on an exact tie the mode containing the global argmax (first index) wins if
     it is among the tied ones, else the tied mode of lowest ``d``. Its probabilities
     are renormalised and their expectation returned.
