@@ -500,6 +500,10 @@ def export(store, out, *, sources, format: str = "zarr", overwrite: bool = False
         try:
             for k, p, want in todo:
                 d = _load_source(k, p, root, remote, store_loc)
+                if d.shape != tuple(want["shape"]):
+                    raise ExportError(f"the source of {k!r} is {d.shape[0]}x{d.shape[1]} but "
+                                      f"its table in store {store_loc} is {want['shape'][0]}x"
+                                      f"{want['shape'][1]}; rebuild the store")
                 table = reader.read(k, disparity=d)
                 arrays = dense_arrays(table, d, kmax)
                 del table

@@ -674,3 +674,28 @@ def test_fast_key_check_agrees_with_validate_key(keys):
         except ValueError:
             return False
     assert _keys_ok(keys) == all(valid(k) for k in keys)
+
+
+def test_11_a_widened_table_is_refused_by_the_dataset_and_export(tmp_path):
+    # The checksum covers a segment and its band directory, not the shape in the part
+    # metadata; a table of dense bands decodes at any larger width. Whatever reads a
+    # table beside its ground truth compares the two shapes first.
+    torch = pytest.importorskip("torch")  # noqa: F841
+    from gtcompile.torch import StereoModesDataset
+
+    tree = make_sceneflow(tmp_path / "sf", n=2, size=(24, 48))
+    store = build(tree, tmp_path / "s.zarr")
+    name = H.first_part(store)
+
+    def widen(doc):
+        samples = doc["attributes"]["gtcompile_part"]["samples"]
+        samples["shape"] = [[h, w + 8] for h, w in samples["shape"]]
+    H.edit_part_json(store, name, widen)
+    key = H.key_in_part(store, name)
+    ds = StereoModesDataset(tree.root, store, "sceneflow", crop=(16, 16))
+    index = [s.key for s in ds.samples].index(key)
+    with pytest.raises(StoreError, match=re.escape(f"the table of {key!r} is 24x56 but its "
+                                                   f"ground truth ") + ".* is 24x48"):
+        ds[index]
+    r = run("export", store, tmp_path / "out", "--sources", tree.root)
+    assert_one_line_error(r, f"the source of {key!r} is 24x48", "is 24x56", "rebuild")

@@ -674,6 +674,12 @@ class StereoModesDataset(torch.utils.data.Dataset):
         mirrored = gs.view == "right"
         lp, rp = self._images[index]
         gt = load_disparity(gs)
+        if self.with_modes and not self.on_the_fly:
+            stored = tuple(self._open_store().shape(gs.key))  # metadata only
+            if stored != gt.shape:
+                raise StoreError(f"store {self.store_path}: the table of {gs.key!r} is "
+                                 f"{stored[0]}x{stored[1]} but its ground truth {gs.path} is "
+                                 f"{gt.shape[0]}x{gt.shape[1]}; rebuild the store")
         try:  # each image's size is checked from its header, before it is decoded
             left, right = read_image(lp, gt.shape), read_image(rp, gt.shape)
         except ValueError as e:
