@@ -11,7 +11,7 @@ from gtcompile.store import validate_key
 from gtcompile.params import params_text
 from gtcompile.table import ModeTable, TableParams
 
-__all__ = ["recluster_keys"]
+__all__ = ["recluster_keys", "one_line"]
 
 
 def _open(path):
@@ -48,6 +48,18 @@ def _failures(store) -> list[tuple[str, str]]:
             m = m.get("error") or m.get("message") or str(m)
         out.append((str(k), str(m)))
     return sorted(out)
+
+
+def one_line(text) -> str:
+    """``text`` with every character that is not printable (line breaks, carriage
+    returns, terminal escape sequences, Unicode line and paragraph separators) written
+    as ``repr`` writes it (``\\n``, ``\\x1b``, ``\\u2028``), the way the store's
+    messages quote keys: a failure message or a key read from a store is shown as
+    what it is, on its line, and can print no line (or colour) of its own."""
+    text = str(text)
+    if text.isprintable():
+        return text
+    return "".join(c if c.isprintable() else repr(c)[1:-1] for c in text)
 
 
 def _sample_from_provenance(key: str, prov: dict, root):

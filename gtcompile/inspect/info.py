@@ -7,7 +7,7 @@ from typing import Any
 
 from gtcompile.progress import format_bytes
 from gtcompile.table import TableParams
-from gtcompile.inspect._common import _close, _failures, _open, _params_text
+from gtcompile.inspect._common import _close, _failures, _open, _params_text, one_line
 from gtcompile.inspect.stats import group_of
 
 __all__ = ["store_info", "format_info"]
@@ -87,4 +87,5 @@ def format_info(data: dict) -> str:
                      f"updated {raw.get('updated', '?')}")
     for f in data["failures"]:
         lines.append(f"  FAILED {f['key']}: {f['error']}")
-    return "\n".join(lines)
+    # what the store says (keys, failure messages, provenance) stays on its line
+    return "\n".join(map(one_line, lines))

@@ -7,7 +7,7 @@ from typing import Any
 
 import numpy as np
 
-from gtcompile.inspect._common import _close, _open
+from gtcompile.inspect._common import _close, _open, one_line
 
 __all__ = ["mode_stats", "format_stats", "group_of"]
 
@@ -87,4 +87,5 @@ def format_stats(data: dict) -> str:
         name = "all" if r["group"] == "all" else f"{r['group']}={r['name']}"
         lines.append(f"  {name:<28} {r['maps']:>6} {r['valid']:>12,} {100 * r['k1']:>6.2f}% "
                      f"{100 * r['k2']:>6.2f}% {100 * r['k3plus']:>6.2f}%")
-    return "\n".join(lines)
+    # what the store says (keys, failure messages, provenance) stays on its line
+    return "\n".join(map(one_line, lines))

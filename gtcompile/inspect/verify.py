@@ -13,7 +13,8 @@ from gtcompile.errors import GtcompileError, StoreCorruptError, StoreError
 from gtcompile.store import validate_key
 from gtcompile.table import ModeTable
 from gtcompile.inspect._common import (_close, _failures, _open, _recluster,
-                                       _sample_from_provenance, _table_diff, recluster_keys)
+                                       _sample_from_provenance, _table_diff, one_line,
+                                       recluster_keys)
 
 __all__ = ["verify_store", "VerifyReport", "format_verify"]
 
@@ -198,4 +199,5 @@ def format_verify(rep: VerifyReport) -> str:
     for p in rep.problems:
         lines.append(f"  PROBLEM {p}")
     lines.append("OK" if rep.ok else f"{len(rep.problems)} problem(s)")
-    return "\n".join(lines)
+    # what the store says (keys, failure messages, provenance) stays on its line
+    return "\n".join(map(one_line, lines))

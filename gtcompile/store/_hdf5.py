@@ -38,8 +38,8 @@ from gtcompile.errors import StoreCorruptError, StoreError, StoreFormatError
 from gtcompile.store import _fsutil, _safe
 from gtcompile.store._codec import CorruptData
 from gtcompile.store._lock import WriteLock
-from gtcompile.store._parts import (STORE_FORMAT, CHUNK_BYTES, MAX_CHUNK_BYTES, PartMissing,
-                                    read_ranges)
+from gtcompile.store._parts import (STORE_FORMAT, CHUNK_BYTES, MAX_CHUNK_BYTES, ZSTD_MAX_RATIO,
+                                    PartMissing, read_ranges)
 from gtcompile.store._zarr import ZarrPartReader
 
 np = on_first_use("numpy", globals(), "np")
@@ -50,6 +50,10 @@ __all__ = ["Hdf5Backend"]
 _SLAB_CHUNKS = 64
 
 HDF5_SIGNATURE = b"\x89HDF\r\n\x1a\n"
+#: No deflate stream expands more than this many times its size (~1032:1 at best; the
+#: bound ``gtcompile.io`` checks PNG data against): what a chunked dataset's stored
+#: bytes are checked against before it is read (:func:`_check_stored`).
+DEFLATE_MAX_RATIO = 1100
 
 
 def _h5py():
@@ -107,8 +111,85 @@ def _json_dataset(group, name: str, payload: bytes):
     return group.create_dataset(name, data=arr, **kw)
 
 
-def _read_json_dataset(dset) -> dict:
-    return json.loads(np.asarray(dset[()]).tobytes())
+def _check_stored(dset, where: str) -> int:
+    """The bytes ``dset`` declares (its shape times its item size), if the bytes the
+    file holds for it can be them: all of them for an unfiltered (contiguous or
+    compact) dataset, at least ``1 /`` :data:`DEFLATE_MAX_RATIO` of them for a chunked
+    one (plus a little: a tiny dataset's chunk costs some bytes of its own). A
+    dataset whose chunks or contiguous block were never written reads as its fill
+    value, as much of it as the shape says: it is refused here (:class:`CorruptData`
+    naming ``where``), before anything is read or allocated for it."""
+    n = int(dset.dtype.itemsize)
+    for d in dset.shape:
+        n *= int(d)
+    stored = int(dset.id.get_storage_size())
+    if n > (stored if dset.chunks is None else DEFLATE_MAX_RATIO * stored + 4096):
+        raise CorruptData(f"{where} claims {n} bytes ({dset.dtype} of shape {dset.shape}), "
+                          f"but only {stored} are stored"
+                          + ("" if dset.chunks is None else
+                             f" (deflate expands {DEFLATE_MAX_RATIO}:1 at most)"))
+    return n
+
+
+def _read_json_dataset(dset, where: str):
+    """The JSON document in the 1-D uint8 dataset ``dset`` (``where`` in messages):
+    its shape, type and stored size are checked (:func:`_check_stored`) before it is
+    read. :class:`CorruptData` for a dataset that cannot hold one; ``ValueError``
+    for bytes that are not JSON (:func:`gtcompile.store._safe.load_json`)."""
+    if dset.ndim != 1 or dset.dtype != np.uint8:
+        raise CorruptData(f"{where} is {dset.dtype} of shape {dset.shape}, not 1-D uint8 "
+                          f"(a JSON document)")
+    _check_stored(dset, where)
+    return _safe.load_json(np.asarray(dset[()]).tobytes())
+
+
+def _frame_index(group, where: str) -> tuple:
+    """``(data, chunk_bytes, length, index)`` of a part stored as zstd frames (see
+    :class:`Hdf5FramePartReader`), every number checked before the index is read:
+    ``data`` a contiguous 1-D uint8 dataset whose bytes the file holds; ``length``
+    (``data.attrs``) no more than its frames can decompress to
+    (:data:`~gtcompile.store._parts.ZSTD_MAX_RATIO`); the index ``(n_chunks, 2)``
+    integers, no more rows than the data has bytes (every frame takes some), and
+    stored (:func:`_check_stored`); each row inside the data. :class:`CorruptData`
+    naming the field otherwise."""
+    field = "data"
+    try:
+        data = _node(group, "data", where, dataset=True)
+        if data.ndim != 1 or data.dtype != np.uint8:
+            raise ValueError(f"{data.dtype} of shape {data.shape}, not 1-D uint8")
+        nbytes = int(data.shape[0])
+        if data.chunks is not None or (nbytes and data.id.get_offset() is None):
+            raise CorruptData(f"{where}: its data are not stored contiguously")
+        _check_stored(data, f"{where}/data")
+        if nbytes and data.id.get_offset() + nbytes > group.file.id.get_filesize():
+            raise CorruptData(f"{where}: its data run past the end of the file")
+        field = "data.attrs chunk_bytes"
+        chunk = int(data.attrs["chunk_bytes"])
+        if not 1 <= chunk <= MAX_CHUNK_BYTES:
+            raise ValueError(f"{chunk} bytes (readers take 1 to {MAX_CHUNK_BYTES})")
+        field = "data.attrs length"
+        length = int(data.attrs["length"])
+        if not 0 <= length <= ZSTD_MAX_RATIO * nbytes:
+            raise ValueError(f"{length} bytes, but the part's {nbytes} bytes of zstd frames "
+                             f"hold at most {ZSTD_MAX_RATIO * nbytes}")
+        field = "index"
+        idx = _node(group, "index", where, dataset=True)
+        n_chunks = -(-length // chunk)
+        if idx.shape != (n_chunks, 2) or idx.dtype.kind not in "iu" or idx.dtype.itemsize > 8:
+            raise ValueError(f"shape {idx.shape} of {idx.dtype}, {length} bytes in chunks "
+                             f"of {chunk} need ({n_chunks}, 2) integers")
+        if n_chunks > nbytes:
+            raise ValueError(f"{n_chunks} frames cannot fit in the part's {nbytes} bytes")
+        _check_stored(idx, f"{where}/index")
+        # read only now that its size is known to be what the file holds
+        index = np.asarray(idx[()], dtype="<u8")
+    except KeyError as e:
+        raise CorruptData(f"{where}: field {field} is missing ({e})") from None
+    except (ValueError, TypeError, OSError) as e:
+        raise CorruptData(f"{where}: field {field} is malformed ({e})") from None
+    if np.any(index >= 2 ** 62) or np.any(index[:, 0] + index[:, 1] > nbytes):
+        raise CorruptData(f"{where}: field index points past the {nbytes} bytes of data")
+    return data, chunk, length, index
 
 
 def _close_owner(reader) -> None:
@@ -137,7 +218,7 @@ class Hdf5PartReader:
             raise CorruptData(f"{where}/data has chunks of {self.chunk} bytes (readers take "
                               f"1 to {MAX_CHUNK_BYTES})")
         stored = dset.id.get_storage_size()
-        if self.length > 1100 * stored + self.chunk:  # deflate expands ~1032:1 at most
+        if self.length > DEFLATE_MAX_RATIO * stored + self.chunk:
             raise CorruptData(f"{where}/data claims {self.length} bytes, but only "
                               f"{stored} are stored")
 
@@ -162,38 +243,10 @@ class Hdf5FramePartReader(ZarrPartReader):
     reader's fast path), with none of HDF5's per-selection cost."""
 
     def __init__(self, group, where: str, owner=None):  # noqa: D107 (no super().__init__)
-        field = "data"
-        try:
-            data = _node(group, "data", where, dataset=True)
-            field = "data.attrs chunk_bytes"
-            self.chunk = int(data.attrs["chunk_bytes"])
-            if not 1 <= self.chunk <= MAX_CHUNK_BYTES:
-                raise ValueError(f"{self.chunk} bytes (readers take 1 to {MAX_CHUNK_BYTES})")
-            field = "data.attrs length"
-            self.length = int(data.attrs["length"])
-            if self.length < 0:
-                raise ValueError(self.length)
-            field = "index"
-            idx = _node(group, "index", where, dataset=True)
-            self.n_chunks = -(-self.length // self.chunk)
-            # the index is read only once its size is known to fit the claim
-            if idx.shape != (self.n_chunks, 2) or idx.dtype.kind not in "iu":
-                raise ValueError(f"shape {idx.shape} of {idx.dtype}, {self.length} bytes in "
-                                 f"chunks of {self.chunk} need ({self.n_chunks}, 2)")
-            index = np.asarray(idx[()], dtype="<u8")
-            if data.ndim != 1 or data.dtype != np.uint8:
-                raise ValueError(f"data is {data.dtype} of shape {data.shape}, not 1-D uint8")
-        except KeyError as e:
-            raise CorruptData(f"{where}: field {field} is missing ({e})") from None
-        except (ValueError, TypeError, OSError) as e:
-            raise CorruptData(f"{where}: field {field} is malformed ({e})") from None
+        data, self.chunk, self.length, index = _frame_index(group, where)
+        self.n_chunks = index.shape[0]
         self._nbytes = int(data.shape[0])
-        if np.any(index >= 2 ** 62) or np.any(index[:, 0] + index[:, 1] > self._nbytes):
-            raise CorruptData(f"{where}: field index points past the {self._nbytes} bytes "
-                              f"of data")
         self._base = data.id.get_offset() if self._nbytes else 0
-        if self._base is None:
-            raise CorruptData(f"{where}: its data are not stored contiguously")
         self.fast = True
         self.path = Path(group.file.filename)
         self.shard_path = where
@@ -304,8 +357,9 @@ class Hdf5Backend:
                     raise StoreFormatError(f"{self.path} is an HDF5 file but not a "
                                            f"gtcompile store")
                 try:
-                    main_state = _read_json_dataset(_node(main, "manifest", str(self.path),
-                                                          dataset=True))
+                    main_state = _read_json_dataset(
+                        _node(main, "manifest", str(self.path), dataset=True),
+                        f"{self.path}/manifest")
                 except CorruptData as e:
                     raise StoreCorruptError(f"store {e}") from None
                 except (KeyError, ValueError, OSError) as e:
@@ -318,7 +372,7 @@ class Hdf5Backend:
             side_state = None
             self.check_links()
             try:
-                side_state = json.loads(_safe.read_in(self.side, ["manifest.json"]))
+                side_state = _safe.load_json(_safe.read_in(self.side, ["manifest.json"]))
             except (FileNotFoundError, NotADirectoryError):
                 pass
             except ValueError as e:
@@ -506,11 +560,7 @@ class Hdf5Backend:
                 _node(g, "index", where, dataset=True)
                 if codec.kind != "zstd" or int(d.attrs.get("chunk_bytes", -1)) != codec.chunk:
                     return None
-                index = np.asarray(g["index"][()], dtype=np.uint64)
-                if index.ndim != 2 or index.shape[1:] != (2,) or np.any(index >= 2 ** 62) \
-                        or np.any(index[:, 0] + index[:, 1] > d.shape[0]):
-                    raise CorruptData(f"{where}: field index points past the "
-                                      f"{d.shape[0]} bytes of data")
+                d, _chunk, _length, index = _frame_index(g, where)
                 index = index.astype(np.int64)
                 out = []
                 for c0, c1 in spans:
@@ -583,8 +633,8 @@ class Hdf5Backend:
     def part_meta(self, name: str, entry: dict) -> dict:
         g, f = self._open_group(name, entry)
         try:
-            return _read_json_dataset(_node(g, "meta", f"{g.file.filename}:/parts/{name}",
-                                            dataset=True))
+            where = f"{g.file.filename}:/parts/{name}"
+            return _read_json_dataset(_node(g, "meta", where, dataset=True), f"{where}/meta")
         except (KeyError, ValueError, OSError) as e:
             raise CorruptData(f"{g.file.filename}:/parts/{name}: part metadata cannot be "
                               f"read ({e})") from None

@@ -16,6 +16,7 @@ import weakref
 from pathlib import Path
 
 from gtcompile.errors import StoreError, StoreLockedError
+from gtcompile.store import _safe
 
 __all__ = ["WriteLock"]
 
@@ -158,7 +159,7 @@ class WriteLock:
 def _read_holder(fd: int) -> dict:
     try:
         data = os.pread(fd, 4096, 0)
-        info = json.loads(data.decode()) if data else {}
+        info = _safe.load_json(data.decode()) if data else {}
         return info if isinstance(info, dict) else {}
     except (OSError, ValueError):
         return {}

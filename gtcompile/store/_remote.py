@@ -33,6 +33,7 @@ from pathlib import PurePosixPath
 
 from gtcompile.errors import StoreError, StoreLockedError
 from gtcompile.locations import LOCAL_PROTOCOLS, split_location
+from gtcompile.store import _safe
 from gtcompile.store._codec import CorruptData
 from gtcompile.store._parts import PartMissing
 from gtcompile.store._zarr import ZarrBackend, ZarrPartReader
@@ -166,7 +167,7 @@ class LeaseLock:
         except FileNotFoundError:
             return None
         try:
-            doc = json.loads(raw)
+            doc = _safe.load_json(raw)
         except ValueError:
             return {}
         return doc if isinstance(doc, dict) else {}

@@ -18,6 +18,8 @@ store becomes a path, and where the store's own files are opened and removed:
 * :func:`remove_entry` deletes one entry of a store folder without following a
   link (a link is unlinked itself; a directory is removed by ``shutil.rmtree``,
   which does not follow links on this platform).
+* :func:`load_json` parses a JSON document of the store: nesting too deep for the
+  parser is a ``ValueError`` like any other bad JSON (never a ``RecursionError``).
 
 The store's own location (the path the user passes) may itself be a link: it is
 the user's choice; nothing *inside* it is followed.
@@ -25,6 +27,7 @@ the user's choice; nothing *inside* it is followed.
 from __future__ import annotations
 
 import errno
+import json
 import os
 import re
 import shutil
@@ -34,7 +37,7 @@ from pathlib import Path
 from gtcompile.errors import StoreCorruptError, StoreError
 
 __all__ = ["MAX_PART_NAME", "part_name", "is_part_name", "child", "check_no_link",
-           "check_inside", "open_in", "read_in", "remove_entry", "LinkError"]
+           "check_inside", "open_in", "read_in", "remove_entry", "load_json", "LinkError"]
 
 #: Longest part name a reader admits (writers make 16 or, via ``write_part``, at most
 #: 64 + 9 characters).
@@ -173,6 +176,17 @@ def read_in(base, parts) -> bytes:
         return b"".join(chunks)
     finally:
         os.close(fd)
+
+
+def load_json(raw):
+    """``json.loads(raw)`` of a document read from a store. Raises ``ValueError`` for
+    anything that is not JSON, including arrays or objects nested too deeply for the
+    parser (``"[" * 100000``, which makes ``json.loads`` raise ``RecursionError``):
+    callers report both the way they report bad JSON."""
+    try:
+        return json.loads(raw)
+    except RecursionError:
+        raise ValueError("arrays or objects nested too deeply to parse") from None
 
 
 def remove_entry(root, path) -> None:

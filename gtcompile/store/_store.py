@@ -205,13 +205,43 @@ _ATOMS = frozenset((str, int, float, bool, type(None)))
 
 
 def _json_copy(v):
-    """A fresh copy of a JSON value (much faster than ``copy.deepcopy``)."""
+    """A fresh copy of a JSON value (much faster than ``copy.deepcopy``); one nested
+    too deeply for Python's recursion (as a store's JSON can be, up to what the
+    parser takes) is copied without recursing (:func:`_json_copy_flat`)."""
+    try:
+        return _json_copy_fast(v)
+    except RecursionError:
+        return _json_copy_flat(v)
+
+
+def _json_copy_fast(v):
     t = type(v)
     if t is dict:
-        return {k: x if type(x) in _ATOMS else _json_copy(x) for k, x in v.items()}
+        return {k: x if type(x) in _ATOMS else _json_copy_fast(x) for k, x in v.items()}
     if t is list:
-        return [x if type(x) in _ATOMS else _json_copy(x) for x in v]
+        return [x if type(x) in _ATOMS else _json_copy_fast(x) for x in v]
     return v
+
+
+def _json_copy_flat(v):
+    """:func:`_json_copy` with a stack of its own instead of recursion."""
+    def empty(x):
+        return {} if type(x) is dict else [] if type(x) is list else x
+
+    top = empty(v)
+    todo = [(v, top)] if top is not v else []
+    while todo:
+        src, dst = todo.pop()
+        items = src.items() if type(src) is dict else enumerate(src)
+        for k, x in items:
+            c = empty(x)
+            if type(dst) is dict:
+                dst[k] = c
+            else:
+                dst.append(c)
+            if c is not x:
+                todo.append((x, c))
+    return top
 
 
 def _select_backend(path, format: str | None):
@@ -497,10 +527,20 @@ class Store:
                                     f"{name!r} but lists no such part") from None
 
     def _meta(self, name: str) -> PartMeta:
+        """The metadata of part ``name``, checked (:class:`PartMeta`) and built with the
+        store's params: the manifest's params are what every table of the store is
+        decoded and compared with, so a part whose own differ (a part copied in from
+        another store, or edited) is refused like any other part that does not match
+        its manifest."""
         meta = self._metas.get(name)
         if meta is None:
             raw = self._backend.part_meta(name, self._entry(name))
             meta = PartMeta(raw, f"store {self.path}, part {name}")
+            if meta.params != self._params:
+                raise StoreCorruptError(
+                    f"store {self.path}, part {name}: part metadata field params is "
+                    f"{_params_text(meta.params)}, but the manifest's params are "
+                    f"{_params_text(self._params)} (the part was not built for this store)")
             self._metas[name] = meta
         return meta
 

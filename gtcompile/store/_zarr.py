@@ -267,7 +267,7 @@ class ZarrPartReader:
             import zarr
 
             try:
-                self._zarr = zarr.open_array(str(self.path), mode="r")
+                self._zarr = zarr.open_array(str(self.path), mode="r", zarr_format=3)
             except FileNotFoundError:
                 raise PartMissing(str(self.path)) from None
         try:
@@ -305,14 +305,23 @@ class ZarrPartReader:
         return read_ranges(ranges, self.chunk, self.length, self._span_zarr, scratch)
 
     def _check_tree(self) -> None:
-        """(Before zarr-python reads a part.) No link anywhere in the part's folder."""
+        """(Before zarr-python reads a part.) No link anywhere in the part's folder, and
+        nothing in it but folders and regular files: zarr-python opens its files itself
+        (blocking, following links), so a FIFO there would hang the read, a device
+        never end it."""
         if self._zarr is not None:
             return
+        from gtcompile.sources import not_regular_reason
+
         _safe.check_no_link(self.path)
         for root, dirs, files in os.walk(self.path):
             for n in dirs + files:
-                if os.path.islink(os.path.join(root, n)):
-                    raise CorruptData(_safe._link_message(Path(root) / n))
+                p = Path(root) / n
+                if os.path.islink(p):
+                    raise CorruptData(_safe._link_message(p))
+                reason = None if n in dirs else not_regular_reason(p)
+                if reason is not None:
+                    raise CorruptData(f"{p} {reason}")
 
     def close(self) -> None:
         fd, self._fd = self._fd, None
@@ -406,7 +415,7 @@ class ZarrBackend:
                     if self.files.exists("zarr.json") else "not a gtcompile store")
             raise StoreFormatError(f"{self.path} is {what} (no manifest.json)") from None
         try:
-            state = json.loads(raw)
+            state = _safe.load_json(raw)
         except ValueError as e:
             raise StoreFormatError(f"{self.files.name('manifest.json')} is not valid JSON "
                                    f"({e})") from None
@@ -528,7 +537,7 @@ class ZarrBackend:
         rel = f"{self._part_rel(name)}/zarr.json"
         path = str(self.files.path(rel))
         try:
-            doc = json.loads(self.files.read(rel))
+            doc = _safe.load_json(self.files.read(rel))
         except FileNotFoundError:
             raise PartMissing(path) from None
         except StoreError as e:  # a link, or not a regular file
