@@ -9,9 +9,14 @@ with every invalid pixel as NaN:
   returned), either byte order (a negative scale means little endian; the
   magnitude of the scale is ignored), rows stored bottom-to-top as the format
   says. Any non-finite value (Middlebury's ``inf`` holes) becomes NaN.
-* **16-bit grayscale PNG** (KITTI): ``value / 256``; ``0`` becomes NaN.
+* **16-bit grayscale PNG** (KITTI): ``value / 256``; ``0`` becomes NaN. The
+  compressed image data must inflate to exactly the rows the header names
+  (interlaced or not): more is "trailing data", never silently cut off.
+  Ancillary chunks (text, ICC profiles, ...) are checked (CRC) but not decoded.
 * **.npy**: a 2-D integer or floating array, cast to float32; non-finite
-  values become NaN. Pickles are never loaded.
+  values become NaN. A finite value outside the float32 range (a float64
+  ``1e300``) is an error, not an invalid pixel: only ``inf`` and NaN mark
+  those. Pickles are never loaded.
 
 Finite values are returned as they are, zero and negative ones included:
 whether a disparity is usable (``> 0``, ``< max_disp``) is decided later by
@@ -51,6 +56,7 @@ Middlebury does), PNG stores NaN, ``inf`` and values ``<= 0`` as ``0``.
 """
 from __future__ import annotations
 
+import bisect
 import io as _io
 import math
 import os
@@ -112,6 +118,11 @@ _PFM_FLOAT = re.compile(rb"[+-]?(?:[0-9]+\.?[0-9]*|\.[0-9]+)(?:[eE][+-]?[0-9]+)?
 # zlib header and chunk overhead this bounds how many raw bytes a PNG can hold.
 _DEFLATE_MAX_RATIO = 1100
 _PNG_COLOR_TYPES = {0: "grayscale", 2: "RGB", 3: "palette", 4: "grayscale+alpha", 6: "RGBA"}
+#: Adam7 passes: (first column, first row, column step, row step).
+_ADAM7 = ((0, 0, 8, 8), (4, 0, 8, 8), (0, 4, 4, 8), (2, 0, 4, 4), (0, 2, 2, 4),
+          (1, 0, 2, 2), (0, 1, 1, 2))
+_PNG_INFLATE_IN = 1 << 16  # compressed bytes fed per step when inflating the image data
+_PNG_INFLATE_OUT = 1 << 20  # most bytes inflated per step
 
 
 # --------------------------------------------------------------------------- reading
@@ -253,16 +264,24 @@ def _looks_like(head: bytes) -> str:
 _INF_BLOCK = 1 << 18
 
 
-def _finite_or_nan(a: np.ndarray) -> np.ndarray:
+def _finite_or_nan(a: np.ndarray, src: np.ndarray | None = None,
+                   path: str = "") -> np.ndarray:
     """Non-finite values of the float32 array ``a`` set to NaN, in place, a block of
     :data:`_INF_BLOCK` values at a time (the mask of a block is 256 KiB: decoding peaks
     at the file's bytes plus the map, not plus two full-size masks). A 540x960 or
     KITTI map is two blocks: six numpy calls, not the 24 that blocks of 2**16 values
     took (0.15 ms of a SceneFlow map when timed alone, GIL held between the calls;
-    two threads decoding maps then ran slower than one)."""
+    two threads decoding maps then ran slower than one).
+
+    ``src``: the wider array (same shape) ``a`` was cast from; an infinity of ``a``
+    where ``src`` is finite is a value beyond the float32 range, refused
+    (:func:`_out_of_float32`) instead of becoming an invalid pixel."""
     flat = a.reshape(-1) if a.flags.c_contiguous else None
     if flat is None:
-        a[np.isinf(a)] = np.nan
+        m = np.isinf(a)
+        if src is not None and m.any():
+            _out_of_float32(src, np.flatnonzero(m), path)
+        a[m] = np.nan
         return a
     step = _INF_BLOCK
     mask = np.empty(min(step, flat.shape[0]), bool)  # one mask for every block
@@ -270,8 +289,25 @@ def _finite_or_nan(a: np.ndarray) -> np.ndarray:
         blk = flat[i:i + step]
         m = np.isinf(blk, out=mask[:blk.shape[0]])
         if m.any():  # most maps have none: no masked assignment then
+            if src is not None:
+                _out_of_float32(src, np.flatnonzero(m) + i, path)
             blk[m] = np.nan  # NaN stays NaN; only the infinities change
     return a
+
+
+def _out_of_float32(src: np.ndarray, where: np.ndarray, path: str) -> None:
+    """Refuse a finite value of ``src`` among the (C-order flat) positions ``where``,
+    whose float32 cast overflowed to an infinity."""
+    rows, cols = np.unravel_index(where, src.shape)
+    vals = src[rows, cols]
+    finite = np.isfinite(vals)
+    if finite.any():
+        k = int(np.argmax(finite))
+        raise DisparityReadError(
+            path, f".npy value {float(vals[k])!r} at (row {int(rows[k])}, col "
+                  f"{int(cols[k])}) does not fit in float32 (largest "
+                  f"{np.finfo(np.float32).max:.8g}); only inf and NaN mark invalid "
+                  f"pixels")
 
 
 def _pfm_header(buf, size: int, path: str) -> tuple[int, int, int, bool, int]:
@@ -373,13 +409,14 @@ def _read_png(data, size: int, head: bytes, path: str) -> np.ndarray:
     if not head.startswith(_PNG_SIGNATURE):
         raise DisparityReadError(path, f"not a PNG file: bad signature {head[:8]!r}"
                                        f"{_looks_like(head)}")
-    data = bytes(data)  # compressed: small next to the map it decodes to
-    width, height, idat = _check_png_chunks(data, path)
-    raw = height * (1 + 2 * width)
-    if raw > _DEFLATE_MAX_RATIO * idat + 1024:
+    data = data if isinstance(data, memoryview) else memoryview(data)  # never copied
+    width, height, interlace, idat, keep = _check_png_chunks(data, path)
+    raw = _png_raw_size(width, height, interlace)
+    if raw > _DEFLATE_MAX_RATIO * sum(e - s for s, e in idat) + 1024:
         raise DisparityReadError(
             path, f"PNG header claims {width}x{height} pixels ({raw} raw bytes) but its "
-                  f"{idat} bytes of compressed data cannot hold that much")
+                  f"{sum(e - s for s, e in idat)} bytes of compressed data cannot hold "
+                  f"that much")
 
     from PIL import Image
 
@@ -390,14 +427,31 @@ def _read_png(data, size: int, head: bytes, path: str) -> np.ndarray:
         raise DisparityReadError(
             path, f"PNG refused as a decompression bomb: {width}x{height} pixels exceed "
                   f"PIL.Image.MAX_IMAGE_PIXELS = {bomb}")
+    # The one inflate: exactly the rows the header names, or an error (Pillow would
+    # stop at those rows and drop what follows unseen). Pillow gets them back as a
+    # stored (level 0) zlib stream and only undoes the row filters: no file copy, no
+    # second inflate, and no ancillary chunk (text, ICC profile) is decoded.
+    rows = _inflate_png_data(data, idat, raw, f"{width}x{height}", path)
+    stored = zlib.compress(rows, 0)
+    del rows
+    pieces = []
+    for span in keep:
+        if span is None:  # where the IDAT chunks were
+            pieces += [struct.pack(">I4s", len(stored), b"IDAT"), stored,
+                       struct.pack(">I", zlib.crc32(stored, zlib.crc32(b"IDAT")))]
+        else:
+            pieces.append(data[span[0]:span[1]])
+    stream = _Pieces(pieces)
+    del stored, pieces
     try:
-        with Image.open(_io.BytesIO(data), formats=["PNG"]) as img:
+        with Image.open(_io.BufferedReader(stream), formats=["PNG"]) as img:
             mode = img.mode
             if mode not in ("I;16", "I;16B", "I;16L", "I"):
                 raise DisparityReadError(
                     path, f"PNG mode {mode} is not supported: KITTI disparity must be "
                           f"a 16-bit grayscale PNG")
             img.load()
+            stream.close()  # the stored rows go before the array comes
             arr = np.asarray(img)
     except DisparityReadError:
         raise
@@ -408,27 +462,141 @@ def _read_png(data, size: int, head: bytes, path: str) -> np.ndarray:
     if arr.shape != (height, width):
         raise DisparityReadError(path, f"PNG decoded to shape {arr.shape}, header says "
                                        f"{height}x{width}")
-    out = arr.astype(np.float32) / np.float32(256.0)
-    out[arr == 0] = np.nan
+    out = arr.astype(np.float32)
+    del arr  # the 16-bit copy goes before the mask comes
+    np.divide(out, np.float32(256.0), out=out)
+    out[out == 0] = np.nan  # 0 / 256 is the only 0
     return out
 
 
-def _check_png_chunks(data: bytes, path: str) -> tuple[int, int, int]:
+def _png_raw_size(width: int, height: int, interlace: int) -> int:
+    """Bytes the image data of a 16-bit grayscale PNG inflate to: a filter byte and
+    two bytes a pixel per row, of each Adam7 pass when interlaced."""
+    if not interlace:
+        return height * (1 + 2 * width)
+    total = 0
+    for x0, y0, dx, dy in _ADAM7:
+        w, h = (width - x0 + dx - 1) // dx, (height - y0 + dy - 1) // dy
+        if w > 0 and h > 0:
+            total += h * (1 + 2 * w)
+    return total
+
+
+def _inflate_png_data(data: memoryview, idat: list, raw: int, shape: str,
+                      path: str) -> bytearray:
+    """The ``raw`` bytes (filtered rows) the IDAT bodies (``idat``: ``(start, end)``
+    spans of ``data``) inflate to. They must hold one zlib stream of exactly that
+    many bytes that ends with the last IDAT: more rows than the header says, junk
+    after them, or bytes after the end of the stream are "trailing data" (as after a
+    PFM's or a .npy's data), fewer are "truncated". Inflated a step at a time into
+    the result, never more than ``raw + 1`` bytes (a bomb stops there)."""
+    rows = bytearray(raw)
+    d = zlib.decompressobj()
+    got = after = 0
+    try:
+        for start, end in idat:
+            for off in range(start, end, _PNG_INFLATE_IN):
+                piece = data[off:min(off + _PNG_INFLATE_IN, end)]
+                if d.eof:
+                    after += len(piece)
+                    continue
+                while piece:
+                    out = d.decompress(piece, min(raw - got + 1, _PNG_INFLATE_OUT))
+                    if got + len(out) > raw:
+                        raise DisparityReadError(
+                            path, f"trailing data in PNG: the image data inflate to more "
+                                  f"than the {raw} bytes that the header's {shape} "
+                                  f"pixels need")
+                    rows[got:got + len(out)] = out
+                    got += len(out)
+                    if d.eof:
+                        after += len(d.unused_data)
+                        break
+                    piece = d.unconsumed_tail
+    except zlib.error as err:
+        raise DisparityReadError(path, f"broken PNG: {err}") from None
+    if after:
+        raise DisparityReadError(path, f"trailing data in PNG: {after} bytes after the end "
+                                       f"of the compressed image data")
+    if got < raw or not d.eof:
+        how = "end" if d.eof else "stop before the end of their zlib stream"
+        raise DisparityReadError(path, f"truncated PNG data: the image data {how} after "
+                                       f"{got} of the {raw} bytes that the header's "
+                                       f"{shape} pixels need")
+    return rows
+
+
+class _Pieces(_io.RawIOBase):
+    """A read-only file whose content is the buffers ``pieces`` one after another,
+    read in place (Pillow reads a PNG from it without a copy of the file).
+    :meth:`close` lets go of them."""
+
+    def __init__(self, pieces: list):
+        super().__init__()
+        self._pieces = [memoryview(p).cast("B") for p in pieces]
+        self._starts = []
+        size = 0
+        for p in self._pieces:
+            self._starts.append(size)
+            size += len(p)
+        self._size, self._pos = size, 0
+
+    def close(self) -> None:
+        self._pieces = []
+        super().close()
+
+    def readable(self) -> bool:
+        return True
+
+    def seekable(self) -> bool:
+        return True
+
+    def tell(self) -> int:
+        return self._pos
+
+    def seek(self, pos: int, whence: int = 0) -> int:
+        pos += (0, self._pos, self._size)[whence]
+        if pos < 0:
+            raise ValueError(f"negative seek position {pos}")
+        self._pos = pos
+        return pos
+
+    def readinto(self, b) -> int:
+        out = memoryview(b).cast("B")
+        n = 0
+        while n < len(out) and self._pos < self._size:
+            i = bisect.bisect_right(self._starts, self._pos) - 1
+            p = self._pieces[i]
+            off = self._pos - self._starts[i]
+            k = min(len(out) - n, len(p) - off)
+            out[n:n + k] = p[off:off + k]
+            n += k
+            self._pos += k
+        return n
+
+
+def _check_png_chunks(data: memoryview, path: str) -> tuple[int, int, int, list, list]:
     """Walk the chunk list: IHDR first, CRCs right, IEND last, nothing after it.
 
-    Returns ``(width, height, total IDAT bytes)``; refuses anything but 16-bit
-    grayscale and sizes beyond :data:`MAX_PNG_PIXELS` before any decoding.
+    Returns ``(width, height, interlace, idat, keep)``: ``idat`` the ``(start, end)``
+    spans of the IDAT bodies in ``data`` (consecutive chunks, as PNG requires),
+    ``keep`` those of the signature and the other critical chunks, with None where
+    the IDATs were (what Pillow is given; ancillary chunks are checked, not decoded).
+    Refuses anything but 16-bit grayscale and sizes beyond :data:`MAX_PNG_PIXELS`
+    before any decoding. Nothing is copied: the CRCs are computed over views.
     """
     pos = len(_PNG_SIGNATURE)
     n = len(data)
-    width = height = None
-    idat = 0
+    width = height = interlace = None
+    idat: list[tuple[int, int]] = []
+    keep = [(0, pos)]
+    prev = b""
     first = True
     while True:
         if pos + 8 > n:
             raise DisparityReadError(path, f"truncated PNG: file ends at byte {n} inside "
                                            f"a chunk header (no IEND chunk)")
-        length, ctype = struct.unpack(">I4s", data[pos:pos + 8])
+        length, ctype = struct.unpack_from(">I4s", data, pos)
         if length > 0x7FFFFFFF:
             raise DisparityReadError(path, f"broken PNG: chunk length {length} too large")
         end = pos + 12 + length
@@ -436,15 +604,16 @@ def _check_png_chunks(data: bytes, path: str) -> tuple[int, int, int]:
             raise DisparityReadError(path, f"truncated PNG: chunk {_show(ctype)} needs "
                                            f"{length} bytes, the file ends {end - n} bytes "
                                            f"early")
-        body = data[pos + 8:pos + 8 + length]
-        (crc,) = struct.unpack(">I", data[pos + 8 + length:end])
-        if zlib.crc32(ctype + body) != crc:
+        body = data[pos + 8:pos + 8 + length]  # a view
+        (crc,) = struct.unpack_from(">I", data, pos + 8 + length)
+        if zlib.crc32(body, zlib.crc32(ctype)) != crc:
             raise DisparityReadError(path, f"broken PNG: CRC mismatch in chunk {_show(ctype)}")
         if first:
             if ctype != b"IHDR" or length != 13:
                 raise DisparityReadError(path, "broken PNG: the first chunk is not a "
                                                "13-byte IHDR")
-            width, height, depth, color = struct.unpack(">IIBB", body[:10])
+            width, height, depth, color, comp, filt, interlace = struct.unpack(
+                ">IIBBBBB", body)
             if width == 0 or height == 0:
                 raise DisparityReadError(path, f"PNG size {width}x{height}: sizes must be "
                                                f"positive")
@@ -457,14 +626,29 @@ def _check_png_chunks(data: bytes, path: str) -> tuple[int, int, int]:
                 raise DisparityReadError(
                     path, f"PNG size {width}x{height} exceeds the limit of "
                           f"{max_pixels()} pixels (gtcompile.io.MAX_PNG_PIXELS)")
+            if comp != 0 or filt != 0 or interlace not in (0, 1):
+                raise DisparityReadError(
+                    path, f"broken PNG: IHDR gives compression method {comp}, filter "
+                          f"method {filt}, interlace method {interlace} (PNG defines 0, "
+                          f"0 and 0 or 1)")
             first = False
         elif ctype == b"IDAT":
-            idat += length
+            if idat and prev != b"IDAT":  # PNG: IDATs are consecutive
+                raise DisparityReadError(path, f"broken PNG: the IDAT chunks are not "
+                                               f"consecutive (a {_show(prev)} chunk lies "
+                                               f"between them)")
+            if not idat:
+                keep.append(None)  # their place in the stream Pillow reads
+            idat.append((pos + 8, pos + 8 + length))
         elif ctype == b"IEND":
             if end != n:
                 raise DisparityReadError(path, f"trailing data in PNG: {n - end} bytes "
                                                f"after the IEND chunk")
-            return width, height, idat
+            keep.append((pos, end))
+            return width, height, interlace, idat, keep
+        if not ctype[0] & 0x20 and ctype != b"IDAT":  # critical: Pillow sees it
+            keep.append((pos, end))
+        prev = ctype
         pos = end
 
 
@@ -514,10 +698,12 @@ def _read_npy(data, size: int, head: bytes, path: str) -> np.ndarray:
                                        f"{max_pixels()} pixels (gtcompile.io.MAX_PIXELS)")
     arr = np.frombuffer(data, dtype=dtype, count=math.prod(shape),
                         offset=offset).reshape(shape, order="F" if fortran else "C")
-    out = np.ascontiguousarray(arr, dtype=np.float32)
+    with np.errstate(over="ignore", invalid="ignore"):  # overflows are refused below
+        out = np.ascontiguousarray(arr, dtype=np.float32)
     if out is arr or not out.flags.writeable:
         out = out.copy()
-    return _finite_or_nan(out)
+    wider = dtype.kind == "f" and dtype.itemsize > 4  # float64 / longdouble
+    return _finite_or_nan(out, arr if wider else None, path)
 
 
 # --------------------------------------------------------------------------- writing

@@ -5,7 +5,8 @@ fsspec URL (``s3://``, ``gs://``, ``memory://``, ...):
 
 - :func:`open_regular` opens a local file only if it is a regular file (never a FIFO
   or a device); :func:`read_source` reads the object at a URL (one GET);
-  :func:`read_text_url` the text of a small file at a URL (a list file).
+  :func:`read_text_file` and :func:`read_text_url` the text of a small file (a list
+  file), local or at a URL, at most :data:`MAX_TEXT_BYTES`.
 - Source stamps (change detection without reading a file): :func:`source_stamp` from
   ``os.stat`` or what ``fs.info``/``fs.ls`` report (:func:`remote_stamp`), compared
   with :func:`same_stamp`.
@@ -30,7 +31,8 @@ from gtcompile.locations import is_url, url_protocol
 __all__ = ["is_url", "remote_stamp", "source_stamp", "same_stamp", "open_regular",
            "not_regular_reason", "missing_reason", "read_source", "read_text_url",
            "source_sha256", "source_hash", "hash_bytes", "recorded_hash", "same_content",
-           "HASH_ALGORITHM", "HASH_ALGORITHMS", "url_fs", "fs_read_text"]
+           "HASH_ALGORITHM", "HASH_ALGORITHMS", "url_fs", "fs_read_text", "read_text_file",
+           "MAX_TEXT_BYTES"]
 
 #: The gtcompile extra that installs the file system of a protocol.
 EXTRAS = {"s3": "s3", "s3a": "s3", "gs": "gcs", "gcs": "gcs"}
@@ -40,6 +42,11 @@ MTIME_FIELDS = ("mtime", "LastModified", "last_modified", "updated", "modified",
 #: ``fs.info`` fields tried, in order, for a version tag of an object.
 ETAG_FIELDS = ("ETag", "etag", "generation", "md5Hash", "version_id", "VersionId")
 _HASH_CHUNK = 1 << 20
+#: The most bytes a small text file read whole (a list file) may hold: a list of
+#: every SceneFlow sample with its two images is about 10 MB. A bigger file (or a pipe
+#: that goes on) is refused with an error instead of being read into memory.
+MAX_TEXT_BYTES = 256 << 20
+_BOM = b"\xef\xbb\xbf"
 
 
 def _fsspec(what: str):
@@ -332,21 +339,113 @@ def same_content(path, provenance) -> bool | None:
         return None
     return source_hash(path, algorithm=rec[0]) == rec[1]
 
+
+def _too_big(what: str, loc, limit: int, size: int | None = None) -> DatasetLayoutError:
+    have = f"is {size} bytes, more" if size is not None else "holds more"
+    return DatasetLayoutError(f"{what} {loc} {have} than {limit} bytes "
+                              f"(gtcompile.sources.MAX_TEXT_BYTES)")
+
+
+def _text(data, loc, what: str) -> str:
+    """``data`` decoded as UTF-8, a leading byte order mark (which some editors write)
+    dropped rather than made part of the first line."""
+    mv = memoryview(data)
+    if mv[:3] == _BOM:
+        mv = mv[3:]
+    try:
+        return str(mv, "utf-8")
+    except UnicodeDecodeError as err:
+        raise DatasetLayoutError(f"{what} {loc} is not UTF-8 text: {err}") from None
+
+
 def fs_read_text(fs, native: str, loc: str, what: str) -> str:
     """The UTF-8 text of the small file ``native`` of ``fs`` (a list file), named
-    ``loc`` in errors (:class:`DatasetLayoutError`)."""
+    ``loc`` in errors (:class:`DatasetLayoutError`): at most :data:`MAX_TEXT_BYTES`
+    (no more is fetched), a leading UTF-8 byte order mark dropped."""
+    limit = MAX_TEXT_BYTES
     try:
-        data = fs.cat_file(native)
+        data = fs.cat_file(native, start=0, end=limit + 1)
     except FileNotFoundError:
         raise DatasetLayoutError(f"{what} {loc} does not exist") from None
     except IsADirectoryError:
         raise DatasetLayoutError(f"{what} {loc} is a directory") from None
     except (OSError, ValueError) as e:
         raise DatasetLayoutError(f"cannot read {what} {loc}: {e}") from None
+    if len(data) > limit:
+        raise _too_big(what, loc, limit)
+    return _text(data, loc, what)
+
+
+def _text_mode_reason(mode: int) -> str | None:
+    """Why a file of ``mode`` is no text file to read whole: a directory, a device or
+    a socket (a regular file and a pipe are read)."""
+    if stat.S_ISDIR(mode):
+        return "is a directory"
+    if not (stat.S_ISREG(mode) or stat.S_ISFIFO(mode)):
+        return (f"is {_file_kind(mode)}, not a regular file or a pipe; only those are "
+                f"read")
+    return None
+
+
+def read_text_file(path, what: str) -> str:
+    """The UTF-8 text of the small local file ``path`` (a list file), named ``what``
+    in errors.
+
+    A regular file or a pipe (a FIFO, a shell's ``<(...)``) is read, never a device
+    (``/dev/zero`` would never end) or a socket, judged after following links. A pipe
+    is opened without blocking, so a FIFO that nobody writes to reads as empty instead
+    of hanging; one with a writer is read to its end. At most :data:`MAX_TEXT_BYTES`
+    are read; a leading UTF-8 byte order mark is dropped.
+
+    Raises
+    ------
+    DatasetLayoutError
+        The file is missing, a directory, a device or a socket, larger than
+        :data:`MAX_TEXT_BYTES`, not UTF-8, or cannot be read (one line naming it).
+    """
+    limit = MAX_TEXT_BYTES
     try:
-        return data.decode("utf-8")
-    except UnicodeDecodeError as err:
-        raise DatasetLayoutError(f"{what} {loc} is not UTF-8 text: {err}") from None
+        st = os.stat(path)
+    except FileNotFoundError:
+        why = missing_reason(path)
+        raise DatasetLayoutError(f"{what} {path} "
+                                 f"{'does not exist' if why == 'no such file' else why}") \
+            from None
+    except OSError as err:
+        raise DatasetLayoutError(f"cannot read {what} {path}: {err.strerror or err}") \
+            from None
+    reason = _text_mode_reason(st.st_mode)
+    if reason is not None:
+        raise DatasetLayoutError(f"{what} {path} {reason}")
+    if stat.S_ISREG(st.st_mode) and st.st_size > limit:
+        raise _too_big(what, path, limit, st.st_size)
+    try:  # non-blocking: a FIFO without a writer opens at once (and then reads EOF)
+        fd = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0)
+                     | getattr(os, "O_CLOEXEC", 0))
+    except FileNotFoundError:
+        raise DatasetLayoutError(f"{what} {path} does not exist") from None
+    except OSError as err:
+        raise DatasetLayoutError(f"cannot read {what} {path}: {err.strerror or err}") \
+            from None
+    try:
+        reason = _text_mode_reason(os.fstat(fd).st_mode)  # replaced since the stat?
+        if reason is not None:
+            raise DatasetLayoutError(f"{what} {path} {reason}")
+        os.set_blocking(fd, True)  # a pipe with a writer: wait for its data
+        buf = bytearray()
+        while len(buf) <= limit:
+            chunk = os.read(fd, min(limit + 1 - len(buf), 1 << 20))
+            if not chunk:
+                break
+            buf += chunk
+    except OSError as err:
+        raise DatasetLayoutError(f"cannot read {what} {path}: {err.strerror or err}") \
+            from None
+    finally:
+        os.close(fd)
+    if len(buf) > limit:
+        raise _too_big(what, path, limit)
+    return _text(buf, path, what)
 
 
 def read_text_url(url: str, what: str) -> str:

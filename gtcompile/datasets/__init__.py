@@ -16,7 +16,9 @@ Typical use::
     d = load_disparity(samples[0])          # float32 (H, W), NaN invalid
 
 Walking rules common to every layout: symbolic links are followed (a link back to
-one of its own ancestors is not entered twice), names starting with ``.`` are
+one of its own ancestors is not entered twice; a walk that reaches one real directory
+by more than :data:`~gtcompile.datasets.tree.MAX_LINK_PATHS` paths, links fanning
+out, is an error, never a shortened walk), names starting with ``.`` are
 ignored, and nothing is guessed: a ROOT that does not match raises
 :class:`~gtcompile.errors.DatasetLayoutError` saying what was expected and what was
 found, and an option the layout cannot honour raises :class:`DatasetOptionError`.

@@ -5,6 +5,7 @@ import fnmatch
 import os
 
 from gtcompile.datasets.layout import Layout, _subset_of
+from gtcompile.datasets.tree import LinkPaths
 from gtcompile.errors import DatasetLayoutError, DatasetOptionError
 
 
@@ -12,15 +13,23 @@ def _glob_match(tree, top: str, pattern: str) -> list[tuple[str, ...]]:
     """Relative parts of the files under ``top`` matching ``pattern`` (``/``-separated,
     ``*``/``?``/``[...]`` within a component, ``**`` for zero or more directories).
     Symlinks followed, hidden names skipped (unless the pattern component itself
-    starts with ``.``)."""
-    segs = [s for s in pattern.split("/") if s not in ("", ".")]
+    starts with ``.``); reaching one directory at one pattern component by more than
+    :data:`~gtcompile.datasets.tree.MAX_LINK_PATHS` paths is an error
+    (:class:`~gtcompile.datasets.tree.LinkPaths`)."""
+    segs: list[str] = []
+    for s in pattern.split("/"):
+        if s not in ("", ".") and not (s == "**" and segs[-1:] == ["**"]):
+            segs.append(s)  # "**/**" matches what "**" does
     out: set[tuple[str, ...]] = set()
     seen: set[tuple[int, tuple[str, ...]]] = set()
+    paths = LinkPaths(top)
 
     def rec(path: str, rel: tuple[str, ...], i: int, chain: tuple) -> None:
         if (i, rel) in seen:
             return
         seen.add((i, rel))
+        if chain[-1] is not None:  # one path per (component, directory) without links
+            paths.enter((i, chain[-1]), rel, path)
         seg = segs[i]
         last = i == len(segs) - 1
         if seg == "**":

@@ -51,8 +51,16 @@ def _listed_image(tree, root: str, lf: str, lineno: int, side: str, raw: str):
                                  f"the dataset root {root}")
     path = tree.join(root, key)
     if not tree.isfile(path):
-        raise DatasetLayoutError(f"{lf}:{lineno}: listed {side} image {path} does not exist")
+        raise DatasetLayoutError(f"{lf}:{lineno}: listed {side} image {path} "
+                                 f"{_not_a_file(tree, path)}")
     return tree.path(tree.abspath(path))
+
+
+def _not_a_file(tree, path: str) -> str:
+    """Why a listed ``path`` that is no file of the tree is not one: ``"is a
+    directory"`` (as :func:`gtcompile.sources.not_regular_reason` words it) or ``"does
+    not exist"``."""
+    return "is a directory" if tree.isdir(path) else "does not exist"
 
 
 def _list_location(lf) -> str:
@@ -64,7 +72,9 @@ def _list_location(lf) -> str:
 
 
 def _read_list(lf: str) -> str:
-    """The text of a list file, local or at a URL."""
+    """The text of a list file, local or at a URL (a regular file or a pipe, at most
+    :data:`gtcompile.sources.MAX_TEXT_BYTES`, a leading UTF-8 byte order mark
+    dropped: :func:`gtcompile.sources.read_text_file`)."""
     if is_url(lf):
         return read_text_url(lf, "list file")
     return LOCAL.read_text(lf, "list file")
@@ -83,8 +93,11 @@ class ListLayout(Layout):
     disparity path; ``image_columns=(l, r)`` optionally names the columns of the
     left and right images. Every listed disparity file, and every listed image, must
     exist and lie under ROOT (the error names the list file, the line and the path);
-    ``-`` in both image columns says that a line's sample has no images. A key listed
-    twice is an error. Paths
+    ``-`` in both image columns says that a line's sample has no images (a listed
+    directory is an error saying so). A key listed twice is an error. The list file
+    is UTF-8 (a leading byte order mark is dropped), a regular file or a pipe (a FIFO
+    without a writer reads as empty; a device is refused), of at most
+    :data:`gtcompile.sources.MAX_TEXT_BYTES`. Paths
     with spaces are not supported. Keys are the listed paths normalised (``a/./b``
     -> ``a/b``); subset = first path component of the key; view ``"left"``; split
     None; ``sparse`` as given (default False). No value convention is applied by
@@ -130,8 +143,8 @@ class ListLayout(Layout):
             first_line[key] = lineno
             path = tree.join(root, key)
             if not tree.isfile(path):
-                raise DatasetLayoutError(f"{lf}:{lineno}: listed disparity file {path} does "
-                                         f"not exist")
+                raise DatasetLayoutError(f"{lf}:{lineno}: listed disparity file {path} "
+                                         f"{_not_a_file(tree, path)}")
             left = right = None
             if opts.image_columns:
                 shown = [fields[c] for c in opts.image_columns]

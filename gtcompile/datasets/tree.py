@@ -6,7 +6,9 @@ layout's code serves local folders and fsspec URLs (``s3://``, ``gs://``,
 
 - :class:`LocalTree` (one instance, :data:`LOCAL`): the operating system's calls.
   Sample paths are :class:`pathlib.Path` objects; symbolic links are followed (a
-  link back to one of its own ancestors is not entered twice).
+  link back to one of its own ancestors is not entered twice, and a walk that
+  reaches one directory by more than :data:`MAX_LINK_PATHS` paths is refused:
+  :class:`LinkPaths`).
 - :class:`RemoteTree`: one fsspec file system. Everything a layout handles for a
   remote root is a URL string (the ROOT URL as given, ``/``-joined with the names
   below it), so error messages, ``Sample.path`` and the provenance name the object
@@ -26,9 +28,21 @@ from typing import Callable, Iterator, Protocol
 
 from gtcompile.errors import DatasetLayoutError
 from gtcompile.locations import LOCAL_PROTOCOLS, is_url, url_protocol
-from gtcompile.sources import fs_read_text, remote_stamp, source_stamp, url_fs
+from gtcompile.sources import (fs_read_text, read_text_file, remote_stamp, source_stamp,
+                               url_fs)
 
-__all__ = ["Tree", "LocalTree", "RemoteTree", "LOCAL", "open_tree", "split_root", "join"]
+__all__ = ["Tree", "LocalTree", "RemoteTree", "LOCAL", "open_tree", "split_root", "join",
+           "LinkPaths", "MAX_LINK_PATHS"]
+
+#: The most paths by which one walk may reach the same real directory
+#: ``(st_dev, st_ino)`` through symbolic links. A folder linked into a dataset under a
+#: few names is walked under each of them (its samples are found once per name); but
+#: links that fan out (every level linking the next twice) multiply the paths at
+#: each level, so a tree of a few KB would take hours: a walk that reaches one
+#: directory by more paths than this is a :class:`DatasetLayoutError` (never a
+#: silently shortened walk). It bounds every walk to this many times the tree's real
+#: directories.
+MAX_LINK_PATHS = 8
 
 
 class Tree(Protocol):
@@ -142,11 +156,53 @@ def _listing(path: str) -> tuple[list[str], list[str]]:
     return dirs, files
 
 
+class LinkPaths:
+    """The paths by which one walk of ``top`` reached each real directory.
+
+    :meth:`enter` counts one more path to a directory; more than
+    :data:`MAX_LINK_PATHS` paths to one is a :class:`DatasetLayoutError` naming it
+    and two of its paths (symbolic links that fan out), so that no walk does more
+    than ``MAX_LINK_PATHS`` times the work of the tree's real directories.
+
+    Parameters
+    ----------
+    top : str
+        The walk's top (a local path), as the message names it.
+    """
+
+    __slots__ = ("top", "limit", "first", "count")
+
+    def __init__(self, top: str):
+        self.top = top
+        self.limit = MAX_LINK_PATHS
+        self.first: dict = {}
+        self.count: dict = {}
+
+    def enter(self, key, rel: tuple[str, ...], path: str) -> None:
+        """One more path ``rel`` (parts below ``top``; ``path`` the location) to the
+        directory ``key`` (its identity, e.g. ``(st_dev, st_ino)``)."""
+        n = self.count.get(key, 0) + 1
+        self.count[key] = n
+        if n == 1:
+            self.first[key] = rel
+        elif n > self.limit:
+            first = os.path.join(self.top, *self.first[key])
+            raise DatasetLayoutError(
+                f"symbolic links under {self.top} lead to the directory "
+                f"{os.path.realpath(path)} by more than {self.limit} paths ({first}, "
+                f"{path}, ...): links that fan out multiply the paths at every level; "
+                f"link a directory into the tree at most {self.limit} times "
+                f"(gtcompile.datasets.tree.MAX_LINK_PATHS)")
+
+
 def _walk(top: str) -> Iterator[tuple[tuple[str, ...], list[str]]]:
     """Yield ``(relative dir parts, non-hidden file names)`` for every directory under
     ``top`` (``top`` itself first as ``()``). Follows symlinks; a symlink to one of
-    its own ancestors is not entered."""
+    its own ancestors is not entered, and reaching one directory by more than
+    :data:`MAX_LINK_PATHS` paths is an error (:class:`LinkPaths`)."""
     st = os.stat(top)
+    paths = LinkPaths(top)
+    paths.enter((st.st_dev, st.st_ino), (), top)
     stack = [(top, (), ((st.st_dev, st.st_ino),))]
     while stack:
         path, rel, chain = stack.pop()
@@ -177,6 +233,7 @@ def _walk(top: str) -> Iterator[tuple[tuple[str, ...], list[str]]]:
                 continue
             if ident in chain:
                 continue  # a link back to an ancestor: its files are already walked
+            paths.enter(ident, rel + (e.name,), e.path)
             stack.append((e.path, rel + (e.name,), chain + (ident,)))
 
 
@@ -247,18 +304,10 @@ class LocalTree:
 
     @staticmethod
     def read_text(path: str, what: str) -> str:
-        try:
-            with open(path, encoding="utf-8") as f:
-                return f.read()
-        except FileNotFoundError:
-            raise DatasetLayoutError(f"{what} {path} does not exist") from None
-        except IsADirectoryError:
-            raise DatasetLayoutError(f"{what} {path} is a directory") from None
-        except UnicodeDecodeError as err:
-            raise DatasetLayoutError(f"{what} {path} is not UTF-8 text: {err}") from None
-        except OSError as err:
-            raise DatasetLayoutError(f"cannot read {what} {path}: {err.strerror or err}") \
-                from None
+        """:func:`gtcompile.sources.read_text_file`: a regular file or a pipe, never a
+        device; a FIFO without a writer reads as empty; at most
+        :data:`~gtcompile.sources.MAX_TEXT_BYTES`."""
+        return read_text_file(path, what)
 
 
 
