@@ -154,3 +154,23 @@ def victim_intact(path: Path) -> bool:
 def key_in_part(store: Path, name: str) -> str:
     """A key the manifest maps to part ``name``."""
     return sorted(k for k, v in manifest(store)["samples"].items() if v[0] == name)[0]
+
+
+# ------------------------------------------------------------------- the CLI
+def run(*args):
+    """``gtcompile ARGS`` in this process (click's runner)."""
+    from click.testing import CliRunner
+    from gtcompile_cli.main import main
+
+    return CliRunner().invoke(main, [str(a) for a in args])
+
+
+def assert_one_line_error(r, *words):
+    """Exit code 1, a one-line ``Error: ...`` naming ``words``, no traceback."""
+    assert r.exit_code == 1, r.output
+    assert isinstance(r.exception, SystemExit), repr(r.exception)  # not a crash
+    lines = [ln for ln in r.output.splitlines() if ln.strip()]
+    assert lines and lines[-1].startswith("Error: "), r.output
+    assert "Traceback" not in r.output
+    for w in words:
+        assert w in lines[-1], (w, lines[-1])

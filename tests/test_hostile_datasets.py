@@ -25,32 +25,17 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from click.testing import CliRunner
 
 import gtcompile.datasets.tree as gtree
 import gtcompile.io as gio
 import gtcompile.sources as gsrc
 from gtcompile.datasets import discover
 from gtcompile.errors import DatasetLayoutError, DisparityReadError
-from gtcompile_cli.main import main
+
+from hostile import assert_one_line_error, run
 
 
 # ---------------------------------------------------------------------- helpers
-def run(*args):
-    return CliRunner().invoke(main, [str(a) for a in args])
-
-
-def assert_one_line_error(r, *words):
-    """Exit code 1, a one-line ``Error: ...`` naming ``words``, no traceback."""
-    assert r.exit_code == 1, r.output
-    assert isinstance(r.exception, SystemExit), repr(r.exception)  # not a crash
-    lines = [ln for ln in r.output.splitlines() if ln.strip()]
-    assert lines and lines[-1].startswith("Error: "), r.output
-    assert "Traceback" not in r.output
-    for w in words:
-        assert w in lines[-1], (w, lines[-1])
-
-
 def _cli(*args, timeout=60, **kw):
     return subprocess.run([sys.executable, "-c", "from gtcompile_cli.main import main; main()",
                            *map(str, args)], capture_output=True, text=True, timeout=timeout,

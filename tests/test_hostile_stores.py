@@ -15,14 +15,13 @@ import threading
 import h5py
 import numpy as np
 import pytest
-from click.testing import CliRunner
 
 from gtcompile.errors import StoreCorruptError, StoreError
 from gtcompile.store import open_store
-from gtcompile_cli.main import main
 
 import hostile as H
 from fake_trees import make_sceneflow
+from hostile import assert_one_line_error, run
 
 FORMATS = ["zarr", "hdf5"]
 #: Far beyond any machine's memory: a read of it fails at once (MemoryError) rather
@@ -31,21 +30,6 @@ HUGE = 1 << 40
 
 
 # ---------------------------------------------------------------------- helpers
-def run(*args):
-    return CliRunner().invoke(main, [str(a) for a in args])
-
-
-def assert_one_line_error(r, *words):
-    """Exit code 1, a one-line ``Error: ...`` naming ``words``, no traceback."""
-    assert r.exit_code == 1, r.output
-    assert isinstance(r.exception, SystemExit), repr(r.exception)  # not a crash
-    lines = [ln for ln in r.output.splitlines() if ln.strip()]
-    assert lines and lines[-1].startswith("Error: "), r.output
-    assert "Traceback" not in r.output
-    for w in words:
-        assert w in lines[-1], (w, lines[-1])
-
-
 def _cli(*args, timeout=30):
     return subprocess.run([sys.executable, "-c", "from gtcompile_cli.main import main; main()",
                            *map(str, args)], capture_output=True, text=True, timeout=timeout)
@@ -229,7 +213,7 @@ def _no_hang(fn, fifo, seconds=20):
     def target():
         try:
             fn()
-        except BaseException as e:  # noqa: BLE001 (handed to the test)
+        except BaseException as e:
             out["e"] = e
     t = threading.Thread(target=target, daemon=True)
     t.start()

@@ -15,33 +15,19 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from click.testing import CliRunner
 
 import gtcompile.io as gio
 from gtcompile.errors import DisparityReadError, StoreCorruptError, StoreError
 from gtcompile.store import open_store
-from gtcompile_cli.main import main
 
 import hostile as H
 from fake_trees import make_sceneflow
+from hostile import assert_one_line_error, run
 
 FORMATS = ["zarr", "hdf5"]
 
 
 # ---------------------------------------------------------------------- helpers
-def run(*args):
-    return CliRunner().invoke(main, [str(a) for a in args])
-
-
-def assert_one_line_error(r, *words):
-    """Exit code 1, a one-line ``Error: ...`` naming ``words``, no traceback."""
-    assert r.exit_code == 1, r.output
-    assert isinstance(r.exception, SystemExit), repr(r.exception)  # not a crash
-    lines = [ln for ln in r.output.splitlines() if ln.strip()]
-    assert lines and lines[-1].startswith("Error: "), r.output
-    assert "Traceback" not in r.output
-    for w in words:
-        assert w in lines[-1], (w, lines[-1])
 
 
 def build(tree, store):
@@ -680,7 +666,7 @@ def test_11_a_widened_table_is_refused_by_the_dataset_and_export(tmp_path):
     # The checksum covers a segment and its band directory, not the shape in the part
     # metadata; a table of dense bands decodes at any larger width. Whatever reads a
     # table beside its ground truth compares the two shapes first.
-    torch = pytest.importorskip("torch")  # noqa: F841
+    torch = pytest.importorskip("torch")
     from gtcompile.torch import StereoModesDataset
 
     tree = make_sceneflow(tmp_path / "sf", n=2, size=(24, 48))
