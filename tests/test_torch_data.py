@@ -263,7 +263,25 @@ def test_stale_store_is_detected(tmp_path):
     d[:, :] = np.nan  # the file changes after the build
     gtcompile.io.write_pfm(tree.path(key), d)
     ds = StereoModesDataset(tree.root, tmp_path / "s.zarr", "sceneflow", crop=CROP)
-    with pytest.raises(StoreError, match="valid pixels differ.*rebuild"):
+    with pytest.raises(StoreError, match="content hash differs.*rebuild"):
+        ds[0]
+
+
+def test_a_store_of_another_tree_with_the_same_keys_is_detected(tmp_path):
+    # dense SceneFlow maps: every pixel valid in both trees, so the valid masks agree
+    # and only the content hash tells the tables of one tree from the other's maps
+    kw = dict(n=2, size=SIZE, parts=("FlyingThings3D",), ft3d_splits=("TRAIN",))
+    built = make_sceneflow(tmp_path / "a", seed=1, **kw)
+    other = make_sceneflow(tmp_path / "b", seed=2, **kw)
+    assert built.keys("left") == other.keys("left")
+    for key in other.keys("left"):
+        assert np.isfinite(other.arrays[key]).all() and np.isfinite(built.arrays[key]).all()
+    build(built.root, tmp_path / "s.zarr", dataset="sceneflow", workers=1)
+    assert len(StereoModesDataset(built.root, tmp_path / "s.zarr", "sceneflow", crop=CROP)[0]
+               ["modes"].index) >= 0  # its own tree reads
+    ds = StereoModesDataset(other.root, tmp_path / "s.zarr", "sceneflow", crop=CROP)
+    with pytest.raises(StoreError, match=f"the table of {ds.samples[0].key!r} was not built "
+                                         f"from .*content hash differs.*another dataset root"):
         ds[0]
 
 

@@ -673,13 +673,10 @@ class StereoModesDataset(torch.utils.data.Dataset):
         gs = self._other_sample(s) if flip else s  # the ground truth used
         mirrored = gs.view == "right"
         lp, rp = self._images[index]
-        gt = load_disparity(gs)
         if self.with_modes and not self.on_the_fly:
-            stored = tuple(self._open_store().shape(gs.key))  # metadata only
-            if stored != gt.shape:
-                raise StoreError(f"store {self.store_path}: the table of {gs.key!r} is "
-                                 f"{stored[0]}x{stored[1]} but its ground truth {gs.path} is "
-                                 f"{gt.shape[0]}x{gt.shape[1]}; rebuild the store")
+            gt = self._stored_ground_truth(gs)
+        else:
+            gt = load_disparity(gs)
         try:  # each image's size is checked from its header, before it is decoded
             left, right = read_image(lp, gt.shape), read_image(rp, gt.shape)
         except ValueError as e:
@@ -740,6 +737,47 @@ class StereoModesDataset(torch.utils.data.Dataset):
         if table is not None:
             item["modes"] = table
         return item
+
+    def _stored_ground_truth(self, gs) -> np.ndarray:
+        """The ground truth of ``gs``, checked against what the store's table of it was
+        built from: the same content (the hash its provenance records, over the bytes
+        decoded here: a dense map has every pixel valid, so only the hash tells a file
+        of another dataset root, or one changed since the build, from the right one)
+        and the same shape as the table (the part metadata's, which its checksum does
+        not cover). A StoreError otherwise."""
+        from gtcompile.datasets import load_disparity
+        from gtcompile.locations import is_url
+        from gtcompile.sources import hash_bytes, open_regular, read_source, recorded_hash
+
+        from gtcompile.errors import DisparityReadError
+        from gtcompile.io import _max_file_bytes
+
+        store = self._open_store()
+        path = os.fspath(gs.path)
+        if is_url(path):
+            data = read_source(path)
+        else:
+            with open(open_regular(path), "rb") as f:  # never a FIFO or device
+                if os.fstat(f.fileno()).st_size > _max_file_bytes():
+                    return load_disparity(gs)  # refused unread, with the reader's message
+                try:
+                    data = f.read()
+                except OSError as e:
+                    raise DisparityReadError(path, f"cannot read ({e.strerror or e})") from None
+        rec = recorded_hash(store.provenance(gs.key))
+        if rec is not None and hash_bytes(data, rec[0]) != rec[1]:
+            raise StoreError(f"store {self.store_path}: the table of {gs.key!r} was not built "
+                             f"from {path} (its {rec[0]} content hash differs: the file "
+                             f"changed since the build, or the store was built from another "
+                             f"dataset root); rebuild the store")
+        gt = load_disparity(gs, data=data)
+        del data
+        stored = tuple(store.shape(gs.key))  # metadata only
+        if stored != gt.shape:
+            raise StoreError(f"store {self.store_path}: the table of {gs.key!r} is "
+                             f"{stored[0]}x{stored[1]} but its ground truth {path} is "
+                             f"{gt.shape[0]}x{gt.shape[1]}; rebuild the store")
+        return gt
 
     def _image_tensor(self, img: np.ndarray) -> torch.Tensor:
         chw = img.transpose(2, 0, 1)
