@@ -73,14 +73,15 @@ class WindowType(click.ParamType):
     def convert(self, value, param, ctx):
         if isinstance(value, tuple):
             return value
-        from gtcompile.params import split_window_text, window_is_valid
+        from gtcompile.params import MAX_WINDOW_PIXELS, split_window_text, window_is_valid
 
         split = split_window_text(value)
         if split is None:
             self.fail(f"{value!r} should be of format MxN, e.g. 1x9", param, ctx)
         m, n = split
         if not window_is_valid(m, n):
-            self.fail(f"{value!r}: both window sizes must be odd and positive, e.g. 1x9 or 3x9",
+            self.fail(f"{value!r}: both window sizes must be odd and positive (at most "
+                      f"{MAX_WINDOW_PIXELS} pixels in all), e.g. 1x9 or 3x9",
                       param, ctx)
         return (m, n)
 

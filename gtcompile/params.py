@@ -13,16 +13,21 @@ import json
 import math
 from typing import Any, Mapping
 
-__all__ = ["TableParams", "SEMANTICS", "parse_window", "split_window_text",
-           "window_is_valid", "params_text"]
+__all__ = ["TableParams", "SEMANTICS", "MAX_WINDOW_PIXELS", "parse_window",
+           "split_window_text", "window_is_valid", "params_text"]
 
 #: The two weight/clustering semantics (see docs/algorithm.md).
 SEMANTICS = ("dbscan", "reference")
+#: The most pixels a window may hold (``m * n``): a cluster's size is stored as a
+#: uint16 (``ModeTable.count``), so a larger window could overflow it. (The paper's
+#: windows hold 9 and 27; a window far larger clusters for hours per map.)
+MAX_WINDOW_PIXELS = 65535
 
 
 def window_is_valid(m: int, n: int) -> bool:
-    """Both window sizes odd and positive."""
-    return not (m < 1 or n < 1 or m % 2 == 0 or n % 2 == 0)
+    """Both window sizes odd and positive, and at most :data:`MAX_WINDOW_PIXELS`
+    pixels in all."""
+    return not (m < 1 or n < 1 or m % 2 == 0 or n % 2 == 0 or m * n > MAX_WINDOW_PIXELS)
 
 
 def split_window_text(text: str) -> tuple[int, int] | None:
@@ -46,7 +51,8 @@ def parse_window(window) -> tuple[int, int]:
     except (TypeError, ValueError):
         raise ValueError(f"window must be (m, n) or 'MxN', got {window!r}") from None
     if not window_is_valid(m, n):
-        raise ValueError(f"window sizes must be odd and positive, got {m}x{n}")
+        raise ValueError(f"window sizes must be odd and positive, at most "
+                         f"{MAX_WINDOW_PIXELS} pixels in all, got {m}x{n}")
     return m, n
 
 
@@ -82,7 +88,8 @@ class TableParams:
         if self.max_disp is not None:
             object.__setattr__(self, "max_disp", float(self.max_disp))
         if not window_is_valid(m, n):
-            raise ValueError(f"window must be odd positive sizes (m, n), got {self.window!r}")
+            raise ValueError(f"window must be odd positive sizes (m, n), at most "
+                             f"{MAX_WINDOW_PIXELS} pixels in all, got {self.window!r}")
         if not math.isfinite(self.eps) or self.eps < 0:
             raise ValueError(f"eps must be a finite number >= 0, got {self.eps!r}")
         if self.min_pts < 1:

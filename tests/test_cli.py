@@ -104,6 +104,7 @@ def test_build_list_and_glob_layouts(sf, tmp_path):
 @pytest.mark.parametrize("args,needle", [
     (["--window", "2x9"], "odd"),
     (["--window", "19"], "should be of format MxN, e.g. 1x9"),
+    (["--window", "99999x99999"], "at most 65535 pixels in all"),  # no 37 GiB allocation
     (["--views", "up"], "left, right or left,right"),
     (["--max-disp", "-3"], "positive number or 'none'"),
     (["--workers", "0"], "--workers"),

@@ -117,9 +117,15 @@ def test_params_validation_and_json():
     assert TableParams.from_dict(p.to_dict()) == p
     for kw, msg in [({"window": (2, 9)}, "odd"), ({"eps": float("nan")}, "eps"),
                     ({"min_pts": 0}, "min_pts"), ({"max_disp": 0}, "max_disp"),
-                    ({"semantics": "x"}, "semantics")]:
+                    ({"semantics": "x"}, "semantics"),
+                    # cluster sizes are uint16: a window of more pixels could overflow one
+                    ({"window": (257, 257)}, "at most 65535 pixels in all"),
+                    ({"window": (99999, 99999)}, "at most 65535 pixels in all")]:
         with pytest.raises(ValueError, match=msg):
             TableParams(**kw)
+    assert TableParams(window=(1, 65535)).window == (1, 65535)  # the largest allowed
+    with pytest.raises(ValueError, match="at most 65535 pixels in all, got 3x65535"):
+        gtcompile.params.parse_window("3x65535")
 
 
 def test_concat_ranges():
