@@ -423,3 +423,16 @@ def test_cli_runs_with_one_blas_thread_unless_told(monkeypatch, tmp_path, user):
     r = CliRunner().invoke(main, ["info", str(tmp_path)])
     assert r.exit_code == 1 and "no store there yet" in r.output  # the command ran
     assert os.environ["OPENBLAS_NUM_THREADS"] == (user or "1")
+
+
+@pytest.mark.parametrize("have,asked", [("zarr", "hdf5"), ("hdf5", "zarr")])
+def test_build_refuses_a_format_other_than_the_stores(sf, tmp_path, have, asked):
+    # the existing store decides its backend; --format naming the other one used to
+    # be ignored ("nothing to build", exit 0), leaving the user believing otherwise
+    store = tmp_path / "s.any"
+    run("build", sf.root, "-o", store, "--format", have, "-q")
+    r = run("build", sf.root, "-o", store, "--format", asked, "-q", ok=False)
+    assert r.exit_code == 1 and "Traceback" not in r.output
+    assert f"is a {have} store, but the build asks for format {asked!r}" in r.output
+    run("build", sf.root, "-o", store, "--format", have, "-q")  # its own format: fine
+    run("build", sf.root, "-o", store, "-q")

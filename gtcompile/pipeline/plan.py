@@ -137,6 +137,10 @@ def plan_build(root, store, *, dataset: str | None = None, params: TableParams |
         plan.store_exists = True
         reader = open_store(store, mode="r")
         try:
+            if format is not None and reader.backend != format:
+                raise BuildError(f"store {store!r} is a {reader.backend} store, but the build "
+                                 f"asks for format {format!r}; build into another path, or "
+                                 f"leave the format out to extend this store")
             plan.store_params = reader.params
             if reader.params != params and not overwrite:
                 raise BuildError(
