@@ -488,7 +488,8 @@ def main():
 @click.option("--keep-going", is_flag=True,
               help="Record broken sources as failures and build the rest (exit 1 at the end).")
 @click.option("--prune", is_flag=True,
-              help="Remove store samples whose source file disappeared.")
+              help="Remove store samples whose source file disappeared (and those "
+                   "built from another dataset root, which a build refuses to mix in).")
 @click.option("--overwrite", is_flag=True,
               help="Empty the store and rebuild it from scratch (needed to change the "
                    "parameters of an existing store).")

@@ -436,3 +436,27 @@ def test_build_refuses_a_format_other_than_the_stores(sf, tmp_path, have, asked)
     assert f"is a {have} store, but the build asks for format {asked!r}" in r.output
     run("build", sf.root, "-o", store, "--format", have, "-q")  # its own format: fine
     run("build", sf.root, "-o", store, "-q")
+
+
+def test_build_refuses_to_mix_two_dataset_roots_in_one_store(sf, tmp_path):
+    # a store of one tree, then a build of another tree into it: the first tree's
+    # samples are not "gone", they belong to another root. Exit 0 with both in one
+    # store (and a hint to --prune them) is what 0.4.0 did.
+    import shutil
+
+    store = tmp_path / "s.zarr"
+    run("build", sf.root, "-o", store, "-q")
+    first = sorted(open_store(store).keys())
+    k = make_kitti2015(tmp_path / "k", n=1, views=("left",))
+    r = run("build", k.root, "-o", store, "-q", ok=False)
+    assert r.exit_code == 1 and "Traceback" not in r.output
+    line = r.output.strip().splitlines()[-1]
+    assert (f"holds {len(first)} sample(s) built from another dataset root "
+            f"({os.path.abspath(sf.root)!r}") in line and "--prune" in line
+    assert sorted(open_store(store).keys()) == first  # nothing lost, nothing added
+    # the same tree moved elsewhere is the same dataset: every source is found
+    moved = tmp_path / "moved"
+    shutil.copytree(sf.root, moved)  # copy2: the stamps come along
+    run("build", moved, "-o", store, "-q")
+    run("build", k.root, "-o", store, "--prune", "-q")  # asked for: the old root's go
+    assert all(key.startswith("training/") for key in open_store(store).keys())

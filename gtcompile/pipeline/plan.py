@@ -10,7 +10,7 @@ from typing import Any, Sequence
 from gtcompile.datasets import LAYOUTS
 from gtcompile.errors import BuildError, DatasetLayoutError
 from gtcompile.locations import store_format
-from gtcompile.pipeline.paths import _relpath_under, dataset_root, store_location
+from gtcompile.pipeline.paths import _relpath_under, _root_text, dataset_root, store_location
 from gtcompile.pipeline.summary import _params_text
 from gtcompile.store import validate_key
 from gtcompile.params import TableParams
@@ -57,6 +57,9 @@ class BuildPlan:
         re-clustering a file that was only touched; a format 3.0 record is SHA-256).
     sparse : bool
         Some sample has sparse ground truth (KITTI).
+    foreign : dict
+        The missing keys whose provenance names a dataset root other than ``root``
+        (key -> that root): samples of another dataset, not gone from this one.
     """
 
     root: str
@@ -74,6 +77,7 @@ class BuildPlan:
     overwrite: bool = False
     old_hash: dict = dataclasses.field(default_factory=dict, repr=False)
     sparse: bool = False
+    foreign: dict = dataclasses.field(default_factory=dict, repr=False)
 
     @property
     def todo(self) -> list[_Todo]:
@@ -155,6 +159,7 @@ def plan_build(root, store, *, dataset: str | None = None, params: TableParams |
             _close(reader)
     seen = set()
     relpath = _relpath_under(root)
+    here = _root_text(root)
     for s in samples:
         seen.add(s.key)
         p = prov_all.get(s.key)
@@ -188,6 +193,9 @@ def plan_build(root, store, *, dataset: str | None = None, params: TableParams |
         src = (p or {}).get("source")
         if not _under_root(src) or not tree.exists(tree.join(root, src)):
             plan.missing.append(k)  # a source named outside ROOT is not looked for
+            recorded = (p or {}).get("root")
+            if isinstance(recorded, str) and recorded != here:
+                plan.foreign[k] = recorded
         else:
             plan.other += 1
     plan.missing.sort()

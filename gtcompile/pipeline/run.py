@@ -32,6 +32,13 @@ def _plan_and_summary(root, store, params: TableParams, select: dict, *, overwri
         warn(f"{plan.dataset} ground truth is sparse and the window has 1 row "
              f"({params.window[0]}x{params.window[1]}): the paper uses 3x9 for sparse "
              f"ground truth (--window 3x9)")
+    if plan.foreign and not prune:
+        key, other = min(plan.foreign.items())
+        raise BuildError(
+            f"store {plan.store!r} holds {len(plan.foreign)} sample(s) built from another "
+            f"dataset root ({other!r}, e.g. {key!r}) that are not under {plan.root!r}; "
+            f"building would mix the two datasets in one store. Build into another store, "
+            f"or pass --prune to remove those samples (--overwrite to start over)")
     if plan.missing and not prune:
         warn(f"{len(plan.missing)} store sample(s) have no source any more (e.g. "
              f"{plan.missing[0]!r}); --prune removes them")
