@@ -641,3 +641,17 @@ def test_dataset_refuses_an_image_of_the_wrong_size_before_decoding_it(tmp_path)
     with pytest.raises(ValueError, match=f"{key}: ground truth is 24x48 but image "
                                          f".* is 2400x4800 pixels, expected 24x48"):
         ds[0]
+
+
+def test_a_store_rebuilt_with_other_params_after_the_dataset_was_made_is_refused(tmp_path):
+    # the parameters are checked when the dataset is made; a worker opens the store
+    # later, so a rebuild with --overwrite in between must not feed it 1x5 tables
+    tree = make_sceneflow(tmp_path / "sf", n=1, size=SIZE, parts=("FlyingThings3D",),
+                          ft3d_splits=("TRAIN",))
+    store = tmp_path / "s.zarr"
+    build(tree.root, store, dataset="sceneflow", workers=1)
+    ds = StereoModesDataset(tree.root, store, "sceneflow", crop=CROP, window=(1, 9))
+    build(tree.root, store, dataset="sceneflow", workers=1, window=(1, 5), overwrite=True)
+    with pytest.raises(StoreError, match=r"now holds tables built with window 1x5.*made for "
+                                         r"window 1x9.*rebuilt since"):
+        ds[0]

@@ -796,6 +796,11 @@ class StereoModesDataset(torch.utils.data.Dataset):
             table = store.read(key, crop=(y0, y1, W - x1, W - x0)).flip_lr()
         else:
             table = store.read(key, crop=(y0, y1, x0, x1))
+        if table.params != self.params:  # the store was rebuilt (--overwrite) since
+            raise StoreError(f"store {self.store_path} now holds tables built with "
+                             f"{params_text(table.params)}, but this dataset was made for "
+                             f"{params_text(self.params)} (the store was rebuilt since); "
+                             f"make the dataset again")
         if table.shape != (y1 - y0, x1 - x0):
             raise StoreError(f"store {self.store_path}: the table of {key!r} is smaller than "
                              f"its ground truth (crop {table.shape}, expected "
