@@ -610,3 +610,28 @@ def test_progress_bar_mode_throttled_one_line():
 def test_format_duration():
     assert [format_duration(s) for s in (0, 48, 408, 7500, None)] == \
         ["0s", "48s", "6m48s", "2h05m", "?"]
+
+
+@pytest.mark.parametrize("suffix", [".zarr", ".h5"])
+def test_prune_drops_a_failure_record_and_a_source_turned_folder(tmp_path, suffix):
+    # a failure record names only its key: once its source was deleted, no build saw
+    # it as missing, so --prune left it and verify --sources failed on it for good;
+    # a source replaced by a folder counted as "other" (outside the selection)
+    root = tmp_path / "r"
+    (root / "a").mkdir(parents=True)
+    for i in range(3):
+        gtcompile.io.write_pfm(root / "a" / f"{i:03d}.pfm", fake_disparity((10, 20), seed=i))
+    (root / "a" / "002.pfm").write_bytes(b"PF\n")  # broken: recorded as a failure
+    store = tmp_path / f"s{suffix}"
+    kw = dict(dataset="glob", pattern="a/*.pfm", workers=1)
+    s = gtcompile.build(root, store, keep_going=True, **kw)
+    assert s.failed and list(open_store(store).failures()) == ["a/002.pfm"]
+    (root / "a" / "002.pfm").unlink()
+    (root / "a" / "001.pfm").unlink()
+    (root / "a" / "001.pfm").mkdir()
+    plan = gbuild.plan_build(root, store, dataset="glob", pattern="a/*.pfm")
+    assert sorted(plan.missing) == ["a/001.pfm", "a/002.pfm"] and plan.other == 0
+    s = gtcompile.build(root, store, prune=True, **kw)
+    assert sorted(s.pruned) == ["a/001.pfm", "a/002.pfm"]
+    with open_store(store) as st:
+        assert st.keys() == ["a/000.pfm"] and st.failures() == {}

@@ -136,6 +136,7 @@ def plan_build(root, store, *, dataset: str | None = None, params: TableParams |
                      overwrite=overwrite)
     plan.sparse = any(bool(getattr(s, "sparse", False)) for s in samples)
     prov_all: dict = {}
+    failed: list = []  # keys with a failure record and no table
     if store_exists(store):
         from gtcompile.store import open_store
         plan.store_exists = True
@@ -155,6 +156,7 @@ def plan_build(root, store, *, dataset: str | None = None, params: TableParams |
                 prov_all = reader.provenance_all(copy=False)  # read, never changed
                 for k in reader.keys():
                     prov_all.setdefault(k, None)
+                failed = [k for k in reader.failures() if k not in prov_all]
         finally:
             _close(reader)
     seen = set()
@@ -191,11 +193,19 @@ def plan_build(root, store, *, dataset: str | None = None, params: TableParams |
         if k in seen:
             continue
         src = (p or {}).get("source")
-        if not _under_root(src) or not tree.exists(tree.join(root, src)):
-            plan.missing.append(k)  # a source named outside ROOT is not looked for
+        # a source named outside ROOT is not looked for; a folder where it was is gone
+        if not _under_root(src) or not tree.isfile(tree.join(root, src)):
+            plan.missing.append(k)
             recorded = (p or {}).get("root")
             if isinstance(recorded, str) and recorded != here:
                 plan.foreign[k] = recorded
+        else:
+            plan.other += 1
+    for k in failed:  # a failure record names its key, the source's path under ROOT
+        if k in seen:
+            continue
+        if not _under_root(k) or not tree.isfile(tree.join(root, k)):
+            plan.missing.append(k)  # --prune drops the record with the rest
         else:
             plan.other += 1
     plan.missing.sort()
