@@ -635,3 +635,56 @@ def test_prune_drops_a_failure_record_and_a_source_turned_folder(tmp_path, suffi
     assert sorted(s.pruned) == ["a/001.pfm", "a/002.pfm"]
     with open_store(store) as st:
         assert st.keys() == ["a/000.pfm"] and st.failures() == {}
+
+
+def test_hdf5_consolidation_without_space_says_everything_is_committed(sf, tmp_path,
+                                                                         monkeypatch):
+    # an HDF5 store that fits once but not twice: every sample is in the sidecar, only
+    # the copy into one .h5 fails; "free some space and rerun to resume" (0.4.0) sent
+    # the user round the same failure
+    import errno
+    from gtcompile.errors import StoreError
+    from gtcompile.store import _hdf5
+
+    store = tmp_path / "s.h5"
+    real = _hdf5.Hdf5Backend._write_main
+
+    def full(self, manifest, dumps, copy_parts):
+        if copy_parts:  # consolidating; creating the empty store still works
+            raise OSError(errno.ENOSPC, "No space left on device")
+        return real(self, manifest, dumps, copy_parts)
+
+    monkeypatch.setattr(_hdf5.Hdf5Backend, "_write_main", full)
+    with pytest.raises(StoreError, match=r"every sample is committed, but consolidating "
+                                         r"the store into one file failed \(No space left "
+                                         r"on device\).*reads correctly as it is"):
+        _build(sf, store)
+    assert (tmp_path / "s.h5.parts").is_dir()
+    assert_store_equals(store, oracle_tables(sf.root))  # all there, from the sidecar
+    monkeypatch.setattr(_hdf5.Hdf5Backend, "_write_main", real)
+    s = _build(sf, store)  # with the space back: nothing to build, consolidated
+    assert s.built == 0 and not (tmp_path / "s.h5.parts").exists()
+    assert_store_equals(store, oracle_tables(sf.root))
+
+
+def test_hdf5_file_size_limit_is_one_line_not_h5py_close_error(tmp_path):
+    # a write that hits RLIMIT_FSIZE (EFBIG) used to surface as h5py's RuntimeError
+    # from closing the half-written file: a 90-line traceback
+    from gtcompile.synthetic import sceneflow_like
+
+    (tmp_path / "a").mkdir()
+    for i in range(30):  # ~15 KB of tables each: parts outgrow the limit
+        gtcompile.io.write_pfm(tmp_path / "a" / f"{i:03d}.pfm", sceneflow_like(120, 200, seed=i))
+    code = ("import resource, sys; resource.setrlimit(resource.RLIMIT_FSIZE, (150000, 150000));"
+            "from gtcompile_cli.main import main; sys.argv[0] = 'gtcompile'; main()")
+    r = subprocess.run([sys.executable, "-c", code, "build", str(tmp_path), "-o",
+                        str(tmp_path / "s.h5"), "--dataset", "glob", "--pattern", "a/*.pfm",
+                        "--workers", "1", "-q", "--commit-interval", "0"],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 1, r.stderr
+    assert "Traceback" not in r.stderr and "RuntimeError" not in r.stderr, r.stderr
+    last = r.stderr.strip().splitlines()[-1]
+    assert last.startswith("Error: cannot write store") and "File too large" in last, last
+    with open_store(tmp_path / "s.h5") as st:  # what was committed before it is intact
+        for k in st.keys():
+            st.verify(k)

@@ -60,6 +60,9 @@ class BuildPlan:
     foreign : dict
         The missing keys whose provenance names a dataset root other than ``root``
         (key -> that root): samples of another dataset, not gone from this one.
+    store_at_rest : bool
+        False for an HDF5 store whose newest state is still in its sidecar (a build
+        that stopped before consolidating): a build with nothing to do consolidates it.
     """
 
     root: str
@@ -78,6 +81,7 @@ class BuildPlan:
     old_hash: dict = dataclasses.field(default_factory=dict, repr=False)
     sparse: bool = False
     foreign: dict = dataclasses.field(default_factory=dict, repr=False)
+    store_at_rest: bool = True
 
     @property
     def todo(self) -> list[_Todo]:
@@ -142,6 +146,7 @@ def plan_build(root, store, *, dataset: str | None = None, params: TableParams |
         plan.store_exists = True
         reader = open_store(store, mode="r")
         try:
+            plan.store_at_rest = reader.at_rest
             if format is not None and reader.backend != format:
                 raise BuildError(f"store {store!r} is a {reader.backend} store, but the build "
                                  f"asks for format {format!r}; build into another path, or "

@@ -50,7 +50,8 @@ def _plan_and_summary(root, store, params: TableParams, select: dict, *, overwri
                         "missing": list(plan.missing)}
         finished = True
     elif not plan.todo and not (prune and plan.missing) and not (
-            overwrite and plan.store_exists and plan.store_params != params):
+            overwrite and plan.store_exists and plan.store_params != params) and (
+            plan.store_at_rest):  # else open and close the writer: it consolidates
         finished = True
     if finished:
         summary.bytes_on_disk = bytes_on_disk(plan.store) if plan.store_exists else 0

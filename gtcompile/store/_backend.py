@@ -210,6 +210,11 @@ class Backend(Protocol):
     def reopen(self) -> None:
         """(In a forked child.) Reopen the handles a parent process made."""
 
+    @property
+    def at_rest(self) -> bool:
+        """Whether the container is in the state :meth:`finalize` brings it to (HDF5:
+        False while a sidecar holds newer state than the ``.h5``; Zarr: always)."""
+
     def bytes_on_disk(self) -> int:
         """Bytes the store takes on its medium (0 for nothing there)."""
 

@@ -27,6 +27,8 @@ sidecar that readers and the next writer use as the newer state.
 """
 from __future__ import annotations
 
+import contextlib
+import errno
 import json
 import os
 import time
@@ -190,6 +192,27 @@ def _frame_index(group, where: str) -> tuple:
     if np.any(index >= 2 ** 62) or np.any(index[:, 0] + index[:, 1] > nbytes):
         raise CorruptData(f"{where}: field index points past the {nbytes} bytes of data")
     return data, chunk, length, index
+
+
+@contextlib.contextmanager
+def _closing_h5(f, path):
+    """``with`` for an h5py file being written: if the writing raised (a disk or file
+    size limit: ``OSError``), that error is what propagates, not the RuntimeError
+    h5py's close then raises while flushing into the same full disk; a close that
+    fails on its own is an ``OSError`` naming ``path`` (what callers report in one
+    line), not h5py's RuntimeError."""
+    try:
+        yield f
+    except BaseException:
+        try:
+            f.close()
+        except Exception:  # noqa: BLE001 - the write's own error is the one to report
+            pass
+        raise
+    try:
+        f.close()
+    except RuntimeError as e:
+        raise OSError(errno.EIO, f"cannot write {path} ({e})") from None
 
 
 def _close_owner(reader) -> None:
@@ -424,7 +447,7 @@ class Hdf5Backend:
         self.path.parent.mkdir(parents=True, exist_ok=True)
         tmp = _fsutil.tmp_name(self.path)
         try:
-            with h5py.File(tmp, "x", locking=False) as out:
+            with _closing_h5(h5py.File(tmp, "x", locking=False), tmp) as out:
                 out.attrs["gtcompile_format"] = STORE_FORMAT
                 out.attrs["format_version"] = manifest["format_version"]
                 out.attrs["generation"] = int(manifest["generation"])
@@ -489,6 +512,10 @@ class Hdf5Backend:
         _fsutil.atomic_write_bytes(self.side_manifest, dumps(side))
         self._from_side = True
 
+    @property
+    def at_rest(self) -> bool:
+        return not self._from_side
+
     def finalize(self, manifest: dict, dumps) -> dict:
         """Consolidate (if the sidecar holds newer state); returns the new state."""
         if not self._from_side:
@@ -498,7 +525,20 @@ class Hdf5Backend:
         new["generation"] = int(manifest["generation"]) + 1
         new["parts"] = {name: dict(entry, loc="main") for name, entry in manifest["parts"].items()}
         side_names = [n for n, e in manifest["parts"].items() if e.get("loc") == "side"]
-        self._write_main(new, dumps, manifest["parts"])
+        try:
+            self._write_main(new, dumps, manifest["parts"])
+        except OSError as e:
+            if e.errno not in (errno.ENOSPC, errno.EFBIG, errno.EDQUOT):
+                raise
+            # everything is committed (the sidecar holds it); only the copy into one
+            # file failed, and a rerun meets the same limit unless space is freed
+            raise StoreError(
+                f"store {self.path}: every sample is committed, but consolidating the "
+                f"store into one file failed ({e.strerror or e}): it copies the store "
+                f"once, so it needs about {self.bytes_on_disk()} bytes free "
+                f"beside it. The store reads correctly as it is ({self.path.name} with "
+                f"its {self.side.name} folder); free some space and rerun the build to "
+                f"consolidate it (a build of an up-to-date store does that alone)") from None
         self._drop_sidecar(side_names)
         return new
 
@@ -518,7 +558,7 @@ class Hdf5Backend:
         sizes = np.array([len(c) for c in chunks], dtype="<u8")
         index = np.stack([np.cumsum(sizes) - sizes, sizes], axis=1).astype("<u8")
         try:
-            with h5py.File(tmp, "x", locking=False) as f:  # a new file, never a link's target
+            with _closing_h5(h5py.File(tmp, "x", locking=False), tmp) as f:  # a new file
                 g = f.create_group(f"parts/{name}")
                 total = int(sizes.sum())
                 d = g.create_dataset("data", shape=(total,), dtype=np.uint8)

@@ -494,6 +494,13 @@ class Store:
         return self._backend.kind
 
     @property
+    def at_rest(self) -> bool:
+        """False while an HDF5 store's newest state is in its sidecar, not yet
+        consolidated into the ``.h5`` (it reads the same either way; closing a writer
+        consolidates it)."""
+        return bool(self._backend.at_rest)
+
+    @property
     def params(self) -> TableParams:
         """The :class:`TableParams` every table in the store was built with."""
         return self._params

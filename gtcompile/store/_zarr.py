@@ -590,6 +590,10 @@ class ZarrBackend:
                 removed.append(self.files.name(rel))
         return removed
 
+    @property
+    def at_rest(self) -> bool:
+        return True  # nothing to consolidate
+
     def finalize(self, manifest: dict, dumps) -> dict:
         return manifest
 
