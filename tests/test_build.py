@@ -688,3 +688,25 @@ def test_hdf5_file_size_limit_is_one_line_not_h5py_close_error(tmp_path):
     with open_store(tmp_path / "s.h5") as st:  # what was committed before it is intact
         for k in st.keys():
             st.verify(k)
+
+
+def test_lock_held_by_a_process_that_has_not_written_its_details(tmp_path):
+    # two builds starting at once: the loser read the lock file before the winner
+    # wrote its pid, and said "(pid ? on host ?, since ?)"
+    import fcntl
+
+    from gtcompile.store._lock import WriteLock
+
+    path = tmp_path / ".lock"
+    path.write_bytes(b"")
+    fd = os.open(path, os.O_RDWR)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)  # locked, nothing written
+        with pytest.raises(StoreLockedError, match=r"\(a process that took the lock just "
+                                                   r"now; lock file .*\.lock\)") as e:
+            WriteLock(path, "s.zarr").acquire()
+        assert "?" not in str(e.value)
+    finally:
+        os.close(fd)
+    with WriteLock(path, "s.zarr").acquire() as lock:  # free again: taken at once
+        assert lock.held

@@ -77,11 +77,14 @@ class WriteLock:
             except BlockingIOError:
                 holder = _read_holder(fd)
                 os.close(fd)
+                if holder.get("pid") is None:  # it locked the file, has not written yet
+                    who = f"a process that took the lock just now; lock file {self.lock_path}"
+                else:
+                    who = (f"pid {holder.get('pid')} on host {holder.get('host', '?')}, since "
+                           f"{holder.get('since', '?')}; lock file {self.lock_path}")
                 raise StoreLockedError(
                     f"store {self.store} is being written by another live process "
-                    f"(pid {holder.get('pid', '?')} on host {holder.get('host', '?')}, "
-                    f"since {holder.get('since', '?')}; lock file {self.lock_path}); "
-                    f"wait for that build to finish or stop it") from None
+                    f"({who}); wait for that build to finish or stop it") from None
             except BaseException:
                 os.close(fd)
                 raise
