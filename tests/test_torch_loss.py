@@ -704,3 +704,23 @@ def test_multi_head_loss_per_head_errors():
     # the default (ADL for every head) on a disparity head is the shape error, not 0.0
     with pytest.raises(ValueError, match=r"\(1, 1, 2, 2\): D = 1"):
         multi_head_loss([vol, disp], gt, None, weights=(1, 1))
+
+
+def test_a_channels_last_volume_and_a_float_mask_get_errors_that_say_so():
+    from gtcompile.torch import adl_loss, smooth_l1_soft_argmax
+
+    x = torch.randn(2, 6, 8, 32)  # (B, H, W, D): channels-last logits
+    gt = torch.full((2, 6, 8), 3.0)
+    for fn in (adl_loss, smooth_l1_soft_argmax):
+        with pytest.raises(ValueError, match=r"expected gt of shape \(B, H, W\) = \(2, 8, 32\), "
+                                             r"got \(2, 6, 8\); the volume looks channels-last"
+                                             r".*permute\(0, 3, 1, 2\)"):
+            fn(x, gt)
+    x = torch.randn(2, 32, 6, 8)
+    weights = torch.full((2, 6, 8), 0.3)  # a float "mask" would have counted as True
+    for fn in (adl_loss, smooth_l1_soft_argmax):
+        with pytest.raises(ValueError, match=r"mask must be a bool \(or integer: != 0\) tensor, "
+                                             r"got torch.float32"):
+            fn(x, gt, mask=weights)
+        fn(x, gt, mask=weights > 0.5)  # what was meant
+        fn(x, gt, mask=(weights > 0.5).to(torch.uint8))  # integers: != 0

@@ -27,11 +27,20 @@ def _shape(t) -> tuple:
     return tuple(t.shape)
 
 
-def _check_gt(gt, B, H, W, who: str = "gt") -> None:
+def _check_gt(gt, B, H, W, who: str = "gt", D: int | None = None) -> None:
+    """``gt`` a (B, H, W) tensor (integer disparities are disparities too). ``D``: the
+    volume's second size, for the hint that a volume given channels-last,
+    (B, H, W, D), reads as (B, D, H, W) with its H as D (the mismatch is then
+    reported on ``gt``)."""
     if not isinstance(gt, torch.Tensor):
         raise TypeError(f"{who} must be a torch.Tensor, got {type(gt).__name__}")
     if gt.ndim != 3 or _shape(gt) != (B, H, W):
-        raise ValueError(f"expected {who} of shape (B, H, W) = {(B, H, W)}, got {_shape(gt)}")
+        hint = ""
+        if D is not None and _shape(gt) == (B, D, H):
+            hint = (f"; the volume looks channels-last, (B, H, W, D) = {(B, D, H, W)}: "
+                    f"give it as (B, D, H, W), e.g. x.permute(0, 3, 1, 2)")
+        raise ValueError(f"expected {who} of shape (B, H, W) = {(B, H, W)}, got "
+                         f"{_shape(gt)}{hint}")
 
 
 def _check_modes(modes, B, H, W, device) -> None:
@@ -83,6 +92,11 @@ def _check_mask(mask, gt) -> None:
     if _shape(mask) != _shape(gt):
         raise ValueError(f"expected mask of shape (B, H, W) = {_shape(gt)}, "
                          f"got {_shape(mask)}")
+    if mask.dtype.is_floating_point or mask.dtype.is_complex:
+        # an integer mask means mask != 0; a float one of weights (0.3) would count
+        # as True where the caller may have meant a weight or a threshold
+        raise ValueError(f"mask must be a bool (or integer: != 0) tensor, got {mask.dtype}; "
+                         f"e.g. mask > 0.5")
 
 
 def _reduce(per_pixel: torch.Tensor, valid: torch.Tensor, reduction: str) -> torch.Tensor:

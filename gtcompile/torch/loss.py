@@ -203,7 +203,7 @@ def adl_loss(x: torch.Tensor, gt: torch.Tensor, modes: ModeBatch | None = None, 
     True
     """
     B, D, H, W = _check_x(x)
-    _check_gt(gt, B, H, W)
+    _check_gt(gt, B, H, W, D=D)
     _check_modes(modes, B, H, W, x.device)
     b = _check_b(b)
     if reduction not in _REDUCTIONS:
@@ -294,7 +294,7 @@ def smooth_l1_soft_argmax(x: torch.Tensor, gt: torch.Tensor, *, mask=None,
         ``"none"``: (B, H, W), zero at invalid pixels; ``"mean"``: over valid pixels.
     """
     B, D, H, W = _check_x(x, loss="smooth_l1_soft_argmax")
-    _check_gt(gt, B, H, W)
+    _check_gt(gt, B, H, W, D=D)
     if reduction not in _REDUCTIONS:
         raise ValueError(f"reduction must be one of {_REDUCTIONS}, got {reduction!r}")
     from gtcompile.torch.estimators import soft_argmax
