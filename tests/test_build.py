@@ -710,3 +710,27 @@ def test_lock_held_by_a_process_that_has_not_written_its_details(tmp_path):
         os.close(fd)
     with WriteLock(path, "s.zarr").acquire() as lock:  # free again: taken at once
         assert lock.held
+
+
+@pytest.mark.parametrize("name", ["s.zarr", "s.h5"])
+def test_a_store_inside_its_root_is_never_read_as_its_own_sources(tmp_path, name):
+    # with a glob matching everything, the second build used to read the store's
+    # manifest as a disparity map ("unknown disparity format")
+    import shutil
+
+    (tmp_path / "a").mkdir()
+    for i in range(2):
+        gtcompile.io.write_pfm(tmp_path / "a" / f"{i}.pfm", fake_disparity((10, 20), seed=i))
+    store = tmp_path / name
+    everything = dict(dataset="glob", pattern="**/*", workers=1)
+    if name == "s.h5":  # the file itself is no match yet; a sidecar left behind is
+        (tmp_path / "s.h5.parts").mkdir()
+        (tmp_path / "s.h5.parts" / "manifest.json").write_text("{}")
+    else:
+        assert gtcompile.build(tmp_path, store, **everything).built == 2  # no store yet
+    with pytest.raises(DatasetLayoutError, match=rf"source\(s\) are files of the output "
+                                                 rf"store .*{name}.*narrow the selection"):
+        gtcompile.build(tmp_path, store, **everything)
+    shutil.rmtree(tmp_path / "s.h5.parts", ignore_errors=True)
+    s = gtcompile.build(tmp_path, store, dataset="glob", pattern="**/*.pfm", workers=1)
+    assert s.built + s.skipped == 2

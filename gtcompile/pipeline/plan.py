@@ -132,6 +132,8 @@ def plan_build(root, store, *, dataset: str | None = None, params: TableParams |
                               pattern=pattern, tree=tree)
     if not samples:
         raise DatasetLayoutError(f"no {dataset} sample found under {root!r}")
+    if not tree.remote:
+        _refuse_the_stores_own_files(samples, store, root)
     keys = [s.key for s in samples]
     if len(set(keys)) != len(keys):
         dup = sorted(k for k, c in collections.Counter(keys).items() if c > 1)
@@ -215,6 +217,31 @@ def plan_build(root, store, *, dataset: str | None = None, params: TableParams |
             plan.other += 1
     plan.missing.sort()
     return plan
+
+
+def _refuse_the_stores_own_files(samples, store, root) -> None:
+    """A store inside its dataset root whose files a selection matches (a glob of
+    ``**``) would be read as sources on the next build ("unknown disparity format"
+    naming a manifest): refuse such a plan up front, naming the store. Costs nothing
+    (no sample is resolved) when the store is outside the root, the usual case."""
+    from gtcompile.locations import is_url
+
+    if is_url(store):
+        return
+    real = os.path.realpath(store)
+    top = os.path.realpath(root)
+    if not real.startswith(top.rstrip(os.sep) + os.sep):
+        return
+    own = (real, real + ".parts", real + ".lock")  # HDF5: the file, its sidecar and lock
+    inside = [s for s in samples
+              if any(p == o or p.startswith(o + os.sep)
+                     for p in (os.path.realpath(s.path),) for o in own)]
+    if inside:
+        raise DatasetLayoutError(
+            f"{len(inside)} selected source(s) are files of the output store {store!r} "
+            f"(e.g. {os.fspath(inside[0].path)!r}): the store lies inside the dataset root "
+            f"and the selection matches its files; put the store outside the root, or "
+            f"narrow the selection (e.g. --pattern '**/*.pfm')")
 
 
 def _under_root(source) -> bool:
