@@ -164,7 +164,7 @@ def discover_with_tree(root, dataset: str = "sceneflow", *, split: str = "all",
         have = (f"its samples carry only split {' / '.join(map(repr, layout.splits))}"
                 if layout.splits else "its samples carry no split")
         raise DatasetOptionError(f"split={split!r} cannot be used with dataset={dataset!r}:"
-                                 f" {have}; use split='all'")
+                                 f" {have}; use split='all' (the CLI's --split all, its default)")
     vs = _views(views)
     missing = [v for v in vs if v not in layout.views]
     if missing:

@@ -97,8 +97,9 @@ class GlobLayout(Layout):
         root_path = tree.path(root)
         pat = opts.pattern
         if not isinstance(pat, str) or not pat.strip():
-            raise DatasetOptionError(f"pattern is required for dataset='glob' (a glob "
-                                     f"relative to ROOT, e.g. '**/*.pfm'), got {pat!r}")
+            raise DatasetOptionError(f"pattern is required for dataset='glob' (the CLI's "
+                                     f"--pattern: a glob relative to ROOT, e.g. '**/*.pfm'), "
+                                     f"got {pat!r}")
         pat = pat.replace("\\", "/") if os.sep == "\\" else pat
         if pat.startswith("/") or os.path.isabs(pat):
             raise DatasetOptionError(f"pattern must be relative to ROOT, got {pat!r}")
