@@ -802,7 +802,8 @@ def test_detect_dataset_rules(tmp_path, entries, base, want):
         assert detect_dataset(str(root) + "/") == want
     else:
         with pytest.raises(DatasetLayoutError, match=r"looks like none of them\); pass "
-                                                     r"--dataset, one of sceneflow, "
+                                                     r"--dataset \(dataset= in Python\), "
+                                                     r"one of sceneflow, "
                                                      r"kitti2015, kitti2012, middlebury, "
                                                      r"eth3d, list, glob$"):
             detect_dataset(root)

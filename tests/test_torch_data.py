@@ -655,3 +655,19 @@ def test_a_store_rebuilt_with_other_params_after_the_dataset_was_made_is_refused
     with pytest.raises(StoreError, match=r"now holds tables built with window 1x5.*made for "
                                          r"window 1x9.*rebuilt since"):
         ds[0]
+
+
+def test_the_dataset_layout_is_detected_as_the_cli_does(tmp_path):
+    # the default was "sceneflow": a KITTI root failed with "expected FlyingThings3D/..."
+    from fake_trees import make_kitti2015
+    from gtcompile.errors import DatasetLayoutError
+
+    k = make_kitti2015(tmp_path / "k", n=2, views=("left",))
+    ds = StereoModesDataset(k.root, None)
+    assert ds.dataset == "kitti2015" and len(ds) == 2
+    sf = make_sceneflow(tmp_path / "sf", n=1, size=SIZE, parts=("FlyingThings3D",),
+                        ft3d_splits=("TRAIN",))
+    assert StereoModesDataset(sf.root, None).dataset == "sceneflow"
+    with pytest.raises(DatasetLayoutError, match=r"cannot tell the dataset layout .*pass "
+                                                 r"--dataset \(dataset= in Python\)"):
+        StereoModesDataset(tmp_path, None)

@@ -264,5 +264,5 @@ def detect_with_tree(tree, root: str) -> str:
         what = "none of them" if not found else " and ".join(found)
         raise DatasetLayoutError(
             f"cannot tell the dataset layout of {root} (it looks like {what}); pass "
-            f"--dataset, one of {', '.join(LAYOUTS)}")
+            f"--dataset (dataset= in Python), one of {', '.join(LAYOUTS)}")
     return found[0]

@@ -369,9 +369,12 @@ class StereoModesDataset(torch.utils.data.Dataset):
         path is kept; each process opens it lazily on first use and reopens it when
         its pid changes (forked workers), so the dataset pickles (spawn) and never
         shares an open file across a fork. None: tables are computed on the fly.
-    dataset : str
+    dataset : str, optional
         Layout name (``"sceneflow"``, ``"kitti2015"``, ``"kitti2012"``,
-        ``"middlebury"``, ``"eth3d"``, ``"list"``).
+        ``"middlebury"``, ``"eth3d"``, ``"list"``). None (the default) detects it
+        from ``root``'s folders as ``gtcompile build`` does
+        (:func:`~gtcompile.datasets.detect_dataset`; an ambiguous root is an error
+        asking for it). Up to 0.4.0 the default was ``"sceneflow"``.
     split : {"all", "train", "test"}
         Passed to :func:`~gtcompile.datasets.discover`.
     views : sequence of {"left", "right"}
@@ -454,7 +457,7 @@ class StereoModesDataset(torch.utils.data.Dataset):
     never starts numba's thread pool, so forked workers are safe.
     """
 
-    def __init__(self, root, store=None, dataset: str = "sceneflow", *,
+    def __init__(self, root, store=None, dataset: str | None = None, *,
                  read: ReadOptions | None = None, augment: AugmentOptions | None = None,
                  tables: TableOptions | None = None, output: OutputOptions | None = None,
                  **options):
@@ -496,6 +499,10 @@ class StereoModesDataset(torch.utils.data.Dataset):
                                      f"{type(params).__name__}")
         self.with_modes = bool(with_modes)
         self.root = os.path.abspath(os.fspath(root))
+        if dataset is None:
+            from gtcompile.datasets import detect_dataset
+
+            dataset = detect_dataset(root)
         self.dataset = dataset
 
         disc = {}
