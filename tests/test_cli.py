@@ -244,6 +244,12 @@ def test_verify_reports_failures_and_unbuilt_sources(sf, tmp_path):
     run("build", sf.root, "-o", store, "-q", "--workers", 1, "--keep-going", ok=False)
     d = json.loads(run("verify", store, "--json", ok=False).stdout)
     assert not d["ok"] and any(keys[0] in p and "failed at build" in p for p in d["problems"])
+    # with --sources, the failed one is that failure, not also a source "not in the
+    # store (incomplete build? rerun gtcompile build)": a rerun would not help
+    d = json.loads(run("verify", store, "--sources", sf.root, "--json", ok=False).stdout)
+    assert [p for p in d["problems"] if keys[0] in p] == [
+        p for p in d["problems"] if "failed at build" in p]
+    assert not any("not in the store" in p for p in d["problems"]), d["problems"]
 
 
 def test_stats_against_tables(built):
@@ -378,6 +384,12 @@ def test_modes_command(tmp_path):
     bad.write_bytes(b"P7\n1 1\n-1\n")
     r = run("modes", bad, ok=False)
     assert r.exit_code == 1 and str(bad) in r.output and "Traceback" not in r.output
+    # an invalid pixel's disparity is null: strict JSON has no NaN
+    d[0, 0] = np.nan
+    gtcompile.io.write_pfm(path, d)
+    text = run("modes", path, "--pixel", "0,0", "--json").stdout
+    out = json.loads(text, parse_constant=lambda c: pytest.fail(f"{c} in {text}"))
+    assert out["pixels"][0]["disparity"] is None and out["pixels"][0]["mu"] == []
 
 
 # -------------------------------------------------------------- CLI hygiene

@@ -1,6 +1,7 @@
 """``gtcompile modes``: the modes of one disparity file, clustered on the fly."""
 from __future__ import annotations
 
+import math
 import os
 import time
 from typing import Any, Iterable
@@ -49,7 +50,8 @@ def modes_summary(path, *, window=(1, 9), eps: float = 3.0, min_pts: int = 1,
             w = np.ones(1)
         else:
             w = mode_weights(cnt, np.array([0, cnt.size]), table.params.semantics, alpha)
-        out["pixels"].append({"pixel": [y, x], "disparity": float(d[y, x]),
+        dv = float(d[y, x])  # an invalid pixel's NaN is null (JSON has no NaN)
+        out["pixels"].append({"pixel": [y, x], "disparity": dv if math.isfinite(dv) else None,
                               "mu": [float(v) for v in mu], "count": [int(v) for v in cnt],
                               "weights": [float(v) for v in w]})
     return out

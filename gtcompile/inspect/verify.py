@@ -132,7 +132,9 @@ def verify_store(path, *, sources=None, recluster: int = 3) -> VerifyReport:
                 else:
                     rep.problems.append(f"{k}: source {src} changed since the build "
                                         f"(content hash differs; rebuild)")
-            rep.problems += _unbuilt_sources(root, keys, prov)
+            # a source whose build failed is reported as that failure, not as unbuilt
+            # (rerunning the build would not help; fixing the source does)
+            rep.problems += _unbuilt_sources(root, list(keys) + list(store.failures()), prov)
             for k in recluster_keys([k for k in keys if prov.get(k)], recluster):
                 try:
                     fresh, d = _recluster(_sample_from_provenance(k, prov[k], root), params)
