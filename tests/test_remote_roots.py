@@ -461,3 +461,31 @@ def test_verify_sources_at_a_url(mem, tmp_path):
              _pfm_bytes(tmp_path, tree.arrays[keys[0]]))
     rep = verify_store(store, sources=url, recluster=0)
     assert any("1 source(s) under" in p and "0099.pfm" in p for p in rep.problems)
+
+
+def test_training_dataset_over_a_url_root_reads_what_a_local_root_does(mem, tmp_path):
+    # discovery and the ground truth went through fsspec, but the images did not:
+    # every item of a URL root failed with "image memory://... does not exist"
+    torch = pytest.importorskip("torch")
+    from gtcompile.torch import StereoModesDataset
+
+    tree = make_sceneflow(tmp_path / "sf", n=2, size=(24, 48), parts=("FlyingThings3D",),
+                          ft3d_splits=("TRAIN",))
+    url = _upload(mem, tree.root)
+    store = tmp_path / "s.zarr"
+    build(url, store, dataset="sceneflow", views=("left", "right"), workers=1)
+    kw = dict(crop=(16, 32), hflip=0.5, seed=3)
+    remote = StereoModesDataset(url, store, **kw)  # the layout detected over fsspec too
+    local = StereoModesDataset(tree.root, store, "sceneflow", **kw)
+    assert remote.dataset == "sceneflow" and len(remote) == len(local) == 2
+    for i in range(len(local)):
+        a, b = remote[i], local[i]
+        assert a["key"] == b["key"] and a["flipped"] == b["flipped"]
+        for name in ("left", "right", "gt", "valid"):
+            assert torch.equal(a[name], b[name]), name
+        assert np.array_equal(a["modes"].index, b["modes"].index)
+        assert np.array_equal(a["modes"].mu.view(np.uint32), b["modes"].mu.view(np.uint32))
+    left_image = Path(local._images[0][0]).relative_to(tree.root).as_posix()
+    mem.rm(_native(f"{url}/{left_image}"))  # both images of an item are read, flipped or not
+    with pytest.raises(FileNotFoundError, match=r"image memory://.* does not exist"):
+        remote[0]

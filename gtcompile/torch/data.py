@@ -35,6 +35,7 @@ Typical use::
 from __future__ import annotations
 
 import dataclasses
+import io
 import math
 import operator
 import os
@@ -46,6 +47,7 @@ import torch
 
 from gtcompile.cluster import valid_mask
 from gtcompile.errors import DatasetOptionError, StoreError
+from gtcompile.locations import is_url
 from gtcompile.params import params_text, parse_window
 from gtcompile.table import ModeTable, TableParams
 
@@ -99,12 +101,22 @@ def read_image(path, shape: tuple[int, int] | None = None) -> np.ndarray:
     from gtcompile.sources import open_regular
 
     name = os.fspath(path)
-    if not os.path.lexists(name):
-        raise FileNotFoundError(f"image {name} does not exist")
-    try:
-        f = os.fdopen(open_regular(name), "rb")
-    except DisparityReadError as e:
-        raise OSError(f"image {name} cannot be read: {e.reason}") from None
+    if is_url(name):  # an image under a dataset root at a URL: one GET, as its map
+        from gtcompile.sources import read_source
+
+        try:
+            f = io.BytesIO(read_source(name))
+        except DisparityReadError as e:
+            if e.reason == "no such file":
+                raise FileNotFoundError(f"image {name} does not exist") from None
+            raise OSError(f"image {name} cannot be read: {e.reason}") from None
+    else:
+        if not os.path.lexists(name):
+            raise FileNotFoundError(f"image {name} does not exist")
+        try:
+            f = os.fdopen(open_regular(name), "rb")
+        except DisparityReadError as e:
+            raise OSError(f"image {name} cannot be read: {e.reason}") from None
     with f:
         try:
             img = Image.open(f)
@@ -498,7 +510,8 @@ class StereoModesDataset(torch.utils.data.Dataset):
             raise DatasetOptionError(f"params must be a TableParams, got "
                                      f"{type(params).__name__}")
         self.with_modes = bool(with_modes)
-        self.root = os.path.abspath(os.fspath(root))
+        root = os.fspath(root)
+        self.root = root.rstrip("/") if is_url(root) else os.path.abspath(root)
         if dataset is None:
             from gtcompile.datasets import detect_dataset
 
@@ -666,8 +679,12 @@ class StereoModesDataset(torch.utils.data.Dataset):
 
     def _other_sample(self, s):
         other = "right" if s.view == "left" else "left"
-        root = s.root if s.root is not None else Path(self.root)
-        return dataclasses.replace(s, key=s.other_view_key, path=root / s.other_view_key,
+        root = s.root if s.root is not None else self.root
+        if isinstance(root, str) and is_url(root):  # a URL root: its paths are strings
+            path = f"{root.rstrip('/')}/{s.other_view_key}"
+        else:
+            path = Path(root) / s.other_view_key
+        return dataclasses.replace(s, key=s.other_view_key, path=path,
                                    view=other, other_view_key=s.key)
 
     def __getitem__(self, index: int) -> dict[str, Any]:
@@ -757,7 +774,6 @@ class StereoModesDataset(torch.utils.data.Dataset):
         not cover). A StoreError otherwise."""
         from gtcompile.datasets import load_disparity
         from gtcompile.errors import DisparityReadError
-        from gtcompile.locations import is_url
         from gtcompile.sources import (hash_bytes, open_regular, read_source, recorded_hash,
                                        source_hash)
 
