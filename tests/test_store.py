@@ -1122,3 +1122,31 @@ def test_the_writers_part_counts_follow_every_commit(tmp_path_factory, seed, fmt
     w.close()
     with open_store(path) as r:
         assert set(r.keys()) <= set(keys)
+
+
+def test_read_with_the_disparity_carries_it_like_window_modes(tmp_path):
+    # modes(y, x) of a plain pixel was ([nan], [0]) after read(key, disparity=d),
+    # though the disparity was given; window_modes' table says ([d], [0])
+    import gtcompile
+    from gtcompile.synthetic import sceneflow_like
+
+    d = sceneflow_like(24, 40, seed=3)
+    t = gtcompile.window_modes(d)
+    with open_store(tmp_path / "s.zarr", mode="a", params=t.params) as w:
+        w.put("k", t)
+    box = (4, 20, 8, 30)
+    with open_store(tmp_path / "s.zarr") as r:
+        got = r.read("k", disparity=d)
+        part = r.read("k", crop=box, disparity=d)
+    kept = np.zeros(d.shape, bool)
+    kept.reshape(-1)[t.index] = True
+    inside = np.zeros(d.shape, bool)
+    inside[box[0]:box[1], box[2]:box[3]] = True
+    plain = np.argwhere(t.valid & ~kept & inside)
+    assert len(plain)
+    for y, x in plain[:: max(1, len(plain) // 7)]:
+        for table, (oy, ox) in ((got, (0, 0)), (part, (box[0], box[2]))):
+            mu, cnt = table.modes(y - oy, x - ox)
+            assert mu.tolist() == t.modes(y, x)[0].tolist() == [d[y, x]], (y, x)
+            assert cnt.tolist() == [0]
+    np.testing.assert_array_equal(got.to_dense()["mu"], t.to_dense()["mu"])

@@ -605,13 +605,16 @@ class Store:
         to the image like :meth:`ModeTable.crop`, whose result it equals).
 
         Only the chunks holding rows ``y0:y1`` of the sample are read and decompressed.
-        The table has ``valid`` (so ``num_modes()`` works) but no disparity.
+        The table has ``valid`` (so ``num_modes()`` works) but, without ``disparity``,
+        no disparity.
 
         The store does not repeat the ground truth: mode 1's mean of a kept pixel is
         its own disparity. Pass ``disparity``, the sample's whole map ``(H, W)`` as
         :func:`gtcompile.io.read_disparity` returns it (not cropped), to get those
         means filled in; it must be valid exactly where the table is (else
-        :class:`StoreError`). Without it they are NaN (``ModeTable.with_disparity``
+        :class:`StoreError`); the table then carries it (the crop of it), as one of
+        :func:`gtcompile.window_modes` does, so ``modes(y, x)`` of a plain pixel gives
+        its disparity. Without it those means are NaN (``ModeTable.with_disparity``
         fills them later).
         """
         if disparity is not None:
@@ -637,6 +640,7 @@ class Store:
                                      f"not the one its table was built from (valid pixels "
                                      f"differ); rebuild the store if the file changed")
                 fill_mode1(table, d)
+                table = table.with_disparity(d)  # plain pixels' modes() give ([d], [0])
             return table
         return self._run(key, fn)
 
