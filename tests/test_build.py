@@ -734,3 +734,15 @@ def test_a_store_inside_its_root_is_never_read_as_its_own_sources(tmp_path, name
     shutil.rmtree(tmp_path / "s.h5.parts", ignore_errors=True)
     s = gtcompile.build(tmp_path, store, dataset="glob", pattern="**/*.pfm", workers=1)
     assert s.built + s.skipped == 2
+
+
+def test_the_first_broken_source_error_counts_in_words(tmp_path):
+    (tmp_path / "a").mkdir()
+    gtcompile.io.write_pfm(tmp_path / "a" / "0.pfm", fake_disparity((10, 20), seed=1))
+    (tmp_path / "a" / "1.pfm").write_bytes(b"PF\n")  # sorted after 0.pfm: one built first
+    (tmp_path / "a" / "00.pfm").write_bytes(b"PF\n")
+    kw = dict(dataset="glob", workers=1)
+    with pytest.raises(BuildError, match=r"\(no sample was built before it; --keep-going"):
+        gtcompile.build(tmp_path, tmp_path / "s.zarr", pattern="a/00.pfm", **kw)
+    with pytest.raises(BuildError, match=r"\(the 1 sample built before it is saved; "):
+        gtcompile.build(tmp_path, tmp_path / "t.zarr", pattern="a/[01].pfm", **kw)

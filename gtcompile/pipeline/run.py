@@ -77,8 +77,10 @@ def _finish(summary: BuildSummary, params: TableParams, plan: BuildPlan, *, warn
 
 
 def _first_error(error: str, summary: BuildSummary) -> BuildError:
-    return BuildError(f"{error} (the {summary.clustered + summary.refreshed} samples built "
-                      f"before it are saved; --keep-going builds the rest)")
+    n = summary.clustered + summary.refreshed
+    what = "no sample was built before it" if n == 0 else (
+        f"the {n} sample{'s' if n != 1 else ''} built before it {'are' if n != 1 else 'is'} saved")
+    return BuildError(f"{error} ({what}; --keep-going builds the rest)")
 
 
 class _Warnings:
