@@ -554,7 +554,8 @@ def build(root, store, dataset, window, eps, min_pts, max_disp, semantics, split
 
 # ----------------------------------------------------------------------- export
 @main.command(context_settings=CONTEXT,
-              short_help="Write a store's tables as dense arrays that zarr or numpy alone can read.")
+              short_help="Write a store's tables as dense arrays that zarr or numpy "
+                         "alone can read.")
 @click.argument("store", type=STORE)
 @click.argument("out", type=click.Path(file_okay=False, path_type=str))
 @click.option("--sources", required=True, type=LocationType(exists=True, file_okay=False),

@@ -116,7 +116,8 @@ class ListLayout(Layout):
         root_path = tree.path(root)
         lf = opts.list_file
         if lf is None:
-            raise DatasetOptionError("list_file is required for dataset='list' (the CLI's --list FILE)")
+            raise DatasetOptionError("list_file is required for dataset='list' (the CLI's "
+                                     "--list FILE)")
         lf = _list_location(lf)
         lines = _read_list(lf).splitlines()
         cols = [opts.column] + list(opts.image_columns or ())
