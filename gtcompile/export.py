@@ -39,8 +39,10 @@ Bounded memory: one sample at a time (``6 K H W`` bytes of dense arrays at most)
 Resumable like ``build``: a sample is written under a temporary name and moved into
 place (Zarr: its three arrays, then its group's ``zarr.json``, which carries
 ``"complete": true``; npz: the file); a rerun skips the samples that are complete
-and whose store provenance (source hash, shape) is unchanged, and redoes a sample
-half-written by a killed export.
+and whose store provenance (source hash, shape) is unchanged, redoes a sample
+half-written by a killed export, and removes the samples an earlier export wrote that
+the store no longer holds (pruned since; the keys OUT's root metadata lists, each
+checked like a store key, so a tampered list names nothing outside OUT).
 
 Keys come from the store, which may come from someone else: every key goes through
 :func:`gtcompile.store.validate_key` (no absolute path, no ``..``) plus the rules of
@@ -110,14 +112,16 @@ class ExportSummary:
     skipped: int = 0          # complete from an earlier run and unchanged
     kmax: int = 1             # length of the mode axis
     pixels: int = 0           # pixels (H * W summed) written by this run
+    removed: int = 0          # samples of an earlier export the store no longer has
     elapsed: float = 0.0
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
 
     def as_text(self) -> str:
+        gone = f"; {self.removed} no longer in the store removed" if self.removed else ""
         return (f"exported {self.exported} sample(s) to {self.out} ({self.format}; "
-                f"{self.skipped} already complete; {self.samples} in all; mode axis "
+                f"{self.skipped} already complete{gone}; {self.samples} in all; mode axis "
                 f"K={self.kmax}) in {format_duration(self.elapsed)}")
 
 
@@ -175,6 +179,45 @@ def _no_links(out: str, rel: str) -> None:
         if os.path.islink(p):
             raise ExportError(f"{p} is a symbolic link; an export never writes through "
                               f"links (remove it or export to a fresh folder)")
+
+
+def _stale_keys(old, keys) -> list[str]:
+    """Keys an earlier export into OUT wrote (its root metadata's ``keys``, and the
+    ``stale`` of a run interrupted before it removed them) that the store no longer
+    holds. OUT may come from someone else: a name that is not a store key is
+    ignored, never a path to remove."""
+    from gtcompile.store import validate_key
+
+    if not isinstance(old, dict):
+        return []
+    have = set(keys)
+    out = set()
+    for field in ("keys", "stale"):
+        listed = old.get(field)
+        for k in listed if isinstance(listed, list) else ():
+            try:
+                if isinstance(k, str) and validate_key(k) == k and k not in have:
+                    out.add(k)
+            except ValueError:
+                continue
+    return sorted(out)
+
+
+def _remove_empty_parents(out: str, path: str, group_meta: bool) -> None:
+    """Remove the folders between ``path`` and ``out`` that held nothing else than the
+    removed sample (a Zarr group folder: nothing but its own ``zarr.json``)."""
+    d = os.path.dirname(path)
+    while os.path.abspath(d) != os.path.abspath(out):
+        try:
+            names = os.listdir(d)
+        except OSError:
+            return
+        if group_meta and names == ["zarr.json"]:
+            os.unlink(os.path.join(d, "zarr.json"))
+        elif names:
+            return
+        os.rmdir(d)
+        d = os.path.dirname(d)
 
 
 # ----------------------------------------------------------------- small files
@@ -349,6 +392,16 @@ class _ZarrOut:
         _atomic_write(gmeta, _group_json({"gtcompile_export_sample": meta}), self.tmp)
 
 
+    def remove_sample(self, key: str) -> None:
+        """Delete the group of a sample the store no longer holds (and the parent
+        groups left empty)."""
+        _no_links(self.out, key)
+        gdir = os.path.join(self.out, *key.split("/"))
+        if os.path.isdir(gdir) and self.sample_meta(key) is not None:
+            shutil.rmtree(gdir)
+            _remove_empty_parents(self.out, gdir, group_meta=True)
+
+
 class _NpzOut:
     """One ``.npz`` per sample (see the module docstring)."""
 
@@ -379,6 +432,15 @@ class _NpzOut:
         except Exception:  # noqa: BLE001 - a broken file is redone, whatever is wrong
             return None
         return meta if isinstance(meta, dict) else None
+
+    def remove_sample(self, key: str) -> None:
+        """Delete the file of a sample the store no longer holds (and the folders left
+        empty)."""
+        _no_links(self.out, key + ".npz")
+        path = self._path(key)
+        if os.path.isfile(path):
+            os.unlink(path)
+            _remove_empty_parents(self.out, path, group_meta=False)
 
     def write_sample(self, key: str, arrays: dict, meta: dict) -> None:
         _no_links(self.out, key + ".npz")
@@ -481,7 +543,11 @@ def export(store, out, *, sources, format: str = "zarr", overwrite: bool = False
                 "gtcompile_version": __version__, "arrays": {a: list(DIMS[a]) for a in ARRAYS},
                 "complete": False}
         _prepare(w, meta, overwrite=overwrite)
-        w.write_root(meta)
+        stale = [] if overwrite else _stale_keys(old, keys)
+        w.write_root(dict(meta, stale=stale) if stale else meta)  # kept if interrupted
+        for k in stale:  # samples an earlier export wrote that the store no longer has
+            w.remove_sample(k)
+        summary.removed = len(stale)
 
         todo = []
         for k in keys:

@@ -388,3 +388,53 @@ def test_mode_axis_change_is_refused_and_unchanged_store_is_not_rescanned(tmp_pa
         export(store, out, sources=src)
     s = export(store, out, sources=src, overwrite=True)
     assert (s.kmax, s.exported, s.skipped) == (3, 2, 0)
+
+
+@pytest.mark.parametrize("fmt", ["zarr", "npz"])
+def test_an_export_rerun_removes_what_the_store_no_longer_holds(tmp_path, fmt):
+    # build, export, delete a source, build --prune, export again: the pruned sample
+    # stayed in OUT (only the root's key list changed), so readers of OUT still saw it
+    import zarr
+
+    sf = make_sceneflow(tmp_path / "sf", n=2, size=(16, 40), with_images=False,
+                        views=("left",))
+    store = tmp_path / "s.zarr"
+    build(sf.root, store, dataset="sceneflow", workers=1)
+    out = tmp_path / "out"
+    keys = sorted(sf.arrays)
+    export(store, out, sources=sf.root, format=fmt)
+    gone = keys[-1]
+    os.unlink(sf.path(gone))
+    build(sf.root, store, dataset="sceneflow", workers=1, prune=True)
+    s = export(store, out, sources=sf.root, format=fmt)
+    assert (s.removed, s.skipped, s.exported) == (1, len(keys) - 1, 0)
+    assert "1 no longer in the store removed" in s.as_text()
+    if fmt == "zarr":
+        root = zarr.open_group(str(out), mode="r")
+        assert gone not in root and all(k in root for k in keys[:-1])
+        assert not out.joinpath(*gone.split("/")).exists()
+        assert not out.joinpath(*gone.split("/")[:-1]).exists() or any(
+            k.startswith(gone.rsplit("/", 1)[0] + "/") for k in keys[:-1])
+    else:
+        assert not out.joinpath(*gone.split("/")).with_suffix(".pfm.npz").exists()
+        assert len(list(out.rglob("*.npz"))) == len(keys) - 1
+    assert export(store, out, sources=sf.root, format=fmt).removed == 0
+
+
+def test_export_removes_only_store_keys_that_a_tampered_out_lists(tmp_path):
+    # OUT's root metadata may come from someone else: a listed name that is not a key
+    # (an absolute path, '..') is never a path to delete
+    sf = make_sceneflow(tmp_path / "sf", n=1, size=(16, 40), with_images=False,
+                        views=("left",))
+    store = tmp_path / "s.zarr"
+    build(sf.root, store, dataset="sceneflow", workers=1)
+    out = tmp_path / "out"
+    export(store, out, sources=sf.root, format="npz")
+    victim = tmp_path / "victim.npz"
+    victim.write_bytes(b"keep me")
+    meta_path = out / "export.json"
+    meta = json.loads(meta_path.read_text())
+    meta["keys"] += [str(tmp_path / "victim"), "../victim", "../victim.npz"]
+    meta_path.write_text(json.dumps(meta))
+    assert export(store, out, sources=sf.root, format="npz").removed == 0
+    assert victim.read_bytes() == b"keep me"
