@@ -82,7 +82,6 @@ DIMS = {"num_modes": ("y", "x"), "mu": ("mode", "y", "x"), "count": ("mode", "y"
 _TMP = ".gtcompile-tmp"       # temporary files of a running export (removed at the end)
 _NPZ_META = "export.json"     # npz layout: the root metadata
 _CHUNK = 1024                 # Zarr chunks: one mode plane, at most 1024 x 1024 pixels
-_READ_WHOLE = 256 << 20       # sources up to this size are read once for hash + decoding
 
 
 class ExportError(GtcompileError):
@@ -264,15 +263,13 @@ def _load_source(key: str, prov: dict, root: str, remote: bool, store) -> np.nda
     checking it is the file the store was built from (the content hash its provenance
     records, with the algorithm it names)."""
     from gtcompile.datasets import LAYOUTS, Sample, join, load_disparity
-    from gtcompile.sources import (HASH_ALGORITHM, hash_bytes, open_regular, read_source,
-                                   recorded_hash, source_hash)
+    from gtcompile.sources import HASH_ALGORITHM, read_and_hash, recorded_hash
 
     rec = recorded_hash(prov)
     alg = rec[0] if rec is not None else HASH_ALGORITHM
     if remote:
         path = join(root, key)
-        data = read_source(path)
-        digest = hash_bytes(data, alg)
+        data, digest = read_and_hash(path, alg)
     else:
         path = os.path.join(root, *key.split("/"))
         real, real_root = os.path.realpath(path), os.path.realpath(root)
@@ -281,13 +278,7 @@ def _load_source(key: str, prov: dict, root: str, remote: bool, store) -> np.nda
                               f"the dataset root {root}; an export reads sources only "
                               f"inside --sources")
         try:
-            size = os.stat(path).st_size
-            if size <= _READ_WHOLE:
-                with open(open_regular(path), "rb") as f:  # never a FIFO or device
-                    data = f.read()
-                digest = hash_bytes(data, alg)
-            else:
-                data, digest = None, source_hash(path, algorithm=alg)
+            data, digest = read_and_hash(path, alg)
         except FileNotFoundError:
             raise ExportError(f"{path}: source of {key!r} is missing under --sources "
                               f"{root} (is it the root the store was built from?)") from None

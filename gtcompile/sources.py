@@ -32,7 +32,7 @@ __all__ = ["is_url", "remote_stamp", "source_stamp", "same_stamp", "open_regular
            "not_regular_reason", "missing_reason", "read_source", "read_text_url",
            "source_sha256", "source_hash", "hash_bytes", "recorded_hash", "same_content",
            "HASH_ALGORITHM", "HASH_ALGORITHMS", "url_fs", "fs_read_text", "read_text_file",
-           "MAX_TEXT_BYTES"]
+           "MAX_TEXT_BYTES", "READ_WHOLE", "read_and_hash"]
 
 #: The gtcompile extra that installs the file system of a protocol.
 EXTRAS = {"s3": "s3", "s3a": "s3", "gs": "gcs", "gcs": "gcs"}
@@ -289,6 +289,29 @@ def hash_bytes(data, algorithm: str = HASH_ALGORITHM) -> str:
     h = _hasher(algorithm)
     h.update(data)
     return h.hexdigest()
+
+
+#: A local source up to this size is read into memory once, hashed and decoded from
+#: those bytes (a 540x960 PFM is 2 MB); a bigger one is hashed in a streaming pass.
+READ_WHOLE = 256 << 20
+
+
+def read_and_hash(path, algorithm: str = HASH_ALGORITHM) -> tuple[bytes | None, str]:
+    """``(bytes, hex content hash)`` of a source, read once: the object at a URL (one
+    GET), or a local regular file (:func:`open_regular`) of at most :data:`READ_WHOLE`
+    bytes; a bigger local file is hashed in a streaming pass and comes back as
+    ``(None, hash)`` (the reader then reads it itself). Raises ``FileNotFoundError``
+    for a missing local file, ``OSError`` for one that cannot be read and
+    :class:`DisparityReadError` for one that is not a regular file or a URL that
+    cannot be fetched."""
+    if is_url(path):
+        data = read_source(path)
+        return data, hash_bytes(data, algorithm)
+    if os.stat(path).st_size > READ_WHOLE:
+        return None, source_hash(path, algorithm=algorithm)
+    with open(open_regular(path), "rb") as f:  # never a FIFO or device
+        data = f.read()
+    return data, hash_bytes(data, algorithm)
 
 
 def source_hash(path, data=None, algorithm: str = HASH_ALGORITHM) -> str:

@@ -238,11 +238,6 @@ def _first(items: Sequence[str], n: int = 3) -> str:
 
 
 # --------------------------------------------------------------------------- options
-#: A ground-truth file up to this size is read once, hashed and decoded from those
-#: bytes (as a build does); a bigger one is hashed in a streaming pass first.
-_READ_WHOLE = 256 << 20
-
-
 @dataclasses.dataclass(frozen=True)
 class ReadOptions:
     """Which samples :class:`StereoModesDataset` reads (given to
@@ -774,29 +769,23 @@ class StereoModesDataset(torch.utils.data.Dataset):
         not cover). A StoreError otherwise."""
         from gtcompile.datasets import load_disparity
         from gtcompile.errors import DisparityReadError
-        from gtcompile.sources import (hash_bytes, open_regular, read_source, recorded_hash,
-                                       source_hash)
+        from gtcompile.sources import (HASH_ALGORITHM, missing_reason, read_and_hash,
+                                       recorded_hash)
 
         store = self._open_store()
         path = os.fspath(gs.path)
         rec = recorded_hash(store.provenance(gs.key))
-        if is_url(path):
-            data = read_source(path)
-        else:
-            with open(open_regular(path), "rb") as f:  # never a FIFO or device
-                try:  # a map bigger than any real one is hashed in a pass of its own
-                    whole = os.fstat(f.fileno()).st_size <= _READ_WHOLE
-                    data = f.read() if whole else None
-                except OSError as e:
-                    raise DisparityReadError(path, f"cannot read ({e.strerror or e})") from None
-        if rec is not None:
-            digest = (hash_bytes(data, rec[0]) if data is not None
-                      else source_hash(path, algorithm=rec[0]))
-            if digest != rec[1]:
-                raise StoreError(f"store {self.store_path}: the table of {gs.key!r} was not "
-                                 f"built from {path} (its {rec[0]} content hash differs: the "
-                                 f"file changed since the build, or the store was built from "
-                                 f"another dataset root); rebuild the store")
+        try:  # read once: hashed here, decoded below (a map over READ_WHOLE: read again)
+            data, digest = read_and_hash(path, rec[0] if rec is not None else HASH_ALGORITHM)
+        except FileNotFoundError:
+            raise DisparityReadError(path, missing_reason(path)) from None
+        except OSError as e:
+            raise DisparityReadError(path, f"cannot read ({e.strerror or e})") from None
+        if rec is not None and digest != rec[1]:
+            raise StoreError(f"store {self.store_path}: the table of {gs.key!r} was not "
+                             f"built from {path} (its {rec[0]} content hash differs: the "
+                             f"file changed since the build, or the store was built from "
+                             f"another dataset root); rebuild the store")
         gt = load_disparity(gs, data=data)  # data None: read again (and size-checked)
         del data
         stored = tuple(store.shape(gs.key))  # metadata only
