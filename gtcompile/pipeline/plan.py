@@ -196,12 +196,14 @@ def plan_build(root, store, *, dataset: str | None = None, params: TableParams |
             rec = recorded_hash(p) if same_source else None
             if rec is not None:
                 plan.old_hash[s.key] = rec
+    def gone(src) -> bool:
+        # a source named outside ROOT is not looked for; a folder where it was is gone
+        return not _under_root(src) or not tree.isfile(tree.join(root, src))
+
     for k, p in prov_all.items():
         if k in seen:
             continue
-        src = (p or {}).get("source")
-        # a source named outside ROOT is not looked for; a folder where it was is gone
-        if not _under_root(src) or not tree.isfile(tree.join(root, src)):
+        if gone((p or {}).get("source")):
             plan.missing.append(k)
             recorded = (p or {}).get("root")
             if isinstance(recorded, str) and recorded != here:
@@ -211,7 +213,7 @@ def plan_build(root, store, *, dataset: str | None = None, params: TableParams |
     for k in failed:  # a failure record names its key, the source's path under ROOT
         if k in seen:
             continue
-        if not _under_root(k) or not tree.isfile(tree.join(root, k)):
+        if gone(k):
             plan.missing.append(k)  # --prune drops the record with the rest
         else:
             plan.other += 1
